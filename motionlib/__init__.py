@@ -1,0 +1,1 @@
+"""stubborn.motionlib: the G1 model, the motion library schema, reading and writing."""

@@ -360,14 +360,10 @@ class MotionLibrary:
                 data = h[f"frames/{key}"][...]
                 if key.startswith("body_") and bodies is not None:
                     data = data[:, body_idx]
-                packed[:, cols] = data.reshape(n, -1)
-        if check_finite and fields:
-            bad_rows = ~np.isfinite(packed).all(axis=1)
-            if bad_rows.any():
-                frame = int(np.argmax(bad_rows))
-                clip = next((c for c in clips if c.start <= frame < c.stop), None)
-                raise LibraryError(path, f"NaN or Inf at frame {frame - clip.start} (global frame {frame})",
-                                   clip=clip.name if clip else None)
+                data = data.reshape(n, -1)
+                if check_finite and not np.isfinite(data.sum(axis=1, dtype=np.float64)).all():
+                    _raise_not_finite(path, key, data, clips)
+                packed[:, cols] = data
         if device is not None:
             import torch
 
@@ -391,7 +387,12 @@ class MotionLibrary:
 
         One index operation on the packed array, then reshaped views per field.
         """
-        rows = self.packed[global_frame]
+        if self.device is None:
+            rows = self.packed[global_frame]
+        else:
+            import torch
+
+            rows = torch.index_select(self.packed, 0, global_frame.reshape(-1))
         n = rows.shape[0]
         return {key: rows[:, cols].reshape(n, *shape) for key, (cols, shape) in self.layout.items()}
 
@@ -399,6 +400,16 @@ class MotionLibrary:
         c = self.clip(name)
         return self.gather(np.arange(c.start, c.stop) if self.device is None else
                            self._as_backend(np.arange(c.start, c.stop)))
+
+
+def _raise_not_finite(path: Path, key: str, data: np.ndarray, clips: list[ClipInfo]) -> None:
+    # A row sum is non-finite iff a value in it is NaN/Inf (finite float32 sums cannot overflow
+    # float64), so the cheap check above only falls through to this exact search on failure.
+    frame = int(np.argmax(~np.isfinite(data).all(axis=1)))
+    clip = next((c for c in clips if c.start <= frame < c.stop), None)
+    local = frame - clip.start if clip else frame
+    raise LibraryError(path, f"{key} is NaN or Inf at frame {local} (global frame {frame}); "
+                       "re-create this clip", clip=clip.name if clip else None)
 
 
 def _read_clip_table(h: h5py.File, path: Path, num_frames: int) -> list[ClipInfo]:

@@ -66,17 +66,19 @@ def build_mj_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
 
     spec.visual.global_.offwidth = 1280
     spec.visual.global_.offheight = 720
+    spec.visual.headlight.ambient = [0.4, 0.4, 0.4]
+    spec.visual.headlight.diffuse = [0.6, 0.6, 0.6]
 
     root = spec.body(cfg.root_body)
     root.add_freejoint(name="root")
     root.pos = [0.0, 0.0, cfg.default_root_height]
 
-    spec.worldbody.add_light(pos=[0, 0, 4], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8], castshadow=True)
+    spec.worldbody.add_light(pos=[0, 0, 4], dir=[0, 0, -1], diffuse=[0.6, 0.6, 0.6], castshadow=False)
     spec.add_texture(
         name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
         rgb1=[0.25, 0.3, 0.35], rgb2=[0.35, 0.4, 0.45], width=256, height=256,
     )
-    spec.add_material(name="grid", textures=["", "grid"], texrepeat=[4, 4], reflectance=0.05)
+    spec.add_material(name="grid", textures=["", "grid"], texrepeat=[4, 4], reflectance=0.0)
     spec.worldbody.add_geom(
         name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05], material="grid",
         contype=1, conaffinity=1, condim=3, friction=[1.0, 0.005, 0.0001],

@@ -1,0 +1,81 @@
+"""Bernoulli-based probabilistic termination (PT), paper Method, Eqs. (1)-(3).
+
+When the root height error or the root orientation error exceeds its threshold, the episode does
+not end at once: it ends with probability ``p_term`` at each step spent in that unstable region, so
+the number of extra steps survived there is T ~ Geo(p_term), E[T] = 1/p_term = f_ctrl t_rec
+(paper Eq. (3): 50 Hz x 4 s = 200 steps) and P(T > k) = (1 - p_term)^k.
+
+The returned ``terminated`` flags are true terminations (rsl-rl ``dones`` that PPO does not
+bootstrap through) and never time-outs. The episode cap T_max (1000 steps) and the end of the
+reference clip are time-outs (truncations, ``extras["time_outs"]``) and are handled by the env.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+
+from .torch_math import quat_error_angle
+
+
+@dataclass
+class TerminationCfg:
+    """Paper Method, "Design of the Termination Probability" (defaults are the paper's values)."""
+
+    p_term: float = 0.005
+    """Per-step termination probability while unstable (paper Eq. (2)); 1/p_term = 200 steps."""
+    theta_pos: float = 0.25
+    """Root height error threshold theta_pos, metres."""
+    theta_quat: float = math.pi / 2
+    """Root orientation error threshold theta_quat, rad."""
+    probabilistic: bool = True
+    """False gives hard termination (the paper's "w/o PT" ablation): done as soon as unstable."""
+
+
+class TerminationOut(NamedTuple):
+    unstable: torch.Tensor
+    """(N,) bool, rho_t = I(|e_z| > theta_pos or e_q > theta_quat) (Algorithm 1)."""
+    terminated: torch.Tensor
+    """(N,) bool, tau_t: a ``done`` (not a time-out)."""
+    err_z: torch.Tensor
+    """(N,) signed root height error e^p_{root,z} = z_ref - z, metres (paper Eq. (1))."""
+    err_quat: torch.Tensor
+    """(N,) root orientation error e^q_root in [0, pi], rad (paper Eq. (1))."""
+
+
+def probabilistic_termination(
+    cfg: TerminationCfg,
+    ref_root_z: torch.Tensor,
+    root_z: torch.Tensor,
+    ref_root_quat: torch.Tensor,
+    root_quat: torch.Tensor,
+    generator: torch.Generator | None = None,
+) -> TerminationOut:
+    """One step of PT for all envs.
+
+    Args:
+        cfg: thresholds and p_term.
+        ref_root_z, root_z: (N,) reference and robot root heights, metres (world frame).
+        ref_root_quat, root_quat: (N, 4) reference and robot root orientations, wxyz (world frame).
+        generator: source of the Bernoulli draws, on the tensors' device; seeding it makes a run
+            reproducible. In probabilistic mode one uniform is drawn per env every call, whatever
+            the state, so the random stream does not depend on how many envs are unstable.
+
+    Returns:
+        :class:`TerminationOut` with ``unstable``, ``terminated`` and the two errors.
+    """
+    # paper Eq. (1): root height error and quaternion inner-product orientation error.
+    err_z = ref_root_z - root_z
+    err_quat = quat_error_angle(ref_root_quat, root_quat)
+    # paper Eq. (2) condition / Algorithm 1 rho_k.
+    unstable = (err_z.abs() > cfg.theta_pos) | (err_quat > cfg.theta_quat)
+    if cfg.probabilistic:
+        # paper Eq. (2) / Algorithm 1 tau_k ~ Bernoulli(rho_k p_term).
+        draw = torch.rand(unstable.shape, generator=generator, device=unstable.device)
+        terminated = unstable & (draw < cfg.p_term)
+    else:
+        terminated = unstable
+    return TerminationOut(unstable, terminated, err_z, err_quat)

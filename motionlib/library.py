@@ -117,10 +117,6 @@ class LibraryWriter:
         exists = self.path.exists()
         if exists and not (append or overwrite):
             raise LibraryError(self.path, "exists; pass --append/--resume to add clips or --overwrite to replace it")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
-        os.close(fd)
-        self._tmp = Path(tmp)
         if exists and append:
             existing = MotionLibrary.open(self.path, fields=())  # validates schema and robot
             if existing.fingerprint != self.robot.fingerprint:
@@ -131,13 +127,19 @@ class LibraryWriter:
                 )
             if abs(existing.fps - self.fps) > 1e-9:
                 raise LibraryError(self.path, f"is at {existing.fps} Hz, cannot append clips at {self.fps} Hz")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        os.close(fd)
+        self._tmp = Path(tmp)
+        self._closed = True  # until the temp file is open, there is nothing to abort
+        if exists and append:
             shutil.copyfile(self.path, self._tmp)
             self._h5 = h5py.File(self._tmp, "r+")
         else:
             self._h5 = h5py.File(self._tmp, "w")
             self._init_file()
-        self._names = set(self._h5["clips/name"].asstr()[...].tolist())
         self._closed = False
+        self._names = set(self._h5["clips/name"].asstr()[...].tolist())
 
     # -- file layout -------------------------------------------------------------------------
     def _init_file(self) -> None:
@@ -210,7 +212,7 @@ class LibraryWriter:
         self._closed = True
 
     def abort(self) -> None:
-        if self._closed:
+        if getattr(self, "_closed", True):
             return
         self._h5.close()
         self._tmp.unlink(missing_ok=True)

@@ -1,0 +1,102 @@
+"""Motion library speed: write, open and gather on a library the size of all LAFAN1 at 50 Hz.
+
+Prints: write rate (library frames/s, resample + FK + velocities + HDF5, one core), open time and
+resident memory against the raw array size, and the time to gather every field for 4096 random
+global frames (numpy and torch CPU).
+
+Usage: OMP_NUM_THREADS=1 python benchmarks/library_speed.py [--frames 830000] [--out /tmp/bench_lib.h5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import time
+
+import numpy as np
+import torch
+
+from stubborn.motionlib import quat as Q
+from stubborn.motionlib.library import LibraryWriter, MotionLibrary
+from stubborn.motionlib.robot import load_robot_config
+from stubborn.motionlib.trajectory import RobotTrajectory
+
+
+def synthetic_clip(name: str, frames: int, rng: np.random.Generator) -> RobotTrajectory:
+    cfg = load_robot_config()
+    t = np.arange(frames) / 50.0
+    root_pos = np.stack([0.8 * t, 0.1 * np.sin(t), 0.76 + 0.02 * np.sin(4 * t)], axis=1)
+    root_quat = Q.from_yaw(0.3 * np.sin(0.5 * t))
+    joint_pos = cfg.default_joint_pos + 0.3 * np.sin(t[:, None] * rng.uniform(1, 4, 29) + rng.uniform(0, 6, 29))
+    return RobotTrajectory(name, 50.0, root_pos, root_quat, joint_pos)
+
+
+def rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=830_000)
+    ap.add_argument("--clips", type=int, default=77)
+    ap.add_argument("--out", default="/tmp/bench_lib.h5")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    per_clip = args.frames // args.clips
+    clips = [synthetic_clip(f"clip{i:03d}", per_clip, rng) for i in range(args.clips)]
+    if os.path.exists(args.out):
+        os.remove(args.out)
+
+    t0 = time.perf_counter()
+    with LibraryWriter(args.out) as w:
+        t1 = time.perf_counter()
+        for c in clips:
+            w.add(c)
+    t2 = time.perf_counter()
+    n = per_clip * args.clips
+    print(f"write: {n:,} frames in {t2 - t1:.1f} s = {n / (t2 - t1):,.0f} frames/s "
+          f"(+{t1 - t0:.1f} s model build), file {os.path.getsize(args.out) / 2**20:,.0f} MiB")
+
+    base = rss_mb()
+    t0 = time.perf_counter()
+    lib = MotionLibrary.open(args.out)
+    t1 = time.perf_counter()
+    raw = lib.packed.nbytes / 2**20
+    print(f"open (all fields, numpy): {t1 - t0:.2f} s, raw arrays {raw:,.0f} MiB, "
+          f"peak RSS grew by {rss_mb() - base:,.0f} MiB")
+
+    idx = rng.integers(0, lib.num_frames, 4096)
+    for _ in range(5):
+        lib.gather(idx)
+    reps = 200
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        out = lib.gather(idx)
+    us = (time.perf_counter() - t0) / reps * 1e6
+    print(f"gather all fields, 4096 frames, numpy: {us:,.0f} us ({sum(v.nbytes for v in out.values()) / 2**20:.1f} MiB)")
+
+    lib_t = MotionLibrary.open(args.out, device="cpu")
+    idx_t = torch.as_tensor(idx)
+    for _ in range(5):
+        lib_t.gather(idx_t)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        lib_t.gather(idx_t)
+    us = (time.perf_counter() - t0) / reps * 1e6
+    print(f"gather all fields, 4096 frames, torch cpu: {us:,.0f} us")
+
+    cfg = load_robot_config()
+    lib_s = MotionLibrary.open(args.out, device="cpu", bodies=list(cfg.tracked_bodies))
+    for _ in range(5):
+        lib_s.gather(idx_t)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        lib_s.gather(idx_t)
+    us = (time.perf_counter() - t0) / reps * 1e6
+    print(f"gather all fields, 14 tracked bodies (trainer layout), 4096 frames, torch cpu: {us:,.0f} us")
+
+
+if __name__ == "__main__":
+    main()

@@ -10,6 +10,7 @@ Usage: OMP_NUM_THREADS=1 python benchmarks/library_speed.py [--frames 830000] [-
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import resource
 import time
@@ -33,6 +34,15 @@ def synthetic_clip(name: str, frames: int, rng: np.random.Generator) -> RobotTra
 
 
 def rss_mb() -> float:
+    """Current resident memory of this process (MiB)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
@@ -59,44 +69,50 @@ def main() -> None:
     print(f"write: {n:,} frames in {t2 - t1:.1f} s = {n / (t2 - t1):,.0f} frames/s "
           f"(+{t1 - t0:.1f} s model build), file {os.path.getsize(args.out) / 2**20:,.0f} MiB")
 
-    base = rss_mb()
-    t0 = time.perf_counter()
-    lib = MotionLibrary.open(args.out)
-    t1 = time.perf_counter()
-    raw = lib.packed.nbytes / 2**20
-    print(f"open (all fields, numpy): {t1 - t0:.2f} s, raw arrays {raw:,.0f} MiB, "
-          f"peak RSS grew by {rss_mb() - base:,.0f} MiB")
+    del clips, w
+    # Open and gather in a fresh process, as a user or the trainer would.
+    ctx = multiprocessing.get_context("spawn")
+    proc = ctx.Process(target=read_side, args=(args.out,))
+    proc.start()
+    proc.join()
 
-    idx = rng.integers(0, lib.num_frames, 4096)
+
+def time_gather(lib: MotionLibrary, idx, reps: int = 200) -> float:
     for _ in range(5):
         lib.gather(idx)
-    reps = 200
     t0 = time.perf_counter()
     for _ in range(reps):
-        out = lib.gather(idx)
-    us = (time.perf_counter() - t0) / reps * 1e6
-    print(f"gather all fields, 4096 frames, numpy: {us:,.0f} us ({sum(v.nbytes for v in out.values()) / 2**20:.1f} MiB)")
+        lib.gather(idx)
+    return (time.perf_counter() - t0) / reps * 1e6
 
-    lib_t = MotionLibrary.open(args.out, device="cpu")
-    idx_t = torch.as_tensor(idx)
-    for _ in range(5):
-        lib_t.gather(idx_t)
+
+def read_side(path: str) -> None:
+    torch.set_num_threads(1)
+    base = rss_mb()
     t0 = time.perf_counter()
-    for _ in range(reps):
-        lib_t.gather(idx_t)
-    us = (time.perf_counter() - t0) / reps * 1e6
-    print(f"gather all fields, 4096 frames, torch cpu: {us:,.0f} us")
-
+    lib = MotionLibrary.open(path)
+    t1 = time.perf_counter()
+    raw = lib.packed.nbytes / 2**20
+    print(f"open (all fields, numpy, fresh process): {t1 - t0:.2f} s, raw arrays {raw:,.0f} MiB, "
+          f"RSS grew by {rss_mb() - base:,.0f} MiB (peak RSS {peak_rss_mb():,.0f} MiB, "
+          f"{base:,.0f} MiB before opening)")
+    rng = np.random.default_rng(1)
+    idx = rng.integers(0, lib.num_frames, 4096)
+    out = lib.gather(idx)
+    print(f"gather all fields, all 39 bodies, 4096 frames, numpy: {time_gather(lib, idx):,.0f} us "
+          f"({sum(v.nbytes for v in out.values()) / 2**20:.1f} MiB)")
+    del lib
+    lib_t = MotionLibrary.open(path, device="cpu")
+    print(f"gather all fields, all 39 bodies, 4096 frames, torch cpu: {time_gather(lib_t, torch.as_tensor(idx)):,.0f} us")
+    del lib_t
     cfg = load_robot_config()
-    lib_s = MotionLibrary.open(args.out, device="cpu", bodies=list(cfg.tracked_bodies))
-    for _ in range(5):
-        lib_s.gather(idx_t)
     t0 = time.perf_counter()
-    for _ in range(reps):
-        lib_s.gather(idx_t)
-    us = (time.perf_counter() - t0) / reps * 1e6
-    print(f"gather all fields, 14 tracked bodies (trainer layout), 4096 frames, torch cpu: {us:,.0f} us")
-
+    lib_s = MotionLibrary.open(path, device="cpu", bodies=list(cfg.tracked_bodies))
+    t1 = time.perf_counter()
+    out = lib_s.gather(torch.as_tensor(idx))
+    print(f"open, 14 tracked bodies (trainer layout): {t1 - t0:.2f} s, {lib_s.packed.nbytes / 2**20:,.0f} MiB; "
+          f"gather all fields 4096 frames, torch cpu: {time_gather(lib_s, torch.as_tensor(idx)):,.0f} us "
+          f"({sum(v.nbytes for v in out.values()) / 2**20:.1f} MiB)")
 
 if __name__ == "__main__":
     main()

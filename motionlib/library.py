@@ -38,6 +38,7 @@ from stubborn.motionlib.trajectory import FRAME_FIELDS, RobotTrajectory, library
 
 SCHEMA_VERSION = 1
 DEFAULT_FPS = 50.0
+_READ_BLOCK = 65536  # frames per read when loading a library
 _STR = h5py.string_dtype()
 _CLIP_COLUMNS = {
     "name": _STR,
@@ -357,15 +358,19 @@ class MotionLibrary:
                 layout[key] = (slice(width, width + size), shape)
                 width += size
             packed = np.empty((n, width), dtype=np.float32)
+            # Read in blocks of frames so the peak memory stays close to the packed array's size.
             for key in fields:
-                cols, shape = layout[key]
-                data = h[f"frames/{key}"][...]
-                if key.startswith("body_") and bodies is not None:
-                    data = data[:, body_idx]
-                data = data.reshape(n, -1)
-                if check_finite and not np.isfinite(data.sum(axis=1, dtype=np.float64)).all():
-                    _raise_not_finite(path, key, data, clips)
-                packed[:, cols] = data
+                cols, _ = layout[key]
+                ds = h[f"frames/{key}"]
+                block = ds.chunks[0] * max(1, _READ_BLOCK // ds.chunks[0]) if ds.chunks else _READ_BLOCK
+                for lo in range(0, n, block):
+                    data = ds[lo:lo + block]
+                    if key.startswith("body_") and bodies is not None:
+                        data = data[:, body_idx]
+                    data = data.reshape(data.shape[0], -1)
+                    if check_finite and not np.isfinite(data.sum(axis=1, dtype=np.float64)).all():
+                        _raise_not_finite(path, key, data, lo, clips)
+                    packed[lo:lo + data.shape[0], cols] = data
         if device is not None:
             import torch
 
@@ -404,10 +409,10 @@ class MotionLibrary:
                            self._as_backend(np.arange(c.start, c.stop)))
 
 
-def _raise_not_finite(path: Path, key: str, data: np.ndarray, clips: list[ClipInfo]) -> None:
+def _raise_not_finite(path: Path, key: str, data: np.ndarray, first: int, clips: list[ClipInfo]) -> None:
     # A row sum is non-finite iff a value in it is NaN/Inf (finite float32 sums cannot overflow
     # float64), so the cheap check above only falls through to this exact search on failure.
-    frame = int(np.argmax(~np.isfinite(data).all(axis=1)))
+    frame = first + int(np.argmax(~np.isfinite(data).all(axis=1)))
     clip = next((c for c in clips if c.start <= frame < c.stop), None)
     local = frame - clip.start if clip else frame
     raise LibraryError(path, f"{key} is NaN or Inf at frame {local} (global frame {frame}); "

@@ -19,20 +19,6 @@ import numpy as np  # noqa: E402
 from stubborn.motionlib.model import build_mj_spec  # noqa: E402
 
 
-def ghost_model(alpha: float = 0.3) -> mujoco.MjModel:
-    """Two G1s in one model: robot 'sim' and a translucent reference 'ghost' that never collides."""
-    spec = build_mj_spec()
-    ghost = build_mj_spec()
-    for g in ghost.geoms:
-        g.contype = 0
-        g.conaffinity = 0
-        g.rgba = [0.3, 0.6, 1.0, alpha]
-    for body in ghost.worldbody.bodies:
-        frame = spec.worldbody.add_frame()
-        frame.attach_body(body, "ghost_", "")
-    return spec.compile()
-
-
 def render_qpos(
     qpos: np.ndarray,
     fps: float,
@@ -43,10 +29,14 @@ def render_qpos(
     height: int = 480,
     track_body: str = "pelvis",
     max_seconds: float | None = None,
+    ghost_qpos: np.ndarray | None = None,
+    ghost_rgba: tuple[float, float, float, float] = (0.3, 0.6, 1.0, 0.35),
 ) -> Path:
     """Render a qpos trajectory (T, nq) played at `fps` to `out` (.mp4 or .gif) with a tracking camera.
 
-    The camera follows `track_body` from the side at 3 m. Returns the output path.
+    ghost_qpos (T, nq), if given, is drawn in the same scene as a translucent second robot (e.g. the
+    reference motion beside the simulated one). The camera follows `track_body` at 3 m, three-quarter view from the front left.
+    Returns the output path.
     """
     import imageio.v3 as iio
 
@@ -62,14 +52,24 @@ def render_qpos(
     n = qpos.shape[0] if max_seconds is None else min(qpos.shape[0], int(max_seconds * fps))
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-    cam.distance, cam.azimuth, cam.elevation = 3.0, 90.0, -15.0
+    cam.distance, cam.azimuth, cam.elevation = 3.0, 120.0, -15.0
     body_id = model.body(track_body).id
+    ghost = mujoco.MjData(model) if ghost_qpos is not None else None
+    vopt, pert = mujoco.MjvOption(), mujoco.MjvPerturb()
     with mujoco.Renderer(model, height=height, width=width) as renderer:
         for t in range(0, n, step):
             data.qpos[:] = qpos[t]
             mujoco.mj_kinematics(model, data)
             cam.lookat[:] = [data.xpos[body_id][0], data.xpos[body_id][1], 0.8]
             renderer.update_scene(data, camera=cam)
+            if ghost is not None:
+                # The reference is drawn from a second MjData into the same scene, then tinted.
+                ghost.qpos[:] = ghost_qpos[t]
+                mujoco.mj_kinematics(model, ghost)
+                first = renderer.scene.ngeom
+                mujoco.mjv_addGeoms(model, ghost, vopt, pert, mujoco.mjtCatBit.mjCAT_DYNAMIC, renderer.scene)
+                for i in range(first, renderer.scene.ngeom):
+                    renderer.scene.geoms[i].rgba[:] = ghost_rgba
             frames_out.append(renderer.render().copy())
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")

@@ -13,8 +13,8 @@ MuJoCo model, as built by :func:`build_mj_spec`:
   (same links, about 2.3x faster than convex hulls); the URDF's foot spheres are kept. Every robot
   geom collides with the floor, so a fallen robot touches the ground with any link. Robot-robot
   contacts are off (contype 0), except the explicit pairs listed in `data/g1.toml`
-  (`collision.self_pairs`): hands/forearms against torso, pelvis and thighs, knee against knee and
-  foot against foot, the self-collisions that real human motions produce. The other pairs are
+  (`collision.self_pairs`): hands/forearms against torso and thighs, and knee against knee,
+  the self-collisions that real human motions produce. The other pairs are
   either adjacent links (excluded anyway) or pairs that never meet within the joint limits, and
   each kept pair costs a narrow-phase test every step.
 """
@@ -103,6 +103,9 @@ def build_mj_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
             geom.rgba = [0.8, 0.2, 0.2, 0.3]
 
     for a, b in cfg.self_pairs:
+        for body in (a, b):
+            if not _collision_geoms(spec.body(body)):
+                raise ValueError(f"data/g1.toml collision.self_pairs: body {body!r} has no collision geometry")
         for ga in _collision_geoms(spec.body(a)):
             for gb in _collision_geoms(spec.body(b)):
                 spec.add_pair(geomname1=ga.name, geomname2=gb.name, condim=3)

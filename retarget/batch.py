@@ -1,0 +1,111 @@
+"""Retarget many files in worker processes; the caller writes the library.
+
+Each worker builds one `Retargeter` and one `BatchedFK` and turns a file into the library's
+per-frame fields (`library_frames`: resampling, forward kinematics, velocities), so the parent
+only appends arrays. Results come back in job order (deterministic libraries); a failing file
+gives a result with its reason and frame instead of stopping the others.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import signal
+import time
+import traceback
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from stubborn.motionlib.model import BatchedFK
+from stubborn.motionlib.trajectory import RobotTrajectory, library_frames
+from stubborn.retarget.amass import NotAMotionError
+from stubborn.retarget.human import MotionFileError
+from stubborn.retarget.pipeline import RetargetConfig, Retargeter
+from stubborn.retarget.sources import read_motion
+
+
+@dataclass(frozen=True)
+class ClipJob:
+    """One file to retarget as clip `name`; fmt forces a format; body_model: see read_motion."""
+
+    path: Path
+    name: str
+    fmt: str | None = None
+    body_model: Path | None = None
+
+
+@dataclass
+class ClipResult:
+    """status: "ok", "failed" or "skipped" (not a motion). For "ok": traj (quality attached) and
+    frames (library fields at the library rate). error / frame: why and where it failed (frame
+    None when not tied to one). times: stage -> seconds. source_frames: frames read."""
+
+    job: ClipJob
+    status: str
+    traj: RobotTrajectory | None = None
+    frames: dict | None = None
+    error: str = ""
+    frame: int | None = None
+    times: dict = field(default_factory=dict)
+    source_frames: int = 0
+
+
+class _Worker:
+    def __init__(self, config: RetargetConfig, library_fps: float):
+        self.retargeter = Retargeter(config)
+        robot = self.retargeter.robot
+        self.fk = BatchedFK(robot.model, robot.cfg)
+        self.library_fps = library_fps
+
+    def __call__(self, job: ClipJob) -> ClipResult:
+        t0 = time.perf_counter()
+        try:
+            human = read_motion(job.path, job.name, job.fmt, job.body_model)
+        except NotAMotionError as exc:
+            return ClipResult(job, "skipped", error=str(exc))
+        except MotionFileError as exc:
+            return ClipResult(job, "failed", error=str(exc), frame=exc.frame)
+        t1 = time.perf_counter()
+        try:
+            traj, times = self.retargeter.retarget(human)
+            traj.validate(self.retargeter.robot.cfg.num_joints)
+            t2 = time.perf_counter()
+            frames = library_frames(traj, self.library_fps, self.fk)
+        except MotionFileError as exc:
+            return ClipResult(job, "failed", error=str(exc), frame=exc.frame, source_frames=human.num_frames)
+        except Exception as exc:  # one clip's bug must not stop the others: report it with its cause
+            where = traceback.extract_tb(exc.__traceback__)[-1]
+            return ClipResult(job, "failed", error=f"{job.path}: {type(exc).__name__}: {exc} "
+                              f"({Path(where.filename).name}:{where.lineno})", source_frames=human.num_frames)
+        times = {"read": t1 - t0, **times, "resample_fk": time.perf_counter() - t2}
+        return ClipResult(job, "ok", traj=traj, frames=frames, times=times, source_frames=human.num_frames)
+
+
+_worker: _Worker | None = None
+
+
+def _init(config: RetargetConfig, library_fps: float) -> None:
+    global _worker
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it commits and stops us
+    _worker = _Worker(config, library_fps)
+
+
+def _run(job: ClipJob) -> ClipResult:
+    return _worker(job)
+
+
+def retarget_jobs(jobs: list[ClipJob], config: RetargetConfig, library_fps: float, workers: int = 1) -> Iterator[ClipResult]:
+    """Results of `jobs` in order; `workers` > 1 uses that many processes."""
+    if workers <= 1 or len(jobs) <= 1:
+        worker = _Worker(config, library_fps)
+        for job in jobs:
+            yield worker(job)
+        return
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    pool = ctx.Pool(min(workers, len(jobs)), initializer=_init, initargs=(config, library_fps))
+    try:
+        yield from pool.imap(_run, jobs, chunksize=1)
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()

@@ -1,0 +1,92 @@
+"""Post-IK cleanup of a clip: zero-phase low-pass, planted legs re-solved, joint ranges, joint
+speeds, floor.
+
+Order matters: the filter first (it may overshoot a range or a speed by a little and moves planted
+feet by millimetres), then the planted legs are re-solved (retarget/replant.py), then ranges and
+speeds are enforced, and last the whole robot is lifted wherever a body would be below the floor. The lift is a smooth envelope that is never below the needed height:
+a running maximum over 2r+1 frames averaged over the same 2r+1 frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import maximum_filter1d, uniform_filter1d
+from scipy.signal import butter, filtfilt
+
+from stubborn.motionlib import quat as Q
+from stubborn.retarget.collisions import CollisionScanner
+from stubborn.retarget.replant import LegReplanter
+from stubborn.retarget.robot_model import RobotGeometry
+from stubborn.retarget.targets import IKTargets
+
+
+@dataclass(frozen=True)
+class CleanupParams:
+    cutoff_hz: float = 10.0  # low-pass cutoff; the filter is skipped when at or above Nyquist
+    order: int = 2  # Butterworth order (applied forward and backward: zero phase, order 4 magnitude)
+    floor_window: float = 0.1  # s, half width r of the floor-lift envelope
+
+
+def lowpass(x: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:
+    """Zero-phase Butterworth low-pass of x (T, ...) along time; unchanged if too short."""
+    if params.cutoff_hz >= 0.5 * fps:
+        return x
+    b, a = butter(params.order, params.cutoff_hz / (0.5 * fps))
+    if len(x) <= 3 * max(len(a), len(b)):
+        return x
+    return filtfilt(b, a, x, axis=0, padtype="odd")
+
+
+def smooth_qpos(qpos: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:
+    """Low-pass root position, root orientation (sign-continuous quaternions, renormalised) and joints."""
+    out = qpos.copy()
+    quat = qpos[:, 3:7].copy()
+    flips = np.cumprod(np.where(np.sum(quat[1:] * quat[:-1], axis=1) < 0, -1.0, 1.0))
+    quat[1:] *= flips[:, None]
+    out[:, :3] = lowpass(qpos[:, :3], fps, params)
+    out[:, 3:7] = Q.normalize(lowpass(quat, fps, params))
+    out[:, 7:] = lowpass(qpos[:, 7:], fps, params)
+    return out
+
+
+def enforce_joint_limits(joint_pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, vmax: np.ndarray, fps: float) -> np.ndarray:
+    """Clip joints (T, J) rad into [lo, hi] and limit every frame-to-frame step to vmax / fps.
+
+    The step limit is a causal pass (a step toward an in-range value stays in range); it only
+    acts where the filtered IK exceeded a speed limit, which the IK's own limit makes rare.
+    """
+    q = np.clip(joint_pos, lo, hi)
+    step = vmax / fps
+    dq = np.diff(q, axis=0)
+    if np.all(np.abs(dq) <= step):
+        return q
+    for t in range(1, len(q)):
+        q[t] = q[t - 1] + np.clip(q[t] - q[t - 1], -step, step)
+    return q
+
+
+def lift_off_floor(qpos: np.ndarray, scanner: CollisionScanner, fps: float, params: CleanupParams) -> tuple[np.ndarray, np.ndarray]:
+    """Raise the root wherever a body is below the floor; returns (qpos, lift (T,) m)."""
+    depth = scanner(qpos).floor_depth
+    if not depth.any():
+        return qpos, depth
+    r = max(1, int(round(params.floor_window * fps)))
+    lift = uniform_filter1d(maximum_filter1d(depth, 2 * r + 1, mode="nearest"), 2 * r + 1, mode="nearest")
+    lift = np.maximum(lift, depth)  # the envelope covers the need by construction; this guards rounding
+    out = qpos.copy()
+    out[:, 2] += lift
+    return out, lift
+
+
+def cleanup(qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, scanner: CollisionScanner,
+            replant: LegReplanter, fps: float, params: CleanupParams, blend_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Filtered, replanted, limited, floor-free qpos (T, nq) and the floor lift applied (T,) m."""
+    model = robot.model
+    out = replant(smooth_qpos(qpos, fps, params), targets, blend_frames)
+    adr = robot.joint_qpos
+    jnt = [model.joint(n).id for n in robot.cfg.joint_names]
+    out[:, adr] = enforce_joint_limits(out[:, adr], model.jnt_range[jnt, 0], model.jnt_range[jnt, 1],
+                                       robot.cfg.velocity_limit, fps)
+    return lift_off_floor(out, scanner, fps, params)

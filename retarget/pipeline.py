@@ -1,0 +1,119 @@
+"""One clip from HumanMotion to RobotTrajectory: targets -> IK -> cleanup -> quality report.
+
+A `Retargeter` holds everything that is expensive to build (robot geometry, one IK solver per body
+map, the collision scanner) and is reused for every clip a process handles.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from stubborn.motionlib.trajectory import RobotTrajectory
+from stubborn.retarget.bodymap import BodyMap, body_map_for, load_body_map
+from stubborn.retarget.cleanup import CleanupParams, cleanup
+from stubborn.retarget.collisions import CollisionScanner
+from stubborn.retarget.contacts import ContactParams, blend_frames
+from stubborn.retarget.human import HumanMotion, MotionFileError
+from stubborn.retarget.ik_mink import IKParams, MinkIK
+from stubborn.retarget.quality import quality_report
+from stubborn.retarget.replant import LegReplanter
+from stubborn.retarget.robot_model import robot_geometry
+from stubborn.retarget.targets import build_targets
+
+SOLVERS = ("mink", "placo")
+
+
+@dataclass(frozen=True)
+class RetargetConfig:
+    """solver: "mink" or "placo"; body_map: map name or toml path (None: by source format);
+    max_ik_fps: sources faster than this (AMASS at 100-250 Hz) are decimated by a whole factor
+    before the IK, which then runs at 50-60 Hz; the library resamples to its own rate anyway."""
+
+    solver: str = "mink"
+    body_map: str | None = None
+    max_ik_fps: float = 60.0
+    ik: IKParams = field(default_factory=IKParams)
+    contact: ContactParams = field(default_factory=ContactParams)
+    cleanup: CleanupParams = field(default_factory=CleanupParams)
+
+
+def decimate(human: HumanMotion, max_fps: float) -> HumanMotion:
+    """Every n-th frame, n the smallest whole factor that brings the rate to max_fps or below."""
+    factor = int(np.ceil(human.fps / max_fps - 1e-9))
+    if factor <= 1:
+        return human
+    return replace(human, fps=human.fps / factor, joint_pos_w=human.joint_pos_w[::factor],
+                   joint_quat_w=human.joint_quat_w[::factor])
+
+
+class IKError(MotionFileError):
+    """The IK failed on a frame of a clip."""
+
+
+class Retargeter:
+    def __init__(self, config: RetargetConfig = RetargetConfig()):
+        if config.solver not in SOLVERS:
+            raise ValueError(f"unknown solver {config.solver!r}; choose from {', '.join(SOLVERS)}")
+        self.config = config
+        self.robot = robot_geometry()
+        self.scanner = CollisionScanner(self.robot)
+        self.replant = LegReplanter(self.robot)
+        self._maps: dict[str, BodyMap] = {}
+        self._solvers: dict[str, object] = {}
+
+    def body_map(self, human: HumanMotion) -> BodyMap:
+        key = self.config.body_map or body_map_for(human.source_format)
+        if key not in self._maps:
+            self._maps[key] = load_body_map(key)
+        return self._maps[key]
+
+    def _solver(self, bmap: BodyMap):
+        key = str(bmap.path)
+        if key not in self._solvers:
+            bodies = tuple(b.robot for b in bmap.bodies)
+            if self.config.solver == "placo":
+                from stubborn.retarget.ik_placo import PlacoIK
+
+                self._solvers[key] = PlacoIK(self.robot, bodies, self.config.ik)
+            else:
+                self._solvers[key] = MinkIK(self.robot, bodies, self.config.ik)
+        return self._solvers[key]
+
+    def retarget(self, human: HumanMotion) -> tuple[RobotTrajectory, dict[str, float]]:
+        """The cleaned robot trajectory (quality report attached) and stage times (s)."""
+        times = {}
+        t0 = time.perf_counter()
+        human = decimate(human, self.config.max_ik_fps)
+        bmap = self.body_map(human)
+        targets = build_targets(human, bmap, self.robot, self.config.contact)
+        t1 = time.perf_counter()
+        solver = self._solver(bmap)
+        try:
+            qpos = solver.solve(targets, human.fps)
+        except Exception as exc:  # a QP failure names the frame it happened on
+            frame = getattr(solver, "frame", None)
+            raise IKError(human.source_file, f"IK failed ({type(exc).__name__}: {exc})", frame=frame) from exc
+        if not np.isfinite(qpos).all():
+            frame = int(np.argmax(~np.isfinite(qpos).all(axis=1)))
+            raise IKError(human.source_file, "IK produced NaN/Inf", frame=frame)
+        t2 = time.perf_counter()
+        blend = blend_frames(self.config.contact, human.fps)
+        qpos, lift = cleanup(qpos, targets, self.robot, self.scanner, self.replant, human.fps, self.config.cleanup, blend)
+        t3 = time.perf_counter()
+        quality = quality_report(qpos, targets, self.robot, self.scanner, human.fps, lift)
+        t4 = time.perf_counter()
+        times.update(targets=t1 - t0, ik=t2 - t1, cleanup=t3 - t2, quality=t4 - t3)
+        traj = RobotTrajectory(
+            name=human.name,
+            fps=human.fps,
+            root_pos=qpos[:, :3].copy(),
+            root_quat=qpos[:, 3:7].copy(),
+            joint_pos=qpos[:, self.robot.joint_qpos].copy(),
+            source_file=human.source_file,
+            source_format=human.source_format,
+            quality=quality,
+        )
+        return traj, times

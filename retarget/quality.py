@@ -1,0 +1,102 @@
+"""Per-clip quality report of a retargeted motion (the figures issue 3 sets targets for).
+
+All figures are computed on the final trajectory at the source rate:
+
+- keypoint_err_mean_mm / keypoint_err_p95_mm: distance between each position-tracked body's
+  matched point and the scaled human keypoint;
+- joint_limit_violations: (frame, joint) entries outside the joint range (count);
+- floor_penetration_max_mm: deepest floor penetration of any robot collision geom;
+- foot_slide_mean_cm_s / foot_slide_p95_cm_s: horizontal speed of the held sole point (front
+  spheres while the toe is down, back spheres on the heel only) over consecutive frames holding
+  the same point;
+- foot_float_mean_mm / foot_float_max_mm: height of that sole point's sphere bottom above the
+  floor during contact;
+- self_collision_pct: frames with an overlapping self-collision pair (%);
+- joint_speed_ratio_max: largest |frame-to-frame joint step| * fps / velocity limit (the library's
+  linear resampling never exceeds a source step's speed); joint_speed_max_rad_s: the same speed;
+- jerk_mean: mean |third difference| * fps^3 over joints and frames (rad/s^3);
+- contact_pct, floor_lift_max_mm, ground_m, scale_<chain>, twist_flips: how the clip was handled.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from stubborn.motionlib import quat as Q
+from stubborn.retarget import contacts as C
+from stubborn.retarget.collisions import CollisionScanner
+from stubborn.retarget.robot_model import RobotGeometry
+from stubborn.retarget.targets import IKTargets
+
+
+def quality_report(
+    qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, scanner: CollisionScanner, fps: float, lift: np.ndarray
+) -> dict[str, float]:
+    model = robot.model
+    data = mujoco.MjData(model)
+    T = len(qpos)
+    body_ids = [model.body(b).id for b in targets.bodies]
+    feet = {foot: model.body(robot.soles[foot].body).id for foot in robot.soles}
+    tracked = targets.position_weight[0] > 0
+    body_pos = np.empty((T, len(body_ids), 3))
+    body_quat = np.empty((T, len(body_ids), 4))
+    foot_pos = {f: np.empty((T, 3)) for f in feet}
+    foot_quat = {f: np.empty((T, 4)) for f in feet}
+    for t in range(T):
+        data.qpos[:] = qpos[t]
+        mujoco.mj_kinematics(model, data)
+        body_pos[t] = data.xpos[body_ids]
+        body_quat[t] = data.xquat[body_ids]
+        for f, b in feet.items():
+            foot_pos[f][t] = data.xpos[b]
+            foot_quat[f][t] = data.xquat[b]
+    points = body_pos + Q.rotate(body_quat, np.broadcast_to(targets.local_points, body_pos.shape))
+    err = np.linalg.norm(points - targets.keypoints, axis=-1)[:, tracked]
+
+    adr = robot.joint_qpos
+    jnt = [model.joint(n).id for n in robot.cfg.joint_names]
+    q = qpos[:, adr]
+    lo, hi = model.jnt_range[jnt, 0], model.jnt_range[jnt, 1]
+    violations = int(np.sum((q < lo - 1e-6) | (q > hi + 1e-6)))
+    speed = np.abs(np.diff(q, axis=0)) * fps if T > 1 else np.zeros((1, len(jnt)))
+    jerk = np.abs(np.diff(q, n=3, axis=0)) * fps**3 if T > 3 else np.zeros(1)
+
+    slides, floats = [], []
+    for foot in feet:
+        state = targets.anchor_state[foot]
+        sole = robot.soles[foot]
+        anchor = np.zeros((T, 3))
+        for s, name in C.ANCHOR.items():
+            sel = state == s
+            anchor[sel] = foot_pos[foot][sel] + Q.rotate(foot_quat[foot][sel], np.broadcast_to(sole.anchors[name], (sel.sum(), 3)))
+        held = np.array([C.ANCHOR.get(int(s), "") for s in state])
+        same = (held[1:] == held[:-1]) & (state[1:] != C.NONE)
+        slides.append(np.linalg.norm(np.diff(anchor[:, :2], axis=0), axis=-1)[same] * fps)
+        floats.append(anchor[state != C.NONE, 2] - sole.radius)
+    slide = np.concatenate(slides)
+    float_ = np.maximum(np.concatenate(floats), 0.0)
+    scan = scanner(qpos)
+    contact = np.logical_or(*targets.contact.values())
+
+    report = {
+        "frames": float(T),
+        "keypoint_err_mean_mm": 1e3 * float(err.mean()),
+        "keypoint_err_p95_mm": 1e3 * float(np.percentile(err, 95)),
+        "joint_limit_violations": float(violations),
+        "floor_penetration_max_mm": 1e3 * float(scan.floor_depth.max()),
+        "foot_slide_mean_cm_s": 100 * float(slide.mean()) if slide.size else 0.0,
+        "foot_slide_p95_cm_s": 100 * float(np.percentile(slide, 95)) if slide.size else 0.0,
+        "foot_float_mean_mm": 1e3 * float(float_.mean()) if float_.size else 0.0,
+        "foot_float_max_mm": 1e3 * float(float_.max()) if float_.size else 0.0,
+        "self_collision_pct": 100 * float(np.mean(scan.self_depth > 0)),
+        "joint_speed_ratio_max": float((speed / robot.cfg.velocity_limit).max()),
+        "joint_speed_max_rad_s": float(speed.max()),
+        "jerk_mean": float(jerk.mean()),
+        "contact_pct": 100 * float(contact.mean()),
+        "floor_lift_max_mm": 1e3 * float(lift.max()),
+        "ground_m": targets.ground,
+        "twist_flips": float(len(targets.flipped)),
+    }
+    report.update({f"scale_{k}": v for k, v in targets.scales.items()})
+    return report

@@ -1,0 +1,116 @@
+"""Re-solve the legs so every planted foot is back exactly on its held target after filtering.
+
+The whole-body IK plants the feet, but the zero-phase filter that follows (and the root it
+smooths) moves them by millimetres near fast contact changes. For each foot in contact this pass
+re-solves only that leg's six joints (hip pitch/roll/yaw, knee, ankle pitch/roll) toward the foot's
+planted target by damped least squares (a few Gauss-Newton steps from the filtered pose, clipped
+to the joint ranges): the held sole point (front or back spheres) on its spot first, the foot
+orientation second, so a tilt the ankle cannot reach does not lift the held point. Around each
+contact, where the foot targets blend from planted to free (retarget/contacts.py), each frame's
+leg is solved toward its own target and the correction is faded out with the same weights, so
+no step appears.
+
+All frames are solved at once: forward kinematics by `BatchedFK`, leg Jacobians from the joint
+axes and origins (every G1 joint sits at its body's origin), batched 6x6 solves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from stubborn.motionlib import quat as Q
+from stubborn.motionlib.model import BatchedFK
+from stubborn.retarget.contacts import ANCHOR, fade_weights
+from stubborn.retarget.robot_model import RobotGeometry
+from stubborn.retarget.targets import IKTargets
+
+ORIENTATION_WEIGHT = 0.1  # m per rad: a planted foot's position matters most, its tilt next
+DAMPING = 1e-3  # the knee is near straight at landing: the leg Jacobian is close to singular
+MAX_STEP = 0.2  # rad per joint and Gauss-Newton step
+ITERATIONS = 3
+
+
+class LegReplanter:
+    def __init__(self, robot: RobotGeometry):
+        self.robot = robot
+        model = robot.model
+        self.fk = BatchedFK(model, robot.cfg)
+        names = list(robot.cfg.joint_names)
+        self.legs = {}
+        for foot, sole in robot.soles.items():
+            body = model.body(sole.body).id
+            joints = []
+            b = body
+            while b > 0:
+                for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
+                    if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
+                        joints.append(j)
+                b = model.body_parentid[b]
+            joints = joints[::-1]
+            self.legs[foot] = _Leg(
+                body=body - 1,  # BatchedFK's body index (world excluded)
+                cols=np.array([names.index(model.joint(j).name) for j in joints]),
+                joint_bodies=np.array([model.jnt_bodyid[j] - 1 for j in joints]),
+                axes=model.jnt_axis[joints].copy(),
+                lo=model.jnt_range[joints, 0].copy(),
+                hi=model.jnt_range[joints, 1].copy(),
+            )
+        self._w = np.array([1.0, 1.0, 1.0, ORIENTATION_WEIGHT, ORIENTATION_WEIGHT, ORIENTATION_WEIGHT])
+
+    def __call__(self, qpos: np.ndarray, targets: IKTargets, blend_frames: int) -> np.ndarray:
+        """qpos (T, nq) with each planted foot's leg re-solved; other joints and the root unchanged."""
+        adr = self.robot.joint_qpos
+        weight = {foot: fade_weights(targets.contact[foot], blend_frames)[1] for foot in self.legs}
+        sel = np.flatnonzero(np.logical_or.reduce([w > 0 for w in weight.values()]))
+        out = qpos.copy()
+        if sel.size == 0:
+            return out
+        root_pos, root_quat = qpos[sel, :3], qpos[sel, 3:7]
+        joints = qpos[sel][:, adr]
+        solved = joints.copy()
+        goals = {}
+        for foot, leg in self.legs.items():
+            # Held sole point per frame, in the foot frame (the body origin outside contact).
+            sole = self.robot.soles[foot]
+            state = targets.anchor_state[foot][sel]
+            local = np.zeros((sel.size, 3))
+            for st, name in ANCHOR.items():
+                local[state == st] = sole.anchors[name]
+            k = targets.bodies.index(sole.body)
+            tq = targets.quat[sel, k]
+            goals[foot] = (local, targets.pos[sel, k] + Q.rotate(tq, local), tq, weight[foot][sel] > 0)
+        for _ in range(ITERATIONS):
+            pos, quat = self.fk(root_pos, root_quat, solved)
+            for foot, leg in self.legs.items():
+                local, goal_point, goal_quat, active = goals[foot]
+                foot_quat = quat[:, leg.body]
+                point = pos[:, leg.body] + Q.rotate(foot_quat, local)
+                err = np.concatenate([goal_point - point, Q.log(Q.mul(goal_quat, Q.conj(foot_quat)))], axis=1)
+                axes = Q.rotate(quat[:, leg.joint_bodies], np.broadcast_to(leg.axes, (len(sel), *leg.axes.shape)))
+                J = np.concatenate([np.cross(axes, point[:, None] - pos[:, leg.joint_bodies]), axes], axis=2)
+                J = J.transpose(0, 2, 1) * self._w[None, :, None]  # (N, 6 rows, 6 joints)
+                JT = J.transpose(0, 2, 1)
+                step = np.linalg.solve(JT @ J + DAMPING * np.eye(len(leg.cols)), JT @ (err * self._w)[..., None])[..., 0]
+                step *= np.minimum(1.0, MAX_STEP / np.maximum(np.abs(step).max(axis=1, keepdims=True), 1e-12))
+                step[~active] = 0.0
+                solved[:, leg.cols] = np.clip(solved[:, leg.cols] + step, leg.lo, leg.hi)
+        for foot, leg in self.legs.items():
+            delta = (solved[:, leg.cols] - joints[:, leg.cols]) * weight[foot][sel, None]
+            out[sel[:, None], adr[leg.cols]] += delta
+        return out
+
+
+@dataclass(frozen=True)
+class _Leg:
+    """body: foot body (BatchedFK index); cols (6,): leg joints in config order; joint_bodies (6,)
+    (BatchedFK indices), axes (6, 3) in their bodies' frames, lo/hi (6,) rad ranges."""
+
+    body: int
+    cols: np.ndarray
+    joint_bodies: np.ndarray
+    axes: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray

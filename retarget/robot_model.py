@@ -1,0 +1,116 @@
+"""What the retargeter needs to know about the G1, all derived from `build_mj_model()`.
+
+Nothing here is hand-tuned: lengths and points come from the model in its default pose, the soles
+from the URDF's foot contact spheres, collision pairs from `data/g1.toml`.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from stubborn.motionlib.model import build_mj_model
+from stubborn.motionlib.robot import RobotConfig, load_robot_config
+
+
+@dataclass(frozen=True)
+class Sole:
+    """A foot's contact spheres in its body frame: centres (S, 3) m and radius (m).
+
+    anchors: name -> (3,) m, the points held still during contact: "flat" (sole centre),
+    "toe" (front spheres), "heel" (back spheres), at sphere-centre height.
+    """
+
+    body: str
+    geoms: tuple[str, ...]
+    centres: np.ndarray
+    radius: float
+    anchors: dict
+
+    @property
+    def height(self) -> float:
+        """Height (m) of the body origin above the floor with the foot flat on it."""
+        return float(self.radius - self.centres[:, 2].min())
+
+
+@dataclass(frozen=True)
+class RobotGeometry:
+    """The G1 model and the quantities derived from it.
+
+    default_qpos: (nq,) default pose, root at the configured height, identity orientation.
+    joint_qpos: (J,) qpos addresses of the configured joints, in config order.
+    """
+
+    cfg: RobotConfig
+    model: mujoco.MjModel
+    default_qpos: np.ndarray
+    joint_qpos: np.ndarray
+    body_pos: dict  # name -> (3,) m, world, default pose
+    body_rot: dict  # name -> (3, 3), world, default pose
+    soles: dict  # "left"/"right" -> Sole
+    floor_geom: str
+    self_pairs: tuple  # ((geom names), (geom names)) per configured self-collision pair
+
+    def point(self, spec: str) -> np.ndarray:
+        """(3,) m default-pose world position of a body origin, or of the midpoint of "a+b"."""
+        return np.mean([self.body_pos[name] for name in spec.split("+")], axis=0)
+
+    def distance(self, a: str, b: str) -> float:
+        """Default-pose distance (m) between two points named as in `point`."""
+        return float(np.linalg.norm(self.point(a) - self.point(b)))
+
+    def local_point(self, body: str, at: tuple[str, ...]) -> np.ndarray:
+        """(3,) m: mean default-pose origin of bodies `at`, in `body`'s frame (zero if `at` is empty)."""
+        if not at:
+            return np.zeros(3)
+        world = np.mean([self.body_pos[b] for b in at], axis=0)
+        return self.body_rot[body].T @ (world - self.body_pos[body])
+
+
+@functools.lru_cache(maxsize=2)
+def robot_geometry(cfg: RobotConfig | None = None) -> RobotGeometry:
+    cfg = cfg or load_robot_config()
+    model = build_mj_model(cfg)
+    data = mujoco.MjData(model)
+    joint_qpos = np.array([model.joint(n).qposadr[0] for n in cfg.joint_names])
+    qpos = model.qpos0.copy()
+    qpos[:3] = [0.0, 0.0, cfg.default_root_height]
+    qpos[3:7] = [1.0, 0.0, 0.0, 0.0]
+    qpos[joint_qpos] = cfg.default_joint_pos
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    names = [model.body(i).name for i in range(model.nbody)]
+    body_pos = {n: data.xpos[i].copy() for i, n in enumerate(names)}
+    body_rot = {n: data.xmat[i].reshape(3, 3).copy() for i, n in enumerate(names)}
+    soles = {}
+    for foot, body in zip(("left", "right"), cfg.feet):
+        soles[foot] = _sole(model, body)
+    pairs = []
+    for a, b in cfg.self_pairs:
+        pairs.append((_collision_geoms(model, a), _collision_geoms(model, b)))
+    floor = next(model.geom(g).name for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE)
+    return RobotGeometry(cfg, model, qpos, joint_qpos, body_pos, body_rot, soles, floor, tuple(pairs))
+
+
+def _collision_geoms(model: mujoco.MjModel, body: str) -> tuple[str, ...]:
+    bid = model.body(body).id
+    return tuple(
+        model.geom(g).name for g in range(model.ngeom) if model.geom_bodyid[g] == bid and model.geom_conaffinity[g]
+    )
+
+
+def _sole(model: mujoco.MjModel, body: str) -> Sole:
+    bid = model.body(body).id
+    spheres = [g for g in range(model.ngeom)
+               if model.geom_bodyid[g] == bid and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE]
+    if not spheres:
+        raise ValueError(f"foot body {body} has no contact spheres in the model")
+    centres = model.geom_pos[spheres].copy()
+    radius = float(model.geom_size[spheres, 0].max())
+    x = centres[:, 0]
+    front, back = centres[x >= x.max() - 1e-6], centres[x <= x.min() + 1e-6]
+    anchors = {"flat": centres.mean(axis=0), "toe": front.mean(axis=0), "heel": back.mean(axis=0)}
+    return Sole(body, tuple(model.geom(g).name for g in spheres), centres, radius, anchors)

@@ -1,0 +1,113 @@
+"""IK targets of the mapped G1 bodies for every frame of a human motion.
+
+Pipeline (all frames at once): check the skeleton against the map, calibrate orientation offsets,
+scale the human (retarget/scaling.py) about the per-clip ground, turn each mapped joint into a
+target pose of its robot body, then plant the feet during contacts (retarget/contacts.py) and
+keep every foot target above the floor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stubborn.motionlib import quat as Q
+from stubborn.retarget import contacts as C
+from stubborn.retarget.bodymap import FEET, BodyMap
+from stubborn.retarget.calibration import calibrated_offsets
+from stubborn.retarget.human import HumanMotion
+from stubborn.retarget.robot_model import RobotGeometry
+from stubborn.retarget.scaling import chain_scales, scale_positions
+
+
+@dataclass
+class IKTargets:
+    """Targets of K robot bodies over T frames, and what the cleanup and quality report need.
+
+    bodies: (K,) robot body names; pos (T, K, 3) m body-origin targets; quat (T, K, 4) wxyz;
+    position_weight (T, K) (feet weigh more while in contact), orientation_weight (K,); keypoints (T, K, 3) m: the scaled human points the
+    bodies' matched points (local_points (K, 3) m in body frames) should reach; contact: foot ->
+    (T,) bool; anchor_state: foot -> (T,) int (contacts.NONE/FLAT/TOE/HEEL); ground (m, human z
+    mapped to the floor); scales: chain -> factor; flipped: bodies whose offset was turned.
+    """
+
+    bodies: tuple[str, ...]
+    pos: np.ndarray
+    quat: np.ndarray
+    position_weight: np.ndarray
+    orientation_weight: np.ndarray
+    keypoints: np.ndarray
+    local_points: np.ndarray
+    contact: dict
+    anchor_state: dict
+    ground: float
+    scales: dict
+    flipped: list
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.pos.shape[0])
+
+
+def build_targets(
+    human: HumanMotion, bmap: BodyMap, robot: RobotGeometry, params: C.ContactParams = C.ContactParams()
+) -> IKTargets:
+    """All IK targets of a clip (see the module docstring)."""
+    bmap.check(human)
+    fps = human.fps
+    offsets, flipped = calibrated_offsets(human, bmap)
+    scales = chain_scales(bmap, human, robot)
+    s_root = scales[bmap.root_chain.name]
+
+    track = {k: human.joint_pos_w[:, human.index(j)] for k, j in bmap.contact.items()}
+    planted = {
+        part: C.planted_height([track[f"{foot}_{part}"] for foot in FEET], fps, params) for part in ("heel", "toe")
+    }
+    # The human height that maps to the robot's floor: a planted heel (ankle) lands at the robot's
+    # ankle height above its sole.
+    sole_height = np.mean([robot.soles[f].height for f in FEET])
+    ground = planted["heel"] - sole_height / s_root
+    scaled = scale_positions(human, bmap, scales, ground)
+
+    K = len(bmap.bodies)
+    T = human.num_frames
+    pos = np.empty((T, K, 3))
+    quat = np.empty((T, K, 4))
+    keypoints = np.empty((T, K, 3))
+    local = np.stack([robot.local_point(b.robot, b.point_at) for b in bmap.bodies])
+    for k, body in enumerate(bmap.bodies):
+        q = Q.normalize(Q.mul(human.joint_quat_w[:, human.index(body.orientation_joint)], offsets[k]))
+        keypoints[:, k] = scaled[:, human.index(body.joint)]
+        quat[:, k] = q
+        pos[:, k] = keypoints[:, k] - Q.rotate(q, np.broadcast_to(local[k], (T, 3)))
+
+    weights = np.tile(np.array([b.position_weight for b in bmap.bodies]), (T, 1))
+    contact, anchor_state = {}, {}
+    for foot in FEET:
+        k = next(i for i, b in enumerate(bmap.bodies) if b.foot == foot)
+        flags = {}
+        for part in ("heel", "toe"):
+            p = track[f"{foot}_{part}"]
+            flags[part] = C.detect(p[:, 2] - planted[part], C.horizontal_speed(p, fps), params)
+        sole = robot.soles[foot]
+        anchor_state[foot] = C.contact_state(flags["heel"], flags["toe"])
+        contact[foot] = anchor_state[foot] != C.NONE
+        pos[:, k], quat[:, k] = C.plant_foot(pos[:, k], quat[:, k], anchor_state[foot], sole, fps, params)
+        pos[:, k] = C.lift_above_floor(pos[:, k], quat[:, k], sole)
+        weights[contact[foot], k] *= params.planted_weight_gain
+
+    return IKTargets(
+        bodies=tuple(b.robot for b in bmap.bodies),
+        pos=pos,
+        quat=quat,
+        position_weight=weights,
+        orientation_weight=np.array([b.orientation_weight for b in bmap.bodies]),
+        keypoints=keypoints,
+        local_points=local,
+        contact=contact,
+        anchor_state=anchor_state,
+        ground=float(ground),
+        scales=scales,
+        flipped=flipped,
+    )

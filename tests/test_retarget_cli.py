@@ -1,0 +1,115 @@
+"""`stubborn retarget`: folders, failing clips, --resume, --report, quickstart, Ctrl-C, AMASS."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from stubborn.cli.main import app
+from stubborn.motionlib.library import MotionLibrary
+from stubborn.retarget.amass_synthetic import make_amass_walk, write_shape_npz, write_smplh_npz
+from stubborn.retarget.bvh import write_clip
+from stubborn.retarget.synthetic import make_lafan1_walk
+
+runner = CliRunner()
+
+
+def _folder(tmp_path, bad: bool = True):
+    src = tmp_path / "lafan"
+    src.mkdir()
+    for i in range(2):
+        write_clip(src / f"walk{i + 1}_subject{i + 1}.bvh", make_lafan1_walk(2.0, 30.0, seed=i + 1))
+    if bad:
+        text = (src / "walk1_subject1.bvh").read_text().splitlines()
+        text[-10] = " ".join(text[-10].split()[:-3])  # a frame with 3 numbers missing
+        (src / "broken_subject3.bvh").write_text("\n".join(text) + "\n")
+    return src
+
+
+def test_folder_with_a_failing_clip_then_resume(tmp_path):
+    src = _folder(tmp_path)
+    out, report = tmp_path / "lib.h5", tmp_path / "report.json"
+    result = runner.invoke(app, ["retarget", str(src), "-o", str(out), "--jobs", "1", "--report", str(report)])
+    assert result.exit_code == 1, result.output
+    assert "broken_subject3" in result.output and "frame" in result.output
+    lib = MotionLibrary.open(out)
+    assert sorted(c.name for c in lib.clips) == ["walk1_subject1", "walk2_subject2"]
+    for clip in lib.clips:
+        assert clip.quality["joint_limit_violations"] == 0 and "foot_slide_mean_cm_s" in clip.quality
+        assert clip.source_format == "lafan1-bvh" and clip.length == 99  # 59 frame steps of 1/30 s at 50 Hz
+    doc = json.loads(report.read_text())
+    failed = [c for c in doc["clips"] if c["status"] == "failed"]
+    assert len(failed) == 1 and failed[0]["frame"] is not None and "broken_subject3.bvh" in failed[0]["error"]
+    assert doc["summary"]["joint_limit_violations"]["max"] == 0
+
+    # An existing library is refused without --resume/--overwrite (bad arguments: exit 2).
+    assert runner.invoke(app, ["retarget", str(src), "-o", str(out), "--jobs", "1"]).exit_code == 2
+    # --resume skips the clips already there; the broken one fails again, nothing is duplicated.
+    result = runner.invoke(app, ["retarget", str(src), "-o", str(out), "--jobs", "1", "--resume"])
+    assert result.exit_code == 1 and "2 clip(s) already" in result.output
+    assert len(MotionLibrary.open(out, fields=()).clips) == 2
+    # Repaired, it is added by the next --resume (with two worker processes).
+    write_clip(src / "broken_subject3.bvh", make_lafan1_walk(2.0, 30.0, seed=3))
+    result = runner.invoke(app, ["retarget", str(src), "-o", str(out), "--jobs", "2", "--resume"])
+    assert result.exit_code == 0, result.output
+    assert len(MotionLibrary.open(out, fields=()).clips) == 3
+
+
+def test_quickstart_retargets_the_bundled_sample(tmp_path):
+    out = tmp_path / "sample.h5"
+    result = runner.invoke(app, ["retarget", "-o", str(out), "--jobs", "1"])
+    assert result.exit_code == 0, result.output
+    lib = MotionLibrary.open(out)
+    assert [c.name for c in lib.clips] == ["sample_walk"]
+    assert np.isfinite(lib.field("body_pos_w")).all()
+    result = runner.invoke(app, ["retarget", "-o", str(out), "--jobs", "1", "--overwrite"])
+    assert result.exit_code == 0
+
+
+def test_bad_arguments_exit_2(tmp_path):
+    out = str(tmp_path / "x.h5")
+    for args in (["--solver", "ik"], ["--format", "fbx"], ["--fps", "0"], ["--resume", "--overwrite"]):
+        assert runner.invoke(app, ["retarget", "-o", out, *args]).exit_code == 2, args
+    assert runner.invoke(app, ["retarget", str(tmp_path / "missing"), "-o", out]).exit_code == 2
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert runner.invoke(app, ["retarget", str(empty), "-o", out]).exit_code == 2
+
+
+def test_ctrl_c_keeps_a_valid_library(tmp_path, monkeypatch):
+    import stubborn.retarget.batch as batch
+
+    real = batch.retarget_jobs
+
+    def interrupted(jobs, *args, **kwargs):
+        results = real(jobs, *args, **kwargs)
+        yield next(results)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(batch, "retarget_jobs", interrupted)
+    src = _folder(tmp_path, bad=False)
+    out = tmp_path / "lib.h5"
+    result = runner.invoke(app, ["retarget", str(src), "-o", str(out), "--jobs", "1"])
+    assert result.exit_code == 130
+    assert "interrupted" in result.output
+    assert [c.name for c in MotionLibrary.open(out).clips] == ["walk1_subject1"]
+
+
+def test_mixed_amass_and_bvh_folder(tmp_path):
+    src = tmp_path / "mixed"
+    (src / "ACCAD" / "s1").mkdir(parents=True)
+    walk = make_amass_walk(2.0, 60.0)
+    write_smplh_npz(src / "ACCAD" / "s1" / "walk_poses.npz", walk.trans, walk.root_orient, walk.pose_body, 60.0)
+    write_shape_npz(src / "ACCAD" / "s1" / "shape.npz")
+    write_clip(src / "walk1_subject1.bvh", make_lafan1_walk(2.0, 30.0, seed=1))
+    out = tmp_path / "lib.h5"
+    result = runner.invoke(app, ["retarget", str(src), "-o", str(out), "--jobs", "1"])
+    assert result.exit_code == 0, result.output
+    assert "skipped" in result.output and "shape.npz" in result.output
+    lib = MotionLibrary.open(out, fields=())
+    assert sorted((c.name, c.source_format) for c in lib.clips) == [
+        ("ACCAD/s1/walk_poses", "amass-smplh"), ("walk1_subject1", "lafan1-bvh")]
+    result = runner.invoke(app, ["retarget", str(src), "-o", str(tmp_path / "a.h5"), "--jobs", "1", "--format", "amass"])
+    assert result.exit_code == 0 and len(MotionLibrary.open(tmp_path / "a.h5", fields=()).clips) == 1

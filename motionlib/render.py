@@ -1,22 +1,19 @@
 """Headless rendering of robot motion with MuJoCo (EGL) to mp4 or gif.
 
-MuJoCo picks its GL backend when first imported: we default MUJOCO_GL to "egl" (Mesa's EGL works
-headless on these machines). A machine without EGL needs a display (MUJOCO_GL=glfw) or OSMesa
-(MUJOCO_GL=osmesa with libosmesa6 installed).
+MuJoCo picks its GL backend when first imported: `stubborn/__init__.py` defaults MUJOCO_GL to "egl"
+(Mesa's EGL works headless on these machines). A machine without EGL needs a display
+(MUJOCO_GL=glfw) or OSMesa (MUJOCO_GL=osmesa with libosmesa6 installed).
 """
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
+import numpy as np
 
-from pathlib import Path  # noqa: E402
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from stubborn.motionlib.model import build_mj_spec  # noqa: E402
+from stubborn.motionlib.model import build_mj_spec
 
 
 def render_qpos(

@@ -115,6 +115,7 @@ class AdaptiveSampler:
         self.device = torch.device(device)
         # Algorithm 1, first line: init w_t <- 1.0 for all t.
         self.weights = torch.ones(num_frames, device=self.device)
+        self._cdf: torch.Tensor | None = None  # cumulative p_t, cached between updates
         if valid_start_mask is None:
             valid_start_mask = torch.ones(num_frames, dtype=torch.bool)
         self.valid_start_mask = valid_start_mask.to(self.device, torch.bool)
@@ -123,18 +124,28 @@ class AdaptiveSampler:
 
     def probabilities(self) -> torch.Tensor:
         """p_t (N,) summing to 1; zero on invalid starts; uniform over valid starts when disabled."""
+        p = self._unnormalized()
+        return p / p.sum()
+
+    def _unnormalized(self) -> torch.Tensor:
         if self.cfg.enabled:
             # paper Method: p_t = max(w_t, w_min) / sum_j max(w_j, w_min), restricted to valid starts.
             # (Algorithm 1 writes w_t / sum_j w_j: the same once the weights are clipped.)
-            p = self.weights.clamp_min(self.cfg.w_min)
-        else:
-            p = torch.ones_like(self.weights)
-        p = p * self.valid_start_mask
-        return p / p.sum()
+            return torch.where(self.valid_start_mask, self.weights.clamp_min(self.cfg.w_min), 0.0)
+        return self.valid_start_mask.to(self.weights.dtype)
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """n start frames (n,) long, t0 ~ Cat(p_t) (Algorithm 1), drawn with replacement."""
-        return torch.multinomial(self.probabilities(), n, replacement=True, generator=generator)
+        """n start frames (n,) long, t0 ~ Cat(p_t) (Algorithm 1), drawn with replacement.
+
+        Inverse-CDF sampling on a cumulative sum cached until the next update: with ~1M library
+        frames this is several times cheaper than torch.multinomial, which renormalises every call.
+        """
+        if self._cdf is None:
+            # float64: a float32 running sum over ~1M frames loses the small weights' resolution.
+            self._cdf = torch.cumsum(self._unnormalized(), 0, dtype=torch.float64)
+        u = torch.rand(n, generator=generator, device=self.device, dtype=torch.float64) * self._cdf[-1]
+        # right=True: a frame with p_t = 0 has an empty interval and is never chosen.
+        return torch.searchsorted(self._cdf, u, right=True).clamp_max(self.num_frames - 1)
 
     def update(
         self,
@@ -189,6 +200,7 @@ class AdaptiveSampler:
         self.weights.index_add_(0, frames.reshape(-1), delta.reshape(-1).to(self.weights.dtype))
         # Algorithm 1: w_t <- max(min(w_t + dw_t, w_max), w_min).
         self.weights.clamp_(cfg.w_min, cfg.w_max)
+        self._cdf = None
 
     def entropy(self) -> float:
         """Entropy of p_t over the valid starts divided by log(their number): 1 = uniform."""
@@ -221,4 +233,5 @@ class AdaptiveSampler:
         if weights.shape != self.weights.shape:
             raise ValueError(f"weights shape {tuple(weights.shape)} != ({self.num_frames},)")
         self.weights.copy_(weights)
+        self._cdf = None
         self.valid_start_mask.copy_(state["valid_start_mask"].to(self.device, torch.bool))

@@ -1,0 +1,88 @@
+"""`stubborn train`: one PPO policy that tracks every clip of a motion library and recovers from falls."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from stubborn.cli.common import console, user_errors
+
+
+@user_errors
+def train(
+    motions: Optional[Path] = typer.Option(None, "--motions", help="Motion library (.h5) at 50 Hz; "
+                                           "on --resume, default the checkpoint's"),
+    num_envs: Optional[int] = typer.Option(None, "--num-envs", help="Parallel envs (default 4096)"),
+    max_iterations: Optional[int] = typer.Option(
+        None, "--max-iterations", help="Train until this many PPO iterations are done in total, "
+        "counting those of a resumed checkpoint (default 30000)"),
+    run_dir: Optional[Path] = typer.Option(None, "--run-dir", help="Output folder: config.yaml, "
+                                           "checkpoints, TensorBoard logs (default runs/stubborn, or the "
+                                           "resumed checkpoint's folder)"),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="Continue from this checkpoint: its "
+                                          "configuration, networks, optimizer, iteration and AdpS weights; "
+                                          "options given here override its configuration"),
+    no_pt: bool = typer.Option(False, "--no-pt", help="Hard termination instead of probabilistic "
+                               "(the paper's w/o PT ablation)"),
+    no_adaptive_sampling: bool = typer.Option(False, "--no-adaptive-sampling", help="Uniform start "
+                                              "frames (the paper's w/o AdpS ablation)"),
+    no_domain_rand: bool = typer.Option(False, "--no-domain-rand", help="Nominal physics, no action delay"),
+    no_push: bool = typer.Option(False, "--no-push", help="No random pushes"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Random seed (default 1)"),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (policy and env tensors; "
+                                         "physics runs on the CPU) (default cpu)"),
+    threads: Optional[int] = typer.Option(None, "--threads", help="Physics threads (default 2)"),
+    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop (with a checkpoint) "
+                                                "after this many minutes of this invocation"),
+    save_interval: Optional[int] = typer.Option(None, "--save-interval", help="Iterations between "
+                                                "checkpoints (default 500)"),
+    overrides: Optional[list[str]] = typer.Option(None, "--set", help="Any configuration field, e.g. "
+                                        "--set env.termination.p_term=0.01 (repeatable; see config.yaml)"),
+) -> None:
+    """Train a tracking policy with probabilistic termination and adaptive sampling (rsl-rl PPO)."""
+    from stubborn.trainer.config import TrainCfg, apply_overrides
+    from stubborn.trainer.train import config_from_checkpoint, train as run_training
+
+    if resume is None and motions is None:
+        raise ValueError("--motions LIB.h5 is required (unless --resume gives a checkpoint)")
+    cfg = config_from_checkpoint(resume) if resume is not None else TrainCfg()
+    if resume is not None and run_dir is None:
+        cfg.run_dir = str(resume.parent)
+    if device not in (None, "cpu") and not device.startswith("cuda"):
+        raise ValueError(f"--device must be cpu or cuda, got {device!r}")
+    if device is not None and device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError("--device cuda: no CUDA device is available on this machine")
+    given = {
+        "motions": None if motions is None else str(motions),
+        "run_dir": None if run_dir is None else str(run_dir),
+        "env.num_envs": num_envs,
+        "env.nthread": threads,
+        "runner.max_iterations": max_iterations,
+        "runner.seed": seed,
+        "runner.device": device,
+        "runner.save_interval": save_interval,
+        "runner.max_minutes": max_minutes,
+        "env.termination.probabilistic": False if no_pt else None,
+        "env.sampling.enabled": False if no_adaptive_sampling else None,
+        "env.domain_rand.enabled": False if no_domain_rand else None,
+        "env.push.enabled": False if no_push else None,
+    }
+    sets = [f"{k}={_yaml(v)}" for k, v in given.items() if v is not None]
+    cfg = apply_overrides(cfg, sets + list(overrides or []))
+    console.print(f"training on {cfg.motions}: {cfg.env.num_envs} envs, PT "
+                  f"{'on' if cfg.env.termination.probabilistic else 'off (hard termination)'}, AdpS "
+                  f"{'on' if cfg.env.sampling.enabled else 'off'}, outputs in {cfg.run_dir}")
+    run_training(cfg, resume=resume)
+
+
+def _yaml(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return str(value)

@@ -1,0 +1,126 @@
+"""`stubborn train` end to end on a tiny library: iterations, checkpoints, resume, Ctrl-C, config."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import yaml
+from typer.testing import CliRunner
+
+from stubborn.cli.main import app
+from stubborn.trainer.config import TrainCfg, apply_overrides, from_dict, to_dict
+from stubborn.trainer.train import CheckpointMismatch, StubbornRunner, load_checkpoint, train
+
+from test_env import write_library
+
+
+@pytest.fixture(scope="module")
+def lib(tmp_path_factory):
+    d = tmp_path_factory.mktemp("trainlib")
+    return write_library(d / "tiny.h5", [("walk", 30, 0.4), ("sway", 20, 0.0)])
+
+
+def tiny_cfg(lib: str, run_dir, **runner) -> TrainCfg:
+    cfg = TrainCfg(motions=lib, run_dir=str(run_dir))
+    cfg.env.num_envs = 4
+    cfg.runner.num_steps_per_env = 12
+    cfg.runner.save_interval = 1
+    cfg.policy.actor_hidden_dims = [32, 32]
+    cfg.policy.critic_hidden_dims = [32, 32]
+    for key, value in runner.items():
+        setattr(cfg.runner, key, value)
+    return cfg
+
+
+def test_cli_trains_two_iterations_then_resumes(lib, tmp_path):
+    run = tmp_path / "run"
+    cli = CliRunner()
+    args = ["train", "--motions", lib, "--num-envs", "4", "--max-iterations", "2", "--run-dir", str(run),
+            "--set", "runner.num_steps_per_env=12", "--set", "policy.actor_hidden_dims=[32, 32]",
+            "--set", "policy.critic_hidden_dims=[32, 32]", "--no-pt"]
+    result = cli.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "it 2/2" in result.output
+    written = yaml.safe_load((run / "config.yaml").read_text())
+    assert written["env"]["num_envs"] == 4 and written["env"]["termination"]["probabilistic"] is False
+    first = load_checkpoint(run / "model_2.pt")
+    assert first["iter"] == 2
+    assert first["obs_layout"]["actor"][0] == ("command", 58)
+    weights = first["sampler"]["weights"]
+    assert float(weights.min()) < 1.0  # 24 steps on 20-30 frame clips: episodes ended and updated AdpS
+    assert list(run.glob("events.out.tfevents.*"))
+
+    result = cli.invoke(app, ["train", "--resume", str(run / "model_2.pt"), "--max-iterations", "4"])
+    assert result.exit_code == 0, result.output
+    assert "resumed" in result.output and "it 3/4" in result.output and "it 2/" not in result.output
+    second = load_checkpoint(run / "model_4.pt")
+    assert second["iter"] == 4
+    assert second["config"]["env"]["termination"]["probabilistic"] is False  # the checkpoint's config
+    # Adam's step count continued from the first run's (2 iterations x 5 epochs x 4 mini-batches)
+    steps = [s["step"] for s in second["optimizer_state_dict"]["state"].values()]
+    assert float(steps[0]) == 4 * 5 * 4
+
+
+def test_resume_restores_sampler_weights_and_refuses_other_library(lib, tmp_path):
+    cfg = tiny_cfg(lib, tmp_path / "a", max_iterations=1)
+    runner = train(cfg)
+    saved = load_checkpoint(tmp_path / "a" / "model_1.pt")
+    torch.testing.assert_close(saved["sampler"]["weights"], runner.env.sampler.weights)
+
+    fresh = StubbornRunner(type(runner.env)(cfg.env, lib, seed=5), cfg, tmp_path / "b")
+    assert float(fresh.env.sampler.weights.min()) == 1.0
+    fresh.load(tmp_path / "a" / "model_1.pt")
+    torch.testing.assert_close(fresh.env.sampler.weights, saved["sampler"]["weights"])
+    assert fresh.current_learning_iteration == 1
+
+    other = write_library(tmp_path / "other.h5", [("walk", 31, 0.4)])
+    stranger = StubbornRunner(type(runner.env)(cfg.env, other, seed=5), cfg, tmp_path / "c")
+    with pytest.raises(CheckpointMismatch, match="AdpS weights"):
+        stranger.load(tmp_path / "a" / "model_1.pt")
+
+
+def test_ctrl_c_saves_a_checkpoint_and_returns(lib, tmp_path, monkeypatch):
+    cfg = tiny_cfg(lib, tmp_path, max_iterations=5, save_interval=100)
+    from stubborn.trainer import env as env_module
+
+    calls = {"n": 0}
+    real_step = env_module.TrackingEnv.step
+
+    def interrupted(self, actions):
+        calls["n"] += 1
+        if calls["n"] == 12 + 5:  # in the second iteration's rollout
+            raise KeyboardInterrupt
+        return real_step(self, actions)
+
+    monkeypatch.setattr(env_module.TrackingEnv, "step", interrupted)
+    runner = train(cfg)
+    assert runner.current_learning_iteration == 1
+    assert load_checkpoint(tmp_path / "model_1.pt")["iter"] == 1
+    assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temporary files
+
+
+def test_config_overrides_round_trip():
+    cfg = apply_overrides(TrainCfg(), ["env.domain_rand.friction=[0.5, 0.9]", "env.termination.p_term=0.01",
+                                       "runner.device=cuda", "env.push.enabled=false"])
+    assert cfg.env.domain_rand.friction == (0.5, 0.9) and cfg.env.termination.p_term == 0.01
+    assert cfg.runner.device == "cuda" and cfg.env.push.enabled is False
+    assert from_dict(TrainCfg, yaml.safe_load(yaml.safe_dump(to_dict(cfg)))) == cfg
+    with pytest.raises(ValueError, match="no configuration field"):
+        apply_overrides(TrainCfg(), ["env.nope=1"])
+    with pytest.raises(ValueError, match="expected true/false"):
+        apply_overrides(TrainCfg(), ["env.push.enabled=3"])
+
+
+def test_cli_refuses_bad_input(lib, tmp_path):
+    cli = CliRunner()
+    result = cli.invoke(app, ["train", "--num-envs", "4"])
+    assert result.exit_code == 2 and "--motions" in result.output
+    slow = write_library(tmp_path / "slow.h5", [("walk", 30, 0.4)])
+    import h5py
+
+    with h5py.File(slow, "r+") as h:  # pretend it was written at 30 Hz
+        h.attrs["fps"] = 30.0
+    result = cli.invoke(app, ["train", "--motions", slow, "--num-envs", "4", "--run-dir", str(tmp_path / "r")])
+    assert result.exit_code == 2 and "30.0 Hz" in result.output
+    result = cli.invoke(app, ["train", "--motions", lib, "--set", "env.nope=1", "--run-dir", str(tmp_path / "r")])
+    assert result.exit_code == 2 and "env.nope" in result.output

@@ -1,0 +1,473 @@
+"""Batched motion-tracking env for the G1 (rsl-rl ``VecEnv``), the Stubborn method.
+
+Each env holds a global frame index into the motion library (all clips concatenated) that
+advances by one frame per policy step (library rate = policy rate = 50 Hz). An episode starts at a
+frame drawn by adaptive sampling (paper Eqs. (4)-(6)), from the reference state there plus small
+noise, and ends by
+
+- a probabilistic termination (paper Eqs. (1)-(2), ``dones`` that PPO does not bootstrap through),
+- a time-out (``extras["time_outs"]``): T_max = 1000 steps, or the reference reaching the last
+  frame of its clip (episodes never run past their clip), or diverged physics (reset and counted).
+
+Tracking representation (paper Appendix): robot and reference bodies are compared in their own
+yaw-aligned root frames Psi (``p~``, ``R~``; root = pelvis); only the root's height and
+gravity-relative orientation stay in the world frame. Every observation and reward below is
+therefore unchanged when the whole world (robot and reference) is rotated about z or shifted.
+
+Observations (rsl-rl groups "actor" and "critic", concatenated in this order; J = 29 joints,
+B = 14 tracked bodies, C = 30 contact bodies; anchor = torso_link):
+
+actor (160), with additive uniform noise (:class:`~stubborn.trainer.config.ObsNoiseCfg`):
+    command            2J  reference joint positions (rad) and velocities (rad/s)
+    anchor_pos         3   reference anchor relative to the robot anchor, robot anchor frame, m:
+                           R~_a^T (p~_a^ref - p~_a + (0, 0, z_root^ref - z_root))
+    anchor_ori         6   relative anchor orientation R~_a^T R~_a^ref, 6D (first two columns)
+    base_ang_vel       3   root angular velocity, root frame, rad/s
+    projected_gravity  3   gravity direction in the root frame
+    joint_pos          J   joint positions minus the default pose, rad
+    joint_vel          J   joint velocities, rad/s
+    actions            J   last action
+critic (160 + 3B + 6B + 3 + C = 319), no noise: the actor terms, then
+    body_pos           3B  robot body positions p~ in the yaw-aligned root frame, m
+    body_ori           6B  robot body orientations R~ in the yaw-aligned root frame, 6D
+    base_lin_vel       3   root linear velocity, root frame, m/s
+    contacts           C   1 where the body's floor contact force exceeds 1 N, else 0
+
+Actions: joint position targets = default pose + action_scale * action (REFERENCE.md section 2),
+held for the 4 substeps of a policy step after the randomized action delay.
+
+Domain randomization (paper Table: domain randomization), drawn per env at every reset, mapped to
+MuJoCo (:class:`~stubborn.trainer.backend.PhysicsParams`, :class:`~stubborn.trainer.config.DomainRandCfg`):
+    friction U[0.6, 1.0]         floor geom friction[0] (floor has priority: used for every floor
+                                 contact); MuJoCo's one coefficient plays the static-friction role
+    action delay U[0, 0.02] s    new target applied after round(delay / 5 ms) substeps (0..4)
+    Kp/Kd factor U[0.8, 1.2]     actuator gainprm[0] = -biasprm[1] (Kp), -biasprm[2] (Kd); per joint,
+                                 Kp and Kd drawn independently
+    armature factor U[0.8, 1.2]  dof_armature, per joint
+    link mass factor U[0.8, 1.2] body_mass and body_inertia, per body
+    base mass U[-5, 5] kg        added to torso_link (inertia scaled by the mass ratio)
+    base CoM U[-0.05, 0.05] m    added to torso_link's body_ipos, per axis
+then ``mj_setConst`` recomputes the mass-dependent constants. Pushes (BeyondMimic): every
+U[1, 3] s a root velocity kick U(+-0.5, +-0.5, +-0.2) m/s, U(+-0.52, +-0.52, +-0.78) rad/s.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import torch
+from rsl_rl.env import VecEnv
+from tensordict import TensorDict
+
+from stubborn.motionlib.library import MotionLibrary
+from stubborn.motionlib.robot import RobotConfig, load_robot_config
+from stubborn.motionlib.trajectory import FRAME_FIELDS
+
+from .backend import MujocoCpuBackend, PhysicsBackend, PhysicsParams
+from .config import EnvCfg
+from .rewards import TrackingState, compute_rewards
+from .sampling import AdaptiveSampler, EpisodeErrorTracker, keypoint_error
+from .termination import TerminationOut, probabilistic_termination
+from .torch_math import (
+    projected_gravity,
+    quat_conj,
+    quat_mul,
+    quat_rotate_inverse,
+    quat_to_rot6d,
+    to_yaw_frame,
+    yaw_align,
+)
+
+
+def obs_layout(num_joints: int, num_bodies: int, num_contacts: int) -> dict[str, list[tuple[str, int]]]:
+    """Names and sizes of the observation terms of each group, in concatenation order."""
+    J, B = num_joints, num_bodies
+    actor = [("command", 2 * J), ("anchor_pos", 3), ("anchor_ori", 6), ("base_ang_vel", 3),
+             ("projected_gravity", 3), ("joint_pos", J), ("joint_vel", J), ("actions", J)]
+    privileged = [("body_pos", 3 * B), ("body_ori", 6 * B), ("base_lin_vel", 3), ("contacts", num_contacts)]
+    return {"actor": actor, "critic": actor + privileged}
+
+
+@dataclass
+class _Reference:
+    """The reference at a batch of frames (views into the precomputed table)."""
+
+    root_pos: torch.Tensor  # (N, 3) world
+    root_quat: torch.Tensor  # (N, 4) world
+    root_lin_vel: torch.Tensor  # (N, 3) world
+    root_ang_vel: torch.Tensor  # (N, 3) world
+    tracking: TrackingState  # yaw-aligned bodies, joints
+
+
+class TrackingEnv(VecEnv):
+    """N envs tracking a motion library; see the module docstring for the MDP.
+
+    Args:
+        cfg: env configuration.
+        motions: path of a motion library, or an opened :class:`MotionLibrary` (all fields,
+            at least the tracked bodies).
+        device: torch device of every tensor the env returns.
+        seed: seeds the env's random streams (resets, noise, PT, DR, pushes).
+        robot: robot configuration (default the bundled G1).
+        backend: physics; default a :class:`MujocoCpuBackend` for ``cfg.num_envs`` envs.
+    """
+
+    def __init__(
+        self,
+        cfg: EnvCfg,
+        motions: str | MotionLibrary,
+        device: torch.device | str = "cpu",
+        seed: int = 0,
+        robot: RobotConfig | None = None,
+        backend: PhysicsBackend | None = None,
+    ):
+        self.cfg = cfg
+        self.robot = robot = robot or load_robot_config()
+        self.device = torch.device(device)
+        self.num_envs = N = cfg.num_envs
+        self.num_actions = J = robot.num_joints
+        self.max_episode_length = cfg.episode_length
+        self.decimation = robot.decimation
+        self.step_dt = robot.policy_dt
+        self.gen = torch.Generator(device=self.device).manual_seed(seed)
+
+        lib = motions if isinstance(motions, MotionLibrary) else MotionLibrary.open(
+            motions, fields=FRAME_FIELDS, bodies=list(robot.tracked_bodies), device=str(self.device),
+            expected_fingerprint=robot.fingerprint)
+        if abs(lib.fps * self.step_dt - 1.0) > 1e-6:
+            raise ValueError(f"{lib.path}: the library is at {lib.fps} Hz; the trainer needs one frame per "
+                             f"policy step ({1 / self.step_dt:g} Hz): rebuild it at that rate")
+        if lib.joint_names != list(robot.joint_names):
+            raise ValueError(f"{lib.path}: joint names differ from the robot configuration")
+        if lib.body_names != list(robot.tracked_bodies):
+            raise ValueError(f"{lib.path}: open the library with bodies={list(robot.tracked_bodies)}")
+        self.library_path = str(lib.path)
+        self.library_fingerprint = lib.fingerprint  # the robot the library was made for
+        self.library_id = library_id(lib)
+        self.clips = lib.clips
+        self.num_frames = lib.num_frames
+        self.clip_index = lib.clip_index.to(self.device)
+        self.frames_left = lib.frames_left.to(self.device)
+        self._build_reference_table(lib)
+
+        self.backend = backend or MujocoCpuBackend(
+            robot, N, robot.tracked_bodies, base_body=cfg.domain_rand.base_body, nthread=cfg.nthread,
+            max_qvel=cfg.max_qvel, device=self.device)
+        self.body_names = self.backend.body_names
+        self.anchor = self.body_names.index(robot.anchor_body)
+        undesired = [i for i, b in enumerate(self.backend.contact_body_names) if b not in robot.allowed_contacts]
+        self.undesired_contacts = torch.tensor(undesired, device=self.device)
+        self.obs_layout = obs_layout(J, len(self.body_names), len(self.backend.contact_body_names))
+        self.num_actor_obs = sum(n for _, n in self.obs_layout["actor"])
+        noise = cfg.obs_noise
+        self._noise_scale = torch.cat([
+            torch.full((n,), getattr(noise, name) if noise.enabled else 0.0) for name, n in self.obs_layout["actor"]
+        ]).to(self.device)
+
+        f32 = dict(dtype=torch.float32, device=self.device)
+        self.default_joint_pos = torch.as_tensor(robot.default_joint_pos, **f32)
+        self.action_scale = torch.as_tensor(robot.action_scale, **f32)
+        self.joint_limits = self.backend.joint_limits.to(self.device)
+
+        # paper Algorithm 1: AdpS over all reference frames; a clip's last frame cannot start one.
+        self.sampler = AdaptiveSampler(self.num_frames, cfg.sampling, self.device, valid_start_mask=self.frames_left > 0)
+        self.tracker = EpisodeErrorTracker(N, self.device)
+
+        long = dict(dtype=torch.long, device=self.device)
+        self.frame = torch.zeros(N, **long)
+        self.start_frame = torch.zeros(N, **long)
+        self.episode_length_buf = torch.zeros(N, **long)
+        self.actions = torch.zeros(N, J, **f32)
+        self.prev_actions = torch.zeros(N, J, **f32)
+        self.prev_target = self.default_joint_pos.repeat(N, 1)
+        self.delay = torch.zeros(N, **long)
+        self.push_timer = torch.zeros(N, **long)
+        self.e_kp = torch.zeros(N, **f32)
+        self.num_diverged = 0
+        self._substep = torch.arange(self.decimation, device=self.device)
+
+        self.reset(torch.arange(N, device=self.device))
+
+    # ---------------------------------------------------------------------------------- reference
+    def _build_reference_table(self, lib: MotionLibrary) -> None:
+        """Precompute, per library frame, everything the env reads from the reference.
+
+        The yaw-aligned body quantities of the reference depend on the frame only, so aligning
+        them once here takes their cost off every step; the table replaces the library's arrays.
+        """
+        fields = {}
+        root = lib.body_names.index(self.robot.root_body)
+        chunk = 65536
+        parts = []
+        for start in range(0, lib.num_frames, chunk):
+            idx = torch.arange(start, min(start + chunk, lib.num_frames), device=self.device)
+            g = lib.gather(idx)
+            p_tilde, q_tilde = yaw_align(g["root_pos"], g["root_quat"], g["body_pos_w"], g["body_quat_w"])
+            cols = {
+                "root_pos": g["root_pos"], "root_quat": g["root_quat"],
+                "root_lin_vel": g["body_lin_vel_w"][:, root], "root_ang_vel": g["body_ang_vel_w"][:, root],
+                "joint_pos": g["joint_pos"], "joint_vel": g["joint_vel"],
+                "body_pos": p_tilde, "body_quat": q_tilde,
+                "body_lin_vel": to_yaw_frame(g["root_quat"], g["body_lin_vel_w"]),
+                "body_ang_vel": to_yaw_frame(g["root_quat"], g["body_ang_vel_w"]),
+            }
+            if not fields:
+                col = 0
+                for key, value in cols.items():
+                    shape = value.shape[1:]
+                    fields[key] = (col, col + shape.numel(), shape)
+                    col += shape.numel()
+            parts.append(torch.cat([v.reshape(len(idx), -1) for v in cols.values()], dim=1))
+        self._ref_table = torch.cat(parts).contiguous()
+        self._ref_fields = fields
+
+    def reference(self, frames: torch.Tensor) -> _Reference:
+        """The reference at global frames (E,) long."""
+        rows = self._ref_table.index_select(0, frames)
+        n = rows.shape[0]
+        f = {k: rows[:, a:b].view(n, *shape) for k, (a, b, shape) in self._ref_fields.items()}
+        tracking = TrackingState(f["joint_pos"], f["joint_vel"], f["body_pos"], f["body_quat"],
+                                 f["body_lin_vel"], f["body_ang_vel"])
+        return _Reference(f["root_pos"], f["root_quat"], f["root_lin_vel"], f["root_ang_vel"], tracking)
+
+    # -------------------------------------------------------------------------------- evaluation
+    def robot_tracking_state(self) -> TrackingState:
+        """The robot's :class:`TrackingState` at the backend's current state (paper Appendix)."""
+        be = self.backend
+        q, v = be.qpos, be.qvel
+        return TrackingState.from_world(q[:, :3], q[:, 3:7], be.body_pos_w, be.body_quat_w,
+                                        be.body_lin_vel_w, be.body_ang_vel_w, q[:, 7:], v[:, 6:])
+
+    def evaluate(self) -> tuple[TrackingState, _Reference, dict[str, torch.Tensor], TerminationOut]:
+        """Robot state, reference, weighted reward terms and PT outcome at the current state/frames."""
+        robot = self.robot_tracking_state()
+        ref = self.reference(self.frame)
+        q = self.backend.qpos
+        contacts = self.backend.contact_forces.index_select(1, self.undesired_contacts)
+        # paper Table: reward terms.
+        rewards = compute_rewards(self.cfg.rewards, robot, ref.tracking, self.actions, self.prev_actions,
+                                  contacts)
+        # paper Eqs. (1)-(2): PT on the root height and orientation errors, world frame.
+        term = probabilistic_termination(self.cfg.termination, ref.root_pos[:, 2], q[:, 2], ref.root_quat,
+                                         q[:, 3:7], generator=self.gen)
+        return robot, ref, rewards, term
+
+    def compute_observations(self, robot: TrackingState, ref: _Reference) -> TensorDict:
+        """Observation groups of the module docstring for the current state."""
+        q, v = self.backend.qpos, self.backend.qvel
+        root_quat = q[:, 3:7]
+        a = self.anchor
+        qa, qa_ref = robot.body_quat[:, a], ref.tracking.body_quat[:, a]
+        rel = ref.tracking.body_pos[:, a] - robot.body_pos[:, a]
+        rel[:, 2] += ref.root_pos[:, 2] - q[:, 2]  # the root height stays in the world frame
+        N = self.num_envs
+        critic = torch.cat([
+            ref.tracking.joint_pos, ref.tracking.joint_vel,
+            quat_rotate_inverse(qa, rel),
+            quat_to_rot6d(quat_mul(quat_conj(qa), qa_ref)),
+            v[:, 3:6],
+            projected_gravity(root_quat),
+            q[:, 7:] - self.default_joint_pos,
+            v[:, 6:],
+            self.actions,
+            robot.body_pos.reshape(N, -1),
+            quat_to_rot6d(robot.body_quat).reshape(N, -1),
+            quat_rotate_inverse(root_quat, v[:, :3]),
+            (self.backend.contact_forces.norm(dim=-1) > self.cfg.rewards.contact_force_threshold).float(),
+        ], dim=1)
+        actor = critic[:, : self.num_actor_obs]
+        if self.cfg.obs_noise.enabled:
+            noise = torch.rand(actor.shape, generator=self.gen, device=self.device) * 2.0 - 1.0
+            actor = actor + noise * self._noise_scale
+        return TensorDict({"actor": actor, "critic": critic}, batch_size=[N], device=self.device)
+
+    def get_observations(self) -> TensorDict:
+        return self._obs
+
+    # -------------------------------------------------------------------------------------- step
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        N, S = self.num_envs, self.decimation
+        self.prev_actions = self.actions
+        # A copy: resets zero rows of the env's action buffers in place, and the caller (rsl-rl's
+        # rollout storage) still holds the tensor it passed.
+        self.actions = actions.to(self.device, torch.float32, copy=True)
+        target = self.default_joint_pos + self.action_scale * self.actions
+        # Action delay (paper Table: DR): the previous target holds for the first `delay` substeps.
+        held = (self._substep < self.delay.unsqueeze(1)).unsqueeze(-1)
+        targets = torch.where(held, self.prev_target.unsqueeze(1), target.unsqueeze(1))
+        self.prev_target = target
+
+        # e_kp of the state the step starts from: frames t0 .. t0 + T - 1 of paper Eq. (4).
+        self.tracker.add(self.e_kp)
+        if self.cfg.push.enabled:
+            self._push()
+        self.backend.step(targets)
+        self.frame += 1
+        self.episode_length_buf += 1
+
+        robot, ref, rewards, term = self.evaluate()
+        diverged = self.backend.diverged
+        clip_end = self.frames_left[self.frame] == 0
+        t_max = self.episode_length_buf >= self.max_episode_length
+        terminated = term.terminated & ~diverged
+        time_outs = (clip_end | t_max | diverged) & ~terminated
+        dones = terminated | time_outs
+        reward = torch.where(diverged, 0.0, rewards["total"])
+        self.e_kp = keypoint_error(robot.body_pos, ref.tracking.body_pos)
+
+        log = {f"/reward/{k}": v.mean() for k, v in rewards.items()}
+        log.update({
+            "/tracking/keypoint_error": self.e_kp.mean(),
+            "/tracking/joint_pos_error": (robot.joint_pos - ref.tracking.joint_pos).abs().mean(),
+            "/tracking/root_height_error": term.err_z.abs().mean(),
+            "/tracking/root_ori_error": term.err_quat.mean(),
+            "/tracking/unstable_fraction": term.unstable.float().mean(),
+            "/termination/pt_per_1000_steps": terminated.float().sum() * (1000.0 / N),
+        })
+        env_ids = dones.nonzero().squeeze(-1)
+        if len(env_ids) > 0:
+            log["/episode/length"] = self.episode_length_buf[env_ids].float().mean()
+            n_div = int(diverged.sum())
+            self.num_diverged += n_div
+            log.update(self.reset(env_ids, finished=True, reached_tmax=(t_max | clip_end)[env_ids],
+                                  diverged=diverged[env_ids]))
+            robot, ref = self.robot_tracking_state(), self.reference(self.frame)
+            self.e_kp = keypoint_error(robot.body_pos, ref.tracking.body_pos)
+        log["/physics/diverged_resets_total"] = float(self.num_diverged)
+        self._obs = self.compute_observations(robot, ref)
+        return self._obs, reward, dones, {"time_outs": time_outs, "log": log}
+
+    def _push(self) -> None:
+        """BeyondMimic-style kicks: add a random root velocity when an env's timer runs out."""
+        self.push_timer -= 1
+        ids = (self.push_timer <= 0).nonzero().squeeze(-1)
+        if len(ids) == 0:
+            return
+        p = self.cfg.push
+        lin = self._uniform(len(ids), (p.lin_vel_xy, p.lin_vel_xy, p.lin_vel_z))
+        ang = self._uniform(len(ids), (p.ang_vel_roll_pitch, p.ang_vel_roll_pitch, p.ang_vel_yaw))
+        self.backend.push(ids, lin, ang)
+        self.push_timer[ids] = self._push_interval(len(ids))
+
+    def _push_interval(self, n: int) -> torch.Tensor:
+        lo, hi = self.cfg.push.interval_s
+        s = lo + (hi - lo) * torch.rand(n, generator=self.gen, device=self.device)
+        return torch.round(s / self.step_dt).long().clamp_min(1)
+
+    def _uniform(self, n: int, half_widths) -> torch.Tensor:
+        """(n, len(half_widths)) samples of U(-a, a) per column."""
+        a = torch.as_tensor(half_widths, dtype=torch.float32, device=self.device)
+        return (torch.rand(n, len(half_widths), generator=self.gen, device=self.device) * 2.0 - 1.0) * a
+
+    def _range(self, shape, bounds: tuple[float, float]) -> torch.Tensor:
+        lo, hi = bounds
+        return lo + (hi - lo) * torch.rand(shape, generator=self.gen, device=self.device)
+
+    # ------------------------------------------------------------------------------------- reset
+    def reset(
+        self,
+        env_ids: torch.Tensor,
+        finished: bool = False,
+        reached_tmax: torch.Tensor | None = None,
+        diverged: torch.Tensor | None = None,
+        start_frames: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Start new episodes in envs ``env_ids`` (E,) long; returns log entries.
+
+        With ``finished``, the ending episodes first update the sampler (paper Eqs. (4)-(6), one
+        vectorised update for all of them): ``reached_tmax`` (E,) is ``(T == T_max) | clip_end``
+        (see sampling.py) and ``diverged`` (E,) episodes are left out (their error says nothing
+        about the motion). ``start_frames`` (E,) overrides the sampled start frames.
+        """
+        log = {}
+        e_bar = self.tracker.finish(env_ids)
+        if finished:
+            ok = ~diverged
+            self.sampler.update(self.start_frame[env_ids][ok], self.episode_length_buf[env_ids][ok],
+                                e_bar[ok], reached_tmax[ok])
+            log["/episode/mean_keypoint_error"] = e_bar[ok].mean() if bool(ok.any()) else torch.tensor(0.0)
+        E = len(env_ids)
+        t0 = self.sampler.sample(E, generator=self.gen) if start_frames is None else start_frames.to(self.device)
+        self.frame[env_ids] = t0
+        self.start_frame[env_ids] = t0
+        self.episode_length_buf[env_ids] = 0
+        self.actions[env_ids] = 0.0
+        self.prev_actions[env_ids] = 0.0
+        self.prev_target[env_ids] = self.default_joint_pos
+        self.push_timer[env_ids] = self._push_interval(E)
+
+        qpos, qvel = self._reset_state(self.reference(t0))
+        self.backend.set_state(env_ids, qpos, qvel)
+        dr = self.cfg.domain_rand
+        if dr.enabled:
+            self.backend.set_params(env_ids, self._sample_params(E))
+            # Uniform delay in seconds, quantized to whole substeps (what the simulator can apply).
+            self.delay[env_ids] = torch.round(self._range(E, dr.action_delay_s) / self.backend.sim_dt).long()
+        if not finished:
+            robot = self.robot_tracking_state()
+            ref = self.reference(self.frame)
+            self.e_kp = keypoint_error(robot.body_pos, ref.tracking.body_pos)
+            self._obs = self.compute_observations(robot, ref)
+        return log
+
+    def _reset_state(self, ref: _Reference) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reference state plus BeyondMimic's pose/velocity/joint noise -> qpos, qvel."""
+        c = self.cfg.reset
+        E = ref.root_pos.shape[0]
+        pos = ref.root_pos + self._uniform(E, (c.pos_xy, c.pos_xy, c.pos_z))
+        rpy = self._uniform(E, (c.roll_pitch, c.roll_pitch, c.yaw))
+        quat = quat_mul(_quat_from_rpy(rpy), ref.root_quat)  # world-frame perturbation
+        lin = ref.root_lin_vel + self._uniform(E, (c.lin_vel_xy, c.lin_vel_xy, c.lin_vel_z))
+        ang = ref.root_ang_vel + self._uniform(E, (c.ang_vel_roll_pitch, c.ang_vel_roll_pitch, c.ang_vel_yaw))
+        joints = ref.tracking.joint_pos + self._uniform(E, (c.joint_pos,) * self.num_actions)
+        joints = joints.clamp(self.joint_limits[:, 0], self.joint_limits[:, 1])
+        qpos = torch.cat([pos, quat, joints], dim=1)
+        # MuJoCo's free joint: linear velocity in the world frame, angular in the root frame.
+        qvel = torch.cat([lin, quat_rotate_inverse(quat, ang), ref.tracking.joint_vel], dim=1)
+        return qpos, qvel
+
+    def _sample_params(self, E: int) -> PhysicsParams:
+        """paper Table: domain randomization, one draw per env."""
+        dr = self.cfg.domain_rand
+        J, L = self.num_actions, len(self.backend.link_names)
+        return PhysicsParams(
+            friction=self._range(E, dr.friction),
+            kp_scale=self._range((E, J), dr.kp_kd_scale),
+            kd_scale=self._range((E, J), dr.kp_kd_scale),
+            armature_scale=self._range((E, J), dr.armature_scale),
+            link_mass_scale=self._range((E, L), dr.link_mass_scale),
+            base_mass_add=self._range(E, dr.base_mass_add),
+            base_com_add=self._range((E, 3), dr.base_com_add),
+        )
+
+    # --------------------------------------------------------------------------------- sampler
+    def hardest_segments(self, k: int = 10, seg_len: int = 50) -> list[tuple[str, int, float]]:
+        """The k library windows of ``seg_len`` frames with the highest mean AdpS weight, as
+        (clip name, first frame within the clip, mean weight)."""
+        starts, weights = self.sampler.hardest_segments(k, seg_len)
+        out = []
+        for s, w in zip(starts.tolist(), weights.tolist()):
+            clip = self.clips[int(self.clip_index[s])]
+            out.append((clip.name, s - clip.start, w))
+        return out
+
+
+def library_id(lib: MotionLibrary) -> str:
+    """Identity of a library's frame index (clip names and lengths): AdpS weights are per frame."""
+    h = hashlib.sha256()
+    for clip in lib.clips:
+        h.update(f"{clip.name}\0{clip.length}\n".encode())
+    return h.hexdigest()[:16]
+
+
+def _quat_from_rpy(rpy: torch.Tensor) -> torch.Tensor:
+    """Rz(yaw) Ry(pitch) Rx(roll) as quaternions (E, 4) wxyz, rpy (E, 3) rad (closed form)."""
+    c, s = torch.cos(0.5 * rpy).unbind(-1), torch.sin(0.5 * rpy).unbind(-1)
+    (cr, cp, cy), (sr, sp, sy) = c, s
+    return torch.stack((
+        cy * cp * cr + sy * sp * sr,
+        cy * cp * sr - sy * sp * cr,
+        cy * sp * cr + sy * cp * sr,
+        sy * cp * cr - cy * sp * sr,
+    ), dim=-1)

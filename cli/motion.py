@@ -32,7 +32,7 @@ def inspect_motion(
         "path": str(library), "schema_version": lib.schema_version, "fps": lib.fps,
         "robot": lib.robot_name, "robot_fingerprint": lib.fingerprint, "writer": lib.writer,
         "num_clips": len(lib.clips), "num_frames": lib.num_frames, "duration_s": lib.duration,
-        "num_joints": len(lib.joint_names), "num_bodies": len(lib.body_names), "clips": rows,
+        "num_joints": len(lib.joint_names), "num_bodies": len(lib.body_names), "runs": lib.runs, "clips": rows,
     }
     if as_json:
         print(json.dumps(summary, indent=2))
@@ -84,6 +84,8 @@ def import_motion(
     if dup:
         fail(f"duplicate clip names {sorted(dup)}: rename the files")
     writer = LibraryWriter(output, fps=library_fps, append=append, overwrite=overwrite)
+    writer.record_run("import-motion", {"paths": [str(p) for p in paths], "format": fmt, "fps": fps,
+                                        "library_fps": library_fps})
     try:
         for t in trajs:
             info = writer.add(t)

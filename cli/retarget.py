@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -101,6 +102,9 @@ def retarget(
             dupes = sorted({n for n in names if names.count(n) > 1})
             if dupes:
                 fail(f"several files give the same clip name: {', '.join(dupes)}")
+            writer.record_run("retarget", {**dataclasses.asdict(config), "fps": fps, "workers": workers,
+                                           "sources": [str(p) for p in paths], "format": fmt,
+                                           "body_model": str(body_model) if body_model else None})
             frames_done = _run(todo, config, fps, workers, writer, results, t_start)
     except KeyboardInterrupt:
         done = sum(r.status == "ok" for r in results)

@@ -3,7 +3,8 @@
 Layout of a library file (schema version 1)::
 
     /                  attrs: schema_version, fps, joint_names, body_names, robot_name,
-                              robot_fingerprint, writer, num_frames
+                              robot_fingerprint, writer, num_frames, runs (JSON list of the
+                              command and resolved configuration of each run that wrote clips)
     /frames/<field>    one dataset per FRAME_FIELDS entry, (N, ...) float32, all clips
                        concatenated along axis 0 (global frame index)
     /clips/name        (C,) str      clip name, unique
@@ -25,6 +26,7 @@ import json
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -203,6 +205,14 @@ class LibraryWriter:
         self._names.add(traj.name)
         return info
 
+    def record_run(self, command: str, config: dict) -> None:
+        """Append this run's resolved configuration to the library's `runs` attribute (a JSON list
+        of {command, config, writer, time}), so every library says how each of its clips was made."""
+        runs = json.loads(self._h5.attrs.get("runs", "[]"))
+        runs.append({"command": command, "config": config, "writer": f"stubborn {stubborn.__version__}",
+                     "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+        self._h5.attrs["runs"] = json.dumps(runs, default=str)
+
     # -- commit / abort ------------------------------------------------------------------------
     def commit(self) -> None:
         if self._closed:
@@ -251,6 +261,7 @@ class MotionLibrary:
         self.robot_name = str(attrs["robot_name"])
         self.fingerprint = str(attrs["robot_fingerprint"])
         self.writer = str(attrs["writer"])
+        self.runs: list[dict] = json.loads(attrs.get("runs", "[]"))  # how the clips were made
         self.num_frames = int(attrs["num_frames"])
         self.clips = clips
         self.packed = packed  # (N, F) float32, numpy or torch

@@ -91,6 +91,7 @@ def test_inspect_motion_table_json_plot_render(sources):
     r = runner.invoke(app, ["inspect-motion", str(lib_path), "--json"])
     s = json.loads(r.output)
     assert s["num_clips"] == 1 and s["clips"][0]["frames"] > 90
+    assert s["runs"][0]["command"] == "import-motion" and s["runs"][0]["config"]["library_fps"] == 50.0
     assert s["clips"][0]["root_travel_m"] == pytest.approx(1.0, abs=0.1)
     assert s["clips"][0]["max_joint_speed"] == pytest.approx(0.2 * 2 * np.pi, rel=0.05)
     r = runner.invoke(app, ["inspect-motion", str(lib_path), "--clip", "walk_gmr", "--plot", str(d / "p.png"),

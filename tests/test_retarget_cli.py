@@ -36,6 +36,7 @@ def test_folder_with_a_failing_clip_then_resume(tmp_path):
     assert "broken_subject3" in result.output and "frame" in result.output
     lib = MotionLibrary.open(out)
     assert sorted(c.name for c in lib.clips) == ["walk1_subject1", "walk2_subject2"]
+    assert lib.runs[-1]["command"] == "retarget" and lib.runs[-1]["config"]["solver"] == "mink"
     for clip in lib.clips:
         assert clip.quality["joint_limit_violations"] == 0 and "foot_slide_mean_cm_s" in clip.quality
         assert clip.source_format == "lafan1-bvh" and clip.length == 99  # 59 frame steps of 1/30 s at 50 Hz

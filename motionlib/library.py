@@ -374,8 +374,12 @@ class MotionLibrary:
                 cols, _ = layout[key]
                 ds = h[f"frames/{key}"]
                 block = ds.chunks[0] * max(1, _READ_BLOCK // ds.chunks[0]) if ds.chunks else _READ_BLOCK
+                # One reused buffer per field: fresh arrays per block would page-fault the data twice.
+                buf = np.empty((min(block, n), *ds.shape[1:]), dtype=np.float32)
                 for lo in range(0, n, block):
-                    data = ds[lo:lo + block]
+                    m = min(block, n - lo)
+                    ds.read_direct(buf, source_sel=np.s_[lo:lo + m], dest_sel=np.s_[:m])
+                    data = buf[:m]
                     if key.startswith("body_") and bodies is not None:
                         data = data[:, body_idx]
                     data = data.reshape(data.shape[0], -1)

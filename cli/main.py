@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import typer
 
-from stubborn.cli import motion
+from stubborn.cli.eval import evaluate, export, play
+from stubborn.cli.motion import export_motion, import_motion, inspect_motion
+from stubborn.cli.retarget import retarget
+from stubborn.cli.train import train
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -12,19 +15,14 @@ app = typer.Typer(
     help="Stubborn: retarget human motion to the Unitree G1 and train one policy that tracks it all.",
     pretty_exceptions_enable=False,
 )
-app.command("inspect-motion")(motion.inspect_motion)
-app.command("import-motion")(motion.import_motion)
-app.command("export-motion")(motion.export_motion)
-
-
-def _register_optional() -> None:
-    """Commands whose modules pull heavy dependencies register lazily-imported wrappers."""
-    from stubborn.cli import commands
-
-    commands.register(app)
-
-
-_register_optional()
+app.command("retarget")(retarget)
+app.command("inspect-motion")(inspect_motion)
+app.command("import-motion")(import_motion)
+app.command("export-motion")(export_motion)
+app.command("train")(train)
+app.command("eval")(evaluate)
+app.command("export")(export)
+app.command("play")(play)
 
 if __name__ == "__main__":
     app()

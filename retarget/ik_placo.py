@@ -100,9 +100,7 @@ class PlacoIK:
     def solve(self, targets: IKTargets, fps: float) -> np.ndarray:
         p = self.params
         T = targets.num_frames
-        q0 = self.robot.default_qpos.copy()
-        pelvis = targets.bodies.index(self.robot.cfg.root_body)
-        q0[:3], q0[3:7] = targets.pos[0, pelvis], targets.quat[0, pelvis]
+        q0 = self.robot.start_qpos(targets)
         self.frame = 0
         self._set_q(q0)
         self._set_targets(targets, 0)

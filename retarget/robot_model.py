@@ -54,6 +54,14 @@ class RobotGeometry:
     floor_geom: str
     self_pairs: tuple  # ((geom names), (geom names)) per configured self-collision pair
 
+    def start_qpos(self, targets) -> np.ndarray:
+        """(nq,) the IK's first guess: the default pose placed on the frame-0 root target of
+        `targets` (IKTargets)."""
+        q0 = self.default_qpos.copy()
+        root = targets.bodies.index(self.cfg.root_body)
+        q0[:3], q0[3:7] = targets.pos[0, root], targets.quat[0, root]
+        return q0
+
     def point(self, spec: str) -> np.ndarray:
         """(3,) m default-pose world position of a body origin, or of the midpoint of "a+b"."""
         return np.mean([self.body_pos[name] for name in spec.split("+")], axis=0)

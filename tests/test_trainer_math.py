@@ -465,8 +465,8 @@ def test_rewards_known_error_exact_values():
     z = lambda *s: torch.zeros(1, *s, dtype=F64)  # noqa: E731
     ref = TrackingState(z(29), z(29), z(2, 3), z(2, 4), z(2, 3), z(2, 3))
     robot = TrackingState(z(29), z(29), z(2, 3), z(2, 4), z(2, 3), z(2, 3))
-    robot.joint_pos[0, :2] = 0.1  # sum over joints: 0.02
-    robot.joint_vel[0, 3] = 1.0  # 1.0
+    robot.joint_pos[0, :2] = 0.1  # mean over 29 joints: 0.02 / 29
+    robot.joint_vel[0, 3] = 1.0  # 1 / 29
     robot.body_lin_vel[0, 0, 0] = 0.5  # mean over 2 bodies: 0.125
     robot.body_ang_vel[0, 1, :2] = torch.tensor([0.6, 0.8], dtype=F64)  # mean: 0.5
     robot.body_pos[0, 0, 1] = 0.1  # mean: 0.005
@@ -475,8 +475,8 @@ def test_rewards_known_error_exact_values():
     forces = torch.tensor([[[0.5, 0, 0], [0, 2.0, 0], [0, 0, 1.0], [3.0, 4.0, 0]]], dtype=F64)  # 2 above 1 N
     r = compute_rewards(cfg, robot, ref, action, prev, forces)
     expected = {
-        "joint_pos": math.exp(-0.02 / 0.1),
-        "joint_vel": 0.5 * math.exp(-1.0 / 5),
+        "joint_pos": math.exp(-0.02 / 29 / 0.1),
+        "joint_vel": 0.5 * math.exp(-1.0 / 29 / 5),
         "body_lin_vel": 0.5 * math.exp(-0.125 / 0.25),
         "body_ang_vel": 0.5 * math.exp(-0.5 / 0.5),
         "body_pos_rel": math.exp(-0.005 / 0.01),
@@ -488,6 +488,12 @@ def test_rewards_known_error_exact_values():
     assert r["total"].item() == pytest.approx(sum(expected.values()), rel=1e-12)
     r_dt = compute_rewards(RewardCfg(), robot, ref, action, prev, forces)
     assert r_dt["total"].item() == pytest.approx(0.02 * sum(expected.values()), rel=1e-12)
+    # the literal reading: squared errors summed over joints
+    r_sum = compute_rewards(RewardCfg(scale_by_dt=False, joint_error="sum"), robot, ref, action, prev, forces)
+    assert r_sum["joint_pos"].item() == pytest.approx(math.exp(-0.02 / 0.1), rel=1e-12)
+    assert r_sum["joint_vel"].item() == pytest.approx(0.5 * math.exp(-1.0 / 5), rel=1e-12)
+    with pytest.raises(ValueError, match="joint_error"):
+        compute_rewards(RewardCfg(joint_error="max"), robot, ref, action, prev, forces)
 
 
 def test_rewards_invariant_to_drift():

@@ -12,9 +12,14 @@
 
 Gaps in the table and the choices made here:
 
-- ``||.||^2`` over many joints: the joint error p_j is one vector of all joint angle errors, so its
-  squared Euclidean norm is the sum over joints, as written (likewise joint velocities and the
-  action rate, which is IsaacLab's ``action_rate_l2``).
+- ``||.||^2`` over many joints: the mean over joints of the squared error (``joint_error="mean"``,
+  default), as in the humanoidverse trackers (ASAP, KungfuBot, HoloMotion, the paper's baselines)
+  whose five tracking terms the table lists by the same names. Read as a sum over the 29 joints,
+  the table's scales would leave those terms dead: at 1 rad/s RMS joint-velocity error (good
+  tracking of mocap) exp(-29/5) = 0.003, and at the 0.2 rad RMS joint error of an untrained policy
+  exp(-1.16/0.1) ~ 1e-5, so an early policy would get no tracking signal at all (measured: 0.5% of
+  the joint terms' weight in a 20-minute run). ``joint_error="sum"`` keeps that literal reading.
+  The action rate is a sum over joints either way (IsaacLab's ``action_rate_l2``).
 - ``||.||^2`` over many bodies: the mean over bodies of the per-body squared error norm, as in
   BeyondMimic, the paper's closest baseline, whose body terms have this form. A sum over B bodies
   would make the scale (0.1^2 for positions) depend on how many bodies are tracked and, with the
@@ -58,6 +63,8 @@ class RewardCfg:
     undesired_contacts_weight: float = -1.0
     contact_force_threshold: float = 1.0
     """Newtons: a contact counts when the force norm exceeds it (table: I(F_c > 1.0))."""
+    joint_error: str = "mean"
+    """How ||p_j||^2 and ||v_j||^2 reduce over joints: "mean" or "sum" (module docstring)."""
     scale_by_dt: bool = True
     """Multiply each weighted term by ``dt``, as IsaacLab's reward manager does."""
     dt: float = 0.02
@@ -105,8 +112,17 @@ class TrackingState:
 
 
 def _sq_sum(err: torch.Tensor) -> torch.Tensor:
-    """||e||^2 of a joint-space vector (N, J): sum over joints (module docstring)."""
+    """Sum of squares over the last axis, (N, J) -> (N,)."""
     return err.square().sum(dim=-1)
+
+
+def _sq_joint(err: torch.Tensor, reduction: str) -> torch.Tensor:
+    """||e||^2 of a joint-space error (N, J) -> (N,), reduced over joints (module docstring)."""
+    if reduction == "mean":
+        return err.square().mean(dim=-1)
+    if reduction == "sum":
+        return _sq_sum(err)
+    raise ValueError(f"rewards.joint_error must be 'mean' or 'sum', got {reduction!r}")
 
 
 def _sq_body_mean(err: torch.Tensor) -> torch.Tensor:
@@ -137,8 +153,8 @@ def compute_rewards(
     """
     # paper Table: reward terms (one line per row).
     raw = {
-        "joint_pos": torch.exp(-_sq_sum(robot.joint_pos - ref.joint_pos) / cfg.joint_pos_denom),
-        "joint_vel": torch.exp(-_sq_sum(robot.joint_vel - ref.joint_vel) / cfg.joint_vel_denom),
+        "joint_pos": torch.exp(-_sq_joint(robot.joint_pos - ref.joint_pos, cfg.joint_error) / cfg.joint_pos_denom),
+        "joint_vel": torch.exp(-_sq_joint(robot.joint_vel - ref.joint_vel, cfg.joint_error) / cfg.joint_vel_denom),
         "body_lin_vel": torch.exp(-_sq_body_mean(robot.body_lin_vel - ref.body_lin_vel) / cfg.body_lin_vel_denom),
         "body_ang_vel": torch.exp(-_sq_body_mean(robot.body_ang_vel - ref.body_ang_vel) / cfg.body_ang_vel_denom),
         "body_pos_rel": torch.exp(-_sq_body_mean(robot.body_pos - ref.body_pos) / cfg.body_pos_rel_denom),

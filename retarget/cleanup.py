@@ -1,10 +1,13 @@
-"""Post-IK cleanup of a clip: zero-phase low-pass, planted legs re-solved, joint ranges, joint
-speeds, floor.
+"""Post-IK cleanup of a clip: zero-phase low-pass, planted legs re-solved, root lowered where a
+stretched leg cannot reach, joint ranges, joint speeds, floor.
 
 Order matters: the filter first (it may overshoot a range or a speed by a little and moves planted
-feet by millimetres), then the planted legs are re-solved (retarget/replant.py), then ranges and
-speeds are enforced, and last the whole robot is lifted wherever a body would be below the floor. The lift is a smooth envelope that is never below the needed height:
-a running maximum over 2r+1 frames averaged over the same 2r+1 frames.
+feet by millimetres), then the planted legs are re-solved (retarget/replant.py); where a planted
+foot still hangs above its spot (a heel strike with the knee straight: the scaled human leg reaches
+further than the G1's), the root is lowered by that much and the legs re-solved once more; then
+ranges and speeds are enforced, and last the whole robot is lifted wherever a body would be below
+the floor. Lowering and lifting use the same smooth envelope, never below the needed height: a
+running maximum over 2r+1 frames averaged over the same 2r+1 frames.
 """
 
 from __future__ import annotations
@@ -26,7 +29,10 @@ from stubborn.retarget.targets import IKTargets
 class CleanupParams:
     cutoff_hz: float = 10.0  # low-pass cutoff; the filter is skipped when at or above Nyquist
     order: int = 2  # Butterworth order (applied forward and backward: zero phase, order 4 magnitude)
-    floor_window: float = 0.1  # s, half width r of the floor-lift envelope
+    floor_window: float = 0.1  # s, half width r of the floor-lift and root-lowering envelopes
+    reach_tolerance: float = 0.002  # m a planted foot may stay above its spot before the root is lowered
+    reach_passes: int = 2  # lower-and-resolve passes: a stretched leg that is also short horizontally
+    # gains less than the drop, so the remaining height is lowered again
 
 
 def lowpass(x: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:
@@ -67,17 +73,36 @@ def enforce_joint_limits(joint_pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
     return q
 
 
+def envelope(need: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:
+    """Smooth (T,) curve >= need (T,) >= 0: running max over 2r+1 frames, then their mean."""
+    r = max(1, int(round(params.floor_window * fps)))
+    smooth = uniform_filter1d(maximum_filter1d(need, 2 * r + 1, mode="nearest"), 2 * r + 1, mode="nearest")
+    return np.maximum(smooth, need)  # the envelope covers the need by construction; this guards rounding
+
+
 def lift_off_floor(qpos: np.ndarray, scanner: CollisionScanner, fps: float, params: CleanupParams) -> tuple[np.ndarray, np.ndarray]:
     """Raise the root wherever a body is below the floor; returns (qpos, lift (T,) m)."""
     depth = scanner(qpos).floor_depth
     if not depth.any():
         return qpos, depth
-    r = max(1, int(round(params.floor_window * fps)))
-    lift = uniform_filter1d(maximum_filter1d(depth, 2 * r + 1, mode="nearest"), 2 * r + 1, mode="nearest")
-    lift = np.maximum(lift, depth)  # the envelope covers the need by construction; this guards rounding
+    lift = envelope(depth, fps, params)
     out = qpos.copy()
     out[:, 2] += lift
     return out, lift
+
+
+def lower_to_reach(qpos: np.ndarray, targets: IKTargets, replant: LegReplanter, fps: float, params: CleanupParams,
+                   blend_frames: int) -> np.ndarray:
+    """Lower the root where a planted foot cannot reach its spot, then re-solve the planted legs."""
+    out = qpos
+    for _ in range(params.reach_passes):
+        short = np.maximum(replant.unreached_height(out, targets) - params.reach_tolerance, 0.0)
+        if not short.any():
+            break
+        out = out.copy()
+        out[:, 2] -= envelope(short, fps, params)
+        out = replant(out, targets, blend_frames)
+    return out
 
 
 def cleanup(qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, scanner: CollisionScanner,
@@ -85,6 +110,7 @@ def cleanup(qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, scanner:
     """Filtered, replanted, limited, floor-free qpos (T, nq) and the floor lift applied (T,) m."""
     model = robot.model
     out = replant(smooth_qpos(qpos, fps, params), targets, blend_frames)
+    out = lower_to_reach(out, targets, replant, fps, params, blend_frames)
     adr = robot.joint_qpos
     jnt = [model.joint(n).id for n in robot.cfg.joint_names]
     out[:, adr] = enforce_joint_limits(out[:, adr], model.jnt_range[jnt, 0], model.jnt_range[jnt, 1],

@@ -60,6 +60,22 @@ class LegReplanter:
             )
         self._w = np.array([1.0, 1.0, 1.0, ORIENTATION_WEIGHT, ORIENTATION_WEIGHT, ORIENTATION_WEIGHT])
 
+    def _goals(self, targets: IKTargets, sel: np.ndarray, active: dict[str, np.ndarray]) -> dict:
+        """Per foot, at frames ``sel``: the held sole point in the foot frame (the body origin
+        outside contact) (n, 3), its target (n, 3) world, the foot's target orientation (n, 4) and
+        the frames to solve (n,) bool."""
+        goals = {}
+        for foot in self.legs:
+            sole = self.robot.soles[foot]
+            state = targets.anchor_state[foot][sel]
+            local = np.zeros((sel.size, 3))
+            for st, name in ANCHOR.items():
+                local[state == st] = sole.anchors[name]
+            k = targets.bodies.index(sole.body)
+            tq = targets.quat[sel, k]
+            goals[foot] = (local, targets.pos[sel, k] + Q.rotate(tq, local), tq, active[foot][sel])
+        return goals
+
     def __call__(self, qpos: np.ndarray, targets: IKTargets, blend_frames: int) -> np.ndarray:
         """qpos (T, nq) with each planted foot's leg re-solved; other joints and the root unchanged."""
         adr = self.robot.joint_qpos
@@ -71,17 +87,7 @@ class LegReplanter:
         root_pos, root_quat = qpos[sel, :3], qpos[sel, 3:7]
         joints = qpos[sel][:, adr]
         solved = joints.copy()
-        goals = {}
-        for foot, leg in self.legs.items():
-            # Held sole point per frame, in the foot frame (the body origin outside contact).
-            sole = self.robot.soles[foot]
-            state = targets.anchor_state[foot][sel]
-            local = np.zeros((sel.size, 3))
-            for st, name in ANCHOR.items():
-                local[state == st] = sole.anchors[name]
-            k = targets.bodies.index(sole.body)
-            tq = targets.quat[sel, k]
-            goals[foot] = (local, targets.pos[sel, k] + Q.rotate(tq, local), tq, weight[foot][sel] > 0)
+        goals = self._goals(targets, sel, {foot: w > 0 for foot, w in weight.items()})
         for _ in range(ITERATIONS):
             pos, quat = self.fk(root_pos, root_quat, solved)
             for foot, leg in self.legs.items():
@@ -101,6 +107,22 @@ class LegReplanter:
             delta = (solved[:, leg.cols] - joints[:, leg.cols]) * weight[foot][sel, None]
             out[sel[:, None], adr[leg.cols]] += delta
         return out
+
+    def unreached_height(self, qpos: np.ndarray, targets: IKTargets) -> np.ndarray:
+        """(T,) m: on each contact frame, how far the held sole point of a planted foot stays above
+        its target (the larger of the two feet; 0 off contact). It is left where the leg is at
+        full stretch, typically the first frame of a heel strike with the knee straight."""
+        contact = {foot: targets.contact[foot] for foot in self.legs}
+        sel = np.flatnonzero(np.logical_or.reduce(list(contact.values())))
+        out = np.zeros(len(qpos))
+        if sel.size == 0:
+            return out
+        pos, quat = self.fk(qpos[sel, :3], qpos[sel, 3:7], qpos[sel][:, self.robot.joint_qpos])
+        for foot, (local, goal_point, _, active) in self._goals(targets, sel, contact).items():
+            body = self.legs[foot].body
+            height = pos[:, body, 2] + Q.rotate(quat[:, body], local)[:, 2] - goal_point[:, 2]
+            out[sel] = np.maximum(out[sel], np.where(active, height, 0.0))
+        return np.maximum(out, 0.0)
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from stubborn.retarget.batch import ClipJob, retarget_jobs
 from stubborn.retarget.bodymap import load_body_map
 from stubborn.retarget.bvh import format_bvh, to_human_motion, write_clip
 from stubborn.retarget.calibration import calibrated_offsets
+from stubborn.retarget.cleanup import CleanupParams
 from stubborn.retarget.pipeline import RetargetConfig, Retargeter, decimate
 from stubborn.retarget.robot_model import robot_geometry
 from stubborn.retarget.scaling import chain_scales
@@ -161,6 +162,18 @@ def test_walk_quality_meets_the_targets(walk_human, retargeter):
     assert q["joint_speed_ratio_max"] <= 1.0
     assert q["keypoint_err_mean_mm"] < 40.0
     assert 30 < q["contact_pct"] <= 100
+
+
+def test_root_lowered_where_a_straight_leg_cannot_reach_its_heel_strike():
+    # seed 1 lands a heel with the knee straight at frame 4: without lowering the root that
+    # heel hangs 8.5 mm above the floor
+    human = to_human_motion(make_varied_clip(5.0, 30.0, seed=1), name="reach")
+    unlowered = Retargeter(RetargetConfig(cleanup=CleanupParams(reach_passes=0))).retarget(human)[0].quality
+    lowered = Retargeter().retarget(human)[0].quality
+    assert unlowered["foot_float_max_mm"] > 6.0
+    assert lowered["foot_float_max_mm"] < 4.0
+    assert lowered["floor_penetration_max_mm"] < 1e-6
+    assert lowered["foot_slide_mean_cm_s"] <= unlowered["foot_slide_mean_cm_s"]
 
 
 def test_fast_upper_body_keeps_hands_out_of_the_torso(retargeter):

@@ -109,6 +109,8 @@ def test_config_overrides_round_trip():
         apply_overrides(TrainCfg(), ["env.nope=1"])
     with pytest.raises(ValueError, match="expected true/false"):
         apply_overrides(TrainCfg(), ["env.push.enabled=3"])
+    with pytest.raises(ValueError, match="joint_error"):
+        apply_overrides(TrainCfg(), ["env.rewards.joint_error=max"]).validate()
 
 
 def test_cli_refuses_bad_input(lib, tmp_path):

@@ -64,6 +64,10 @@ def test_cli_trains_two_iterations_then_resumes(lib, tmp_path):
 def test_resume_restores_sampler_weights_and_refuses_other_library(lib, tmp_path):
     cfg = tiny_cfg(lib, tmp_path / "a", max_iterations=1)
     runner = train(cfg)
+    # every optimizer step's learning rate of the update is kept (5 epochs x 4 mini-batches)
+    lrs = runner.update_learning_rates
+    assert len(lrs) == 5 * 4 and all(1e-5 <= lr <= 1e-2 for lr in lrs)
+    assert lrs[-1] == runner.alg.learning_rate
     saved = load_checkpoint(tmp_path / "a" / "model_1.pt")
     torch.testing.assert_close(saved["sampler"]["weights"], runner.env.sampler.weights)
 

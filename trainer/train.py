@@ -80,6 +80,25 @@ class StubbornRunner(OnPolicyRunner):
         """Returns and lengths of the last 100 finished episodes."""
         self.episode_reward = torch.zeros(env.num_envs, device=self.device)
         self.episode_length = torch.zeros(env.num_envs, device=self.device)
+        self._record_learning_rates()
+
+    def _record_learning_rates(self) -> None:
+        """Keep the learning rate of every optimizer step of an update.
+
+        rsl-rl's adaptive schedule changes the rate before each mini-batch (x1.5 while the KL to
+        the pre-update policy is below desired_kl / 2, /1.5 above 2 desired_kl). That KL grows over
+        the update's epochs, so the rate typically climbs and then falls back to its floor (1e-5)
+        by the last mini-batch: the last value alone, which rsl-rl reports, says little.
+        """
+        self.update_learning_rates: list[float] = []
+        optimizer = self.alg.optimizer
+        step = optimizer.step
+
+        def step_and_record(*args, **kwargs):
+            self.update_learning_rates.append(optimizer.param_groups[0]["lr"])
+            return step(*args, **kwargs)
+
+        optimizer.step = step_and_record
 
     # ------------------------------------------------------------------------------- training
     def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
@@ -130,6 +149,7 @@ class StubbornRunner(OnPolicyRunner):
                     t_collect = time.perf_counter()
                     alg.compute_returns(obs)
                 torch.set_num_threads(update_threads)
+                self.update_learning_rates.clear()
                 loss = alg.update()
                 t_end = time.perf_counter()
                 self.current_learning_iteration = it + 1
@@ -163,6 +183,8 @@ class StubbornRunner(OnPolicyRunner):
         std = float(self.alg.get_policy().output_std.mean().detach())
         mean_reward = statistics.mean(self.reward_buffer) if self.reward_buffer else float("nan")
         mean_length = statistics.mean(self.length_buffer) if self.length_buffer else float("nan")
+        lrs = self.update_learning_rates or [self.alg.learning_rate]
+        lr_mean = statistics.geometric_mean(lrs)
         if self.writer is not None:
             w = self.writer
             for key, value in means.items():
@@ -170,6 +192,8 @@ class StubbornRunner(OnPolicyRunner):
             for key, value in loss.items():
                 w.add_scalar(f"loss/{key}", value, it)
             w.add_scalar("loss/learning_rate", self.alg.learning_rate, it)
+            w.add_scalar("loss/learning_rate_mean", lr_mean, it)
+            w.add_scalar("loss/learning_rate_max", max(lrs), it)
             w.add_scalar("policy/mean_std", std, it)
             w.add_scalar("perf/env_steps_per_s", n_steps / collect_s, it)
             w.add_scalar("perf/env_step_time_s", env_s, it)
@@ -190,7 +214,7 @@ class StubbornRunner(OnPolicyRunner):
             f"reward {mean_reward:.3f}  ep len {mean_length:.0f}  "
             f"e_kp {means.get('tracking/keypoint_error', float('nan')):.3f} m  "
             f"PT/1k {means.get('termination/pt_per_1000_steps', 0.0):.2f}  "
-            f"AdpS H {entropy:.3f}  lr {self.alg.learning_rate:.1e}  std {std:.2f}",
+            f"AdpS H {entropy:.3f}  lr {lr_mean:.1e} (max {max(lrs):.0e})  std {std:.2f}",
             highlight=False, soft_wrap=True,
         )
 

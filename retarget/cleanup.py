@@ -4,7 +4,9 @@ stretched leg cannot reach, joint ranges, joint speeds, floor.
 Order matters: the filter first (it may overshoot a range or a speed by a little and moves planted
 feet by millimetres), then the planted legs are re-solved (retarget/replant.py); where a planted
 foot still hangs above its spot (a heel strike with the knee straight: the scaled human leg reaches
-further than the G1's), the root is lowered by that much and the legs re-solved once more; then
+further than the G1's) by more than a tolerance, the root is lowered by the excess and the legs
+re-solved, in up to `reach_passes` passes (a stretched leg that is also short horizontally gains
+less height than the drop, so what remains is lowered again); then
 ranges and speeds are enforced, and last the whole robot is lifted wherever a body would be below
 the floor. Lowering and lifting use the same smooth envelope, never below the needed height: a
 running maximum over 2r+1 frames averaged over the same 2r+1 frames.
@@ -31,8 +33,7 @@ class CleanupParams:
     order: int = 2  # Butterworth order (applied forward and backward: zero phase, order 4 magnitude)
     floor_window: float = 0.1  # s, half width r of the floor-lift and root-lowering envelopes
     reach_tolerance: float = 0.002  # m a planted foot may stay above its spot before the root is lowered
-    reach_passes: int = 2  # lower-and-resolve passes: a stretched leg that is also short horizontally
-    # gains less than the drop, so the remaining height is lowered again
+    reach_passes: int = 2  # lower-and-re-solve passes (0: never lower the root)
 
 
 def lowpass(x: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:

@@ -103,7 +103,7 @@ class Retargeter:
         blend = blend_frames(self.config.contact, human.fps)
         qpos, lift = cleanup(qpos, targets, self.robot, self.scanner, self.replant, human.fps, self.config.cleanup, blend)
         t3 = time.perf_counter()
-        quality = quality_report(qpos, targets, self.robot, self.scanner, human.fps, lift)
+        quality = quality_report(qpos, targets, self.robot, self.scanner, human.fps, lift, fk=self.replant.fk)
         t4 = time.perf_counter()
         times.update(targets=t1 - t0, ik=t2 - t1, cleanup=t3 - t2, quality=t4 - t3)
         traj = RobotTrajectory(

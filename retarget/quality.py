@@ -20,10 +20,10 @@ All figures are computed on the final trajectory at the source rate:
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 
 from stubborn.motionlib import quat as Q
+from stubborn.motionlib.model import BatchedFK
 from stubborn.retarget import contacts as C
 from stubborn.retarget.collisions import CollisionScanner
 from stubborn.retarget.robot_model import RobotGeometry
@@ -31,26 +31,22 @@ from stubborn.retarget.targets import IKTargets
 
 
 def quality_report(
-    qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, scanner: CollisionScanner, fps: float, lift: np.ndarray
+    qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, scanner: CollisionScanner, fps: float, lift: np.ndarray,
+    fk: BatchedFK | None = None,
 ) -> dict[str, float]:
+    """The report for qpos (T, nq) at fps; ``fk`` a BatchedFK of robot.model to reuse (building one
+    costs ~0.1 s, more than the report itself)."""
     model = robot.model
-    data = mujoco.MjData(model)
     T = len(qpos)
-    body_ids = [model.body(b).id for b in targets.bodies]
-    feet = {foot: model.body(robot.soles[foot].body).id for foot in robot.soles}
+    # all frames at once; BatchedFK's body index is MuJoCo's body id - 1 (no world body)
+    fk = fk or BatchedFK(model, robot.cfg)
+    pos, quat = fk(qpos[:, :3], qpos[:, 3:7], qpos[:, robot.joint_qpos])
+    body_ids = [model.body(b).id - 1 for b in targets.bodies]
+    feet = {foot: model.body(robot.soles[foot].body).id - 1 for foot in robot.soles}
     tracked = targets.position_weight[0] > 0
-    body_pos = np.empty((T, len(body_ids), 3))
-    body_quat = np.empty((T, len(body_ids), 4))
-    foot_pos = {f: np.empty((T, 3)) for f in feet}
-    foot_quat = {f: np.empty((T, 4)) for f in feet}
-    for t in range(T):
-        data.qpos[:] = qpos[t]
-        mujoco.mj_kinematics(model, data)
-        body_pos[t] = data.xpos[body_ids]
-        body_quat[t] = data.xquat[body_ids]
-        for f, b in feet.items():
-            foot_pos[f][t] = data.xpos[b]
-            foot_quat[f][t] = data.xquat[b]
+    body_pos, body_quat = pos[:, body_ids], quat[:, body_ids]
+    foot_pos = {f: pos[:, b] for f, b in feet.items()}
+    foot_quat = {f: quat[:, b] for f, b in feet.items()}
     points = body_pos + Q.rotate(body_quat, np.broadcast_to(targets.local_points, body_pos.shape))
     err = np.linalg.norm(points - targets.keypoints, axis=-1)[:, tracked]
 

@@ -26,6 +26,8 @@ def train(
                                           "options given here override its configuration"),
     no_pt: bool = typer.Option(False, "--no-pt", help="Hard termination instead of probabilistic "
                                "(the paper's w/o PT ablation)"),
+    hard_warmup: Optional[int] = typer.Option(None, "--hard-warmup", help="Hard termination for the first "
+                                              "N iterations, PT after (not in the paper; default 0)"),
     no_adaptive_sampling: bool = typer.Option(False, "--no-adaptive-sampling", help="Uniform start "
                                               "frames (the paper's w/o AdpS ablation)"),
     no_domain_rand: bool = typer.Option(False, "--no-domain-rand", help="Nominal physics, no action delay"),
@@ -68,14 +70,17 @@ def train(
         "runner.save_interval": save_interval,
         "runner.max_minutes": max_minutes,
         "env.termination.probabilistic": False if no_pt else None,
+        "env.termination.hard_warmup_iterations": hard_warmup,
         "env.sampling.enabled": False if no_adaptive_sampling else None,
         "env.domain_rand.enabled": False if no_domain_rand else None,
         "env.push.enabled": False if no_push else None,
     }
     sets = [f"{k}={_yaml(v)}" for k, v in given.items() if v is not None]
     cfg = apply_overrides(cfg, sets + list(overrides or []))
-    console.print(f"training on {cfg.motions}: {cfg.env.num_envs} envs, PT "
-                  f"{'on' if cfg.env.termination.probabilistic else 'off (hard termination)'}, AdpS "
+    term = cfg.env.termination
+    pt = "off (hard termination)" if not term.probabilistic else (
+        f"on after {term.hard_warmup_iterations} iterations of hard termination" if term.hard_warmup_iterations else "on")
+    console.print(f"training on {cfg.motions}: {cfg.env.num_envs} envs, PT {pt}, AdpS "
                   f"{'on' if cfg.env.sampling.enabled else 'off'}, outputs in {cfg.run_dir}")
     run_training(cfg, resume=resume)
 

@@ -83,6 +83,24 @@ def test_resume_restores_sampler_weights_and_refuses_other_library(lib, tmp_path
         stranger.load(tmp_path / "a" / "model_1.pt")
 
 
+def test_hard_warmup_switches_to_pt_after_its_iterations(lib, tmp_path, monkeypatch):
+    cfg = tiny_cfg(lib, tmp_path, max_iterations=3, save_interval=100)
+    cfg.env.termination.hard_warmup_iterations = 2
+    from stubborn.trainer import env as env_module
+
+    rules = []
+    real_step = env_module.TrackingEnv.step
+
+    def recording(self, actions):
+        rules.append(self.termination.probabilistic)
+        return real_step(self, actions)
+
+    monkeypatch.setattr(env_module.TrackingEnv, "step", recording)
+    train(cfg)
+    assert rules == [False] * 24 + [True] * 12  # 12 steps per iteration
+    assert load_checkpoint(tmp_path / "model_3.pt")["config"]["env"]["termination"]["hard_warmup_iterations"] == 2
+
+
 def test_ctrl_c_saves_a_checkpoint_and_returns(lib, tmp_path, monkeypatch):
     cfg = tiny_cfg(lib, tmp_path, max_iterations=5, save_interval=100)
     from stubborn.trainer import env as env_module

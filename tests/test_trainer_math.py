@@ -15,7 +15,7 @@ from stubborn.trainer.sampling import (
     EpisodeErrorTracker,
     keypoint_error,
 )
-from stubborn.trainer.termination import TerminationCfg, probabilistic_termination
+from stubborn.trainer.termination import TerminationCfg, probabilistic_termination, termination_at
 from stubborn.trainer.torch_math import (
     projected_gravity,
     quat_conj,
@@ -234,6 +234,15 @@ def test_pt_reproducible_with_seed():
     c = probabilistic_termination(cfg, **inputs, generator=gen(8)).terminated
     assert torch.equal(a, b) and not torch.equal(a, c)
     assert abs(a.float().mean().item() - 0.3) < 0.05
+
+
+def test_hard_warmup_then_pt():
+    cfg = TerminationCfg(hard_warmup_iterations=3)
+    assert [termination_at(cfg, it).probabilistic for it in range(5)] == [False, False, False, True, True]
+    inputs = root_inputs(100, dz=0.5)  # all unstable: hard termination ends every episode at once
+    assert probabilistic_termination(termination_at(cfg, 0), **inputs).terminated.all()
+    assert termination_at(TerminationCfg(), 0) == TerminationCfg()  # the paper: PT from the start
+    assert not termination_at(TerminationCfg(probabilistic=False, hard_warmup_iterations=3), 9).probabilistic
 
 
 # ---------------------------------------------------------------- adaptive sampling (Eqs. (4)-(6))

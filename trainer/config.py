@@ -201,6 +201,8 @@ class TrainCfg:
             lo, hi = getattr(env.domain_rand, name)
             if not lo <= hi:
                 raise ValueError(f"env.domain_rand.{name}: low {lo} > high {hi}")
+        if env.termination.hard_warmup_iterations < 0:
+            raise ValueError("env.termination.hard_warmup_iterations must be >= 0")
         if env.rewards.joint_error not in ("mean", "sum"):
             raise ValueError(f"env.rewards.joint_error must be 'mean' or 'sum', got {env.rewards.joint_error!r}")
         if env.termination.p_term < 0 or env.termination.p_term > 1 or not math.isfinite(env.termination.p_term):

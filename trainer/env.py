@@ -128,6 +128,8 @@ class TrackingEnv(VecEnv):
         self.num_envs = N = cfg.num_envs
         self.num_actions = J = robot.num_joints
         self.max_episode_length = cfg.episode_length
+        self.termination = cfg.termination
+        """The termination rule applied; the runner switches it during a hard-termination warm-up."""
         self.decimation = robot.decimation
         self.step_dt = robot.policy_dt
         self.gen = torch.Generator(device=self.device).manual_seed(seed)
@@ -249,7 +251,7 @@ class TrackingEnv(VecEnv):
         rewards = compute_rewards(self.cfg.rewards, robot, ref.tracking, self.actions, self.prev_actions,
                                   contacts)
         # paper Eqs. (1)-(2): PT on the root height and orientation errors, world frame.
-        term = probabilistic_termination(self.cfg.termination, ref.root_pos[:, 2], q[:, 2], ref.root_quat,
+        term = probabilistic_termination(self.termination, ref.root_pos[:, 2], q[:, 2], ref.root_quat,
                                          q[:, 3:7], generator=self.gen)
         return robot, ref, rewards, term
 

@@ -168,6 +168,7 @@ def eval_env_cfg(cfg: EnvCfg, num_envs: int, threads: int | None = None) -> EnvC
     cfg.push.enabled = False
     cfg.termination.probabilistic = True
     cfg.termination.p_term = 0.0  # unstable states are still flagged, none ends an episode
+    cfg.termination.hard_warmup_iterations = 0
     cfg.reset = ResetCfg(**{f.name: 0.0 for f in dataclasses.fields(ResetCfg)})
     return cfg
 

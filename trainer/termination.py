@@ -12,6 +12,7 @@ reference clip are time-outs (truncations, ``extras["time_outs"]``) and are hand
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -33,6 +34,13 @@ class TerminationCfg:
     """Root orientation error threshold theta_quat, rad."""
     probabilistic: bool = True
     """False gives hard termination (the paper's "w/o PT" ablation): done as soon as unstable."""
+    hard_warmup_iterations: int = 0
+    """PPO iterations of hard termination before PT takes over (with ``probabilistic``). Not in the
+    paper, which applies PT from the start (0, the default). On a small budget PT from scratch is
+    slow: an untrained policy falls within a second and then spends up to the clip's end lying
+    down, so most samples are of fallen states (bundled sample walk, 256 envs, 20 CPU minutes: PT
+    from the start still falls in eval, hard termination tracks the walk). Warming up with hard
+    termination first learns to track, then PT adds the recovery states."""
 
 
 class TerminationOut(NamedTuple):
@@ -44,6 +52,13 @@ class TerminationOut(NamedTuple):
     """(N,) signed root height error e^p_{root,z} = z_ref - z, metres (paper Eq. (1))."""
     err_quat: torch.Tensor
     """(N,) root orientation error e^q_root in [0, pi], rad (paper Eq. (1))."""
+
+
+def termination_at(cfg: TerminationCfg, iteration: int) -> TerminationCfg:
+    """The rule in force at a (0-based) PPO iteration: hard during the warm-up, ``cfg`` after."""
+    if cfg.probabilistic and iteration < cfg.hard_warmup_iterations:
+        return dataclasses.replace(cfg, probabilistic=False)
+    return cfg
 
 
 def probabilistic_termination(

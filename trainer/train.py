@@ -35,6 +35,7 @@ from stubborn.cli.common import console
 
 from .config import TrainCfg, dump_yaml, from_dict, to_dict
 from .env import TrackingEnv
+from .termination import termination_at
 
 CHECKPOINT_VERSION = 1
 
@@ -120,6 +121,7 @@ class StubbornRunner(OnPolicyRunner):
         update_threads = torch.get_num_threads()
         try:
             for it in range(start_it, total_it):
+                env.termination = termination_at(self.train_cfg.env.termination, it)
                 # Collection works on small tensors: torch's intra-op threads would only spin
                 # against the physics threads (measured: env.step 25% slower with 2 of them).
                 torch.set_num_threads(1)

@@ -4,9 +4,10 @@ stretched leg cannot reach, joint ranges, joint speeds, floor.
 Order matters: the filter first (it may overshoot a range or a speed by a little and moves planted
 feet by millimetres), then the planted legs are re-solved (retarget/replant.py); where a planted
 foot still hangs above its spot (a heel strike with the knee straight: the scaled human leg reaches
-further than the G1's) by more than a tolerance, the root is lowered by the excess and the legs
-re-solved, in up to `reach_passes` passes (a stretched leg that is also short horizontally gains
-less height than the drop, so what remains is lowered again); then
+further than the G1's) by more than a tolerance, the root is lowered by the excess, less wherever
+that would put a body below the floor, and the legs re-solved, in up to `reach_passes` passes (a
+stretched leg that is also short horizontally gains less height than the drop, so what remains is
+lowered again); then
 ranges and speeds are enforced, and last the whole robot is lifted wherever a body would be below
 the floor. Lowering and lifting use the same smooth envelope, never below the needed height: a
 running maximum over 2r+1 frames averaged over the same 2r+1 frames.
@@ -32,8 +33,8 @@ class CleanupParams:
     cutoff_hz: float = 10.0  # low-pass cutoff; the filter is skipped when at or above Nyquist
     order: int = 2  # Butterworth order (applied forward and backward: zero phase, order 4 magnitude)
     floor_window: float = 0.1  # s, half width r of the floor-lift and root-lowering envelopes
-    reach_tolerance: float = 0.002  # m a planted foot may stay above its spot before the root is lowered
-    reach_passes: int = 2  # lower-and-re-solve passes (0: never lower the root)
+    reach_tolerance: float = 0.0005  # m a planted foot may stay above its spot before the root is lowered
+    reach_passes: int = 3  # lower-and-re-solve passes (0: never lower the root)
 
 
 def lowpass(x: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:
@@ -92,17 +93,32 @@ def lift_off_floor(qpos: np.ndarray, scanner: CollisionScanner, fps: float, para
     return out, lift
 
 
-def lower_to_reach(qpos: np.ndarray, targets: IKTargets, replant: LegReplanter, fps: float, params: CleanupParams,
-                   blend_frames: int) -> np.ndarray:
-    """Lower the root where a planted foot cannot reach its spot, then re-solve the planted legs."""
+def lower_to_reach(qpos: np.ndarray, targets: IKTargets, replant: LegReplanter, scanner: CollisionScanner, fps: float,
+                   params: CleanupParams, blend_frames: int) -> np.ndarray:
+    """Lower the root where a planted foot cannot reach its spot, then re-solve the planted legs.
+
+    Where lowering would push a body (a swinging foot, the planted foot's other sole spheres) into
+    the floor, the drop is reduced by that depth again, so the final floor lift has nothing to undo.
+    """
+    def lowered(drop: np.ndarray) -> np.ndarray:
+        out = qpos.copy()
+        out[:, 2] -= drop
+        return replant(out, targets, blend_frames)
+
+    drop = np.zeros(len(qpos))
     out = qpos
     for _ in range(params.reach_passes):
         short = np.maximum(replant.unreached_height(out, targets) - params.reach_tolerance, 0.0)
         if not short.any():
             break
-        out = out.copy()
-        out[:, 2] -= envelope(short, fps, params)
-        out = replant(out, targets, blend_frames)
+        drop = drop + envelope(short, fps, params)
+        out = lowered(drop)
+        depth = np.zeros(len(out))
+        moved = drop > 0
+        depth[moved] = scanner(out[moved]).floor_depth
+        if depth.any():
+            drop = np.maximum(drop - envelope(depth, fps, params), 0.0)
+            out = lowered(drop)
     return out
 
 
@@ -111,7 +127,7 @@ def cleanup(qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, scanner:
     """Filtered, replanted, limited, floor-free qpos (T, nq) and the floor lift applied (T,) m."""
     model = robot.model
     out = replant(smooth_qpos(qpos, fps, params), targets, blend_frames)
-    out = lower_to_reach(out, targets, replant, fps, params, blend_frames)
+    out = lower_to_reach(out, targets, replant, scanner, fps, params, blend_frames)
     adr = robot.joint_qpos
     jnt = [model.joint(n).id for n in robot.cfg.joint_names]
     out[:, adr] = enforce_joint_limits(out[:, adr], model.jnt_range[jnt, 0], model.jnt_range[jnt, 1],

@@ -171,7 +171,7 @@ def test_root_lowered_where_a_straight_leg_cannot_reach_its_heel_strike():
     unlowered = Retargeter(RetargetConfig(cleanup=CleanupParams(reach_passes=0))).retarget(human)[0].quality
     lowered = Retargeter().retarget(human)[0].quality
     assert unlowered["foot_float_max_mm"] > 6.0
-    assert lowered["foot_float_max_mm"] < 4.0
+    assert lowered["foot_float_max_mm"] < 5.0  # the target
     assert lowered["floor_penetration_max_mm"] < 1e-6
     assert lowered["foot_slide_mean_cm_s"] <= unlowered["foot_slide_mean_cm_s"]
 

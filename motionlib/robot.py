@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import sysconfig
 import tomllib
 from dataclasses import dataclass
-from importlib import resources
+from importlib import metadata, resources
 from pathlib import Path
 
 import numpy as np
@@ -23,17 +22,24 @@ def data_path(name: str) -> Path:
 
 
 def example_robot_data_share() -> Path:
-    """example-robot-data ships files only (no Python module): they live under the cmeel prefix."""
-    candidates = [Path(sysconfig.get_paths()[k]) for k in ("purelib", "platlib")]
-    for base in candidates:
-        share = base / "cmeel.prefix" / "share" / "example-robot-data"
-        if share.is_dir():
-            return share
-    raise FileNotFoundError(
-        "example-robot-data is not installed (looked under "
-        + ", ".join(str(c / "cmeel.prefix/share") for c in candidates)
-        + "); run `pip install example-robot-data==6.0.0`"
-    )
+    """example-robot-data ships files only (no Python module): they live under the cmeel prefix.
+
+    Found through the installed distribution's metadata, so it works wherever pip put it (a venv,
+    user site, or a venv that sees the system site-packages).
+    """
+    try:
+        dist = metadata.distribution("example-robot-data")
+    except metadata.PackageNotFoundError:
+        raise FileNotFoundError(
+            "example-robot-data is not installed; run `pip install example-robot-data==6.0.0`"
+        ) from None
+    share = Path(str(dist.locate_file("cmeel.prefix/share/example-robot-data")))
+    if not share.is_dir():
+        raise FileNotFoundError(
+            f"example-robot-data is installed but {share} is missing; reinstall it with "
+            "`pip install --force-reinstall example-robot-data==6.0.0`"
+        )
+    return share
 
 
 @dataclass(frozen=True, eq=False)  # identity hash: cached per loaded file

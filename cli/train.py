@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
 from pathlib import Path
 from typing import Optional
 
@@ -40,6 +42,9 @@ def train(
                                                 "after this many minutes of this invocation"),
     save_interval: Optional[int] = typer.Option(None, "--save-interval", help="Iterations between "
                                                 "checkpoints (default 500)"),
+    actor_anchor_pos: bool = typer.Option(False, "--actor-anchor-pos", help="The actor also reads the "
+                                          "anchor position relative to the reference, with the world root "
+                                          "height (BeyondMimic's layout; needs a state estimator on the robot)"),
     overrides: Optional[list[str]] = typer.Option(None, "--set", help="Any configuration field, e.g. "
                                         "--set env.termination.p_term=0.01 (repeatable; see config.yaml)"),
 ) -> None:
@@ -74,6 +79,7 @@ def train(
         "env.sampling.enabled": False if no_adaptive_sampling else None,
         "env.domain_rand.enabled": False if no_domain_rand else None,
         "env.push.enabled": False if no_push else None,
+        "env.observations.anchor_pos.actor": True if actor_anchor_pos else None,
     }
     sets = [f"{k}={_yaml(v)}" for k, v in given.items() if v is not None]
     cfg = apply_overrides(cfg, sets + list(overrides or []))
@@ -82,7 +88,27 @@ def train(
         f"on after {term.hard_warmup_iterations} iterations of hard termination" if term.hard_warmup_iterations else "on")
     console.print(f"training on {cfg.motions}: {cfg.env.num_envs} envs, PT {pt}, AdpS "
                   f"{'on' if cfg.env.sampling.enabled else 'off'}, outputs in {cfg.run_dir}")
-    run_training(cfg, resume=resume)
+    with _progress_on_console():
+        run_training(cfg, resume=resume)
+
+
+class _ConsoleHandler(logging.Handler):
+    def emit(self, record: logging.LogRecord) -> None:
+        console.print(self.format(record), highlight=False, soft_wrap=True)
+
+
+@contextlib.contextmanager
+def _progress_on_console():
+    """The trainer reports through :mod:`logging`; show its INFO lines on the console."""
+    logger = logging.getLogger("stubborn.trainer")
+    handler, level = _ConsoleHandler(), logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
 
 
 def _yaml(value) -> str:

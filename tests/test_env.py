@@ -55,7 +55,7 @@ def libs(tmp_path_factory):
 def quiet_cfg(num_envs: int, **changes) -> EnvCfg:
     """No observation noise, no randomization, no pushes: deterministic physics for the checks."""
     cfg = EnvCfg(num_envs=num_envs)
-    cfg.obs_noise.enabled = False
+    cfg.observations.noise = False
     cfg.domain_rand.enabled = False
     cfg.push.enabled = False
     return dataclasses.replace(cfg, **changes)
@@ -192,9 +192,9 @@ def test_tracking_rewards_are_one_at_the_reference_state(libs):
     robot, ref, rewards, term = env.evaluate()
     dt = cfg.rewards.dt
     r = cfg.rewards
-    for key, weight in [("joint_pos", r.joint_pos_weight), ("joint_vel", r.joint_vel_weight),
-                        ("body_lin_vel", r.body_lin_vel_weight), ("body_ang_vel", r.body_ang_vel_weight),
-                        ("body_pos_rel", r.body_pos_rel_weight)]:
+    for key, weight in [("joint_pos", r.joint_pos.weight), ("joint_vel", r.joint_vel.weight),
+                        ("body_lin_vel", r.body_lin_vel.weight), ("body_ang_vel", r.body_ang_vel.weight),
+                        ("body_pos_rel", r.body_pos_rel.weight)]:
         torch.testing.assert_close(rewards[key], torch.full((6,), weight * dt), atol=1e-5, rtol=0)
     assert float(rewards["action_rate"].abs().max()) == 0.0
     assert float(rewards["undesired_contacts"].abs().max()) == 0.0
@@ -261,3 +261,117 @@ def test_reset_orientation_noise_is_zyx_euler():
     axis = lambda i, a: torch.cat([torch.cos(a / 2)[:, None], torch.eye(3, dtype=a.dtype)[i] * torch.sin(a / 2)[:, None]], 1)  # noqa: E731
     expected = quat_mul(axis(2, rpy[:, 2]), quat_mul(axis(1, rpy[:, 1]), axis(0, rpy[:, 0])))
     torch.testing.assert_close(_quat_from_rpy(rpy), expected)
+
+
+# -------------------------------------------------------------------------------- observations
+
+
+def expected_terms(env: TrackingEnv) -> dict[str, torch.Tensor]:
+    """Every observation term computed from its definition with rotation matrices, independently of
+    trainer.observations (yaw-aligned frames of the paper Appendix)."""
+    from stubborn.trainer.torch_math import quat_to_matrix, yaw_from_quat
+
+    be, N = env.backend, env.num_envs
+    q, v = be.qpos, be.qvel
+    ref = env.reference(env.frame)
+
+    def rz(quat):
+        psi = yaw_from_quat(quat)
+        c, s, z, o = torch.cos(psi), torch.sin(psi), torch.zeros_like(psi), torch.ones_like(psi)
+        return torch.stack([c, -s, z, s, c, z, z, z, o], -1).view(-1, 3, 3)
+
+    def aligned(root_pos, root_quat, pos_w, quat_w):
+        yaw_t = rz(root_quat).transpose(1, 2)[:, None]
+        return (yaw_t @ (pos_w - root_pos[:, None])[..., None])[..., 0], yaw_t @ quat_to_matrix(quat_w)
+
+    p, R = aligned(q[:, :3], q[:, 3:7], be.body_pos_w, be.body_quat_w)
+    # the reference's world bodies: its yaw-aligned table rotated back by its own heading
+    p_ref, R_ref = ref.tracking.body_pos, quat_to_matrix(ref.tracking.body_quat)
+    a = env.anchor
+    rel = p_ref[:, a] - p[:, a]
+    rel[:, 2] += ref.root_pos[:, 2] - q[:, 2]
+    R_root = quat_to_matrix(q[:, 3:7])
+    rot6d = lambda m: torch.cat([m[..., :, 0], m[..., :, 1]], -1)  # noqa: E731
+    return {
+        "command": torch.cat([ref.tracking.joint_pos, ref.tracking.joint_vel], 1),
+        "anchor_pos": (R[:, a].transpose(1, 2) @ rel[..., None])[..., 0],
+        "anchor_ori": rot6d(R[:, a].transpose(1, 2) @ R_ref[:, a]),
+        "base_ang_vel": v[:, 3:6],
+        "projected_gravity": -R_root[:, 2, :],
+        "joint_pos": q[:, 7:] - torch.as_tensor(ROBOT.default_joint_pos, dtype=torch.float32),
+        "joint_vel": v[:, 6:],
+        "actions": env.actions,
+        "body_pos": p.reshape(N, -1),
+        "body_ori": rot6d(R).reshape(N, -1),
+        "base_lin_vel": (R_root.transpose(1, 2) @ v[:, :3, None])[..., 0],
+        "contacts": (be.contact_forces.norm(dim=-1) > 1.0).float(),
+    }
+
+
+@pytest.mark.parametrize("actor_anchor_pos", [False, True])
+def test_every_named_observation_slice_holds_its_term(libs, actor_anchor_pos):
+    import dataclasses as dc
+
+    from stubborn.trainer.observations import ObservationsCfg
+
+    cfg = quiet_cfg(6)
+    cfg.observations.anchor_pos.actor = actor_anchor_pos
+    env = TrackingEnv(cfg, libs["base"], seed=0)
+    env.reset(torch.arange(6), start_frames=torch.tensor([0, 7, 20, 50, 85, 110]))
+    pos, quat, joints, lin, ang_b, jv = perturbed_state(env, torch.Generator().manual_seed(3))
+    env.backend.set_state(torch.arange(6), torch.cat([pos, quat, joints], 1), torch.cat([lin, ang_b, jv], 1))
+    for _ in range(3):  # some steps so that contact forces and actions are not all zero
+        env.step(0.3 * torch.randn(6, env.num_actions, generator=torch.Generator().manual_seed(4)))
+    robot, ref, _, _ = env.evaluate()
+    obs = env.compute_observations(robot, ref)
+    expected = expected_terms(env)
+    assert set(expected) == {f.name for f in dc.fields(ObservationsCfg) if "func" in f.metadata}
+    actor_names = [n for n, _ in env.obs_layout["actor"]]
+    assert ("anchor_pos" in actor_names) == actor_anchor_pos
+    assert {"body_pos", "base_lin_vel", "contacts"}.isdisjoint(actor_names)  # privileged: critic only
+    assert obs["actor"].shape[1] == (160 if actor_anchor_pos else 157)
+    assert [n for n, _ in env.obs_layout["critic"]] == list(expected) and obs["critic"].shape[1] == 319
+    assert float(expected["contacts"].sum()) > 0 and float(expected["actions"].abs().sum()) > 0
+    for group in ("actor", "critic"):
+        col = 0
+        for name, size in env.obs_layout[group]:
+            torch.testing.assert_close(obs[group][:, col:col + size], expected[name], atol=1e-5, rtol=1e-5,
+                                       msg=f"{group} columns {col}:{col + size} ({name})")
+            col += size
+        assert col == obs[group].shape[1]
+
+
+def test_actor_noise_follows_the_terms(libs):
+    """Each actor column gets exactly its term's U(-a, a); the critic none."""
+    cfg = quiet_cfg(64)
+    cfg.observations.noise = True
+    env = TrackingEnv(cfg, libs["base"], seed=0)
+    robot, ref, _, _ = env.evaluate()
+    clean = torch.cat([expected_terms(env)[n] for n, _ in env.obs_layout["actor"]], 1)
+    obs = env.compute_observations(robot, ref)
+    torch.testing.assert_close(obs["critic"], torch.cat([expected_terms(env)[n] for n, _ in
+                                                         env.obs_layout["critic"]], 1), atol=1e-5, rtol=1e-5)
+    dev = (obs["actor"] - clean).abs().amax(0)
+    col = 0
+    for name, size in env.obs_layout["actor"]:
+        a = getattr(cfg.observations, name).noise
+        assert float(dev[col:col + size].max()) <= a + 1e-5, name
+        if a > 0:
+            assert float(dev[col:col + size].min()) > 0.5 * a, name  # 64 draws reach near a
+        col += size
+
+
+def test_perfect_tracking_with_a_heading_offset_is_stable(libs):
+    """The robot in the reference state turned 120 degrees about its root: PT never flags it."""
+    cfg = quiet_cfg(5)
+    cfg.termination.p_term = 1.0
+    env = TrackingEnv(cfg, libs["base"], seed=0)
+    env.reset(torch.arange(5), start_frames=torch.tensor([0, 10, 40, 90, 120]))
+    ref = env.reference(env.frame)
+    turn = quat_from_yaw(torch.full((5,), math.radians(120.0)))
+    quat = quat_mul(turn, ref.root_quat)
+    qpos = torch.cat([ref.root_pos, quat, ref.tracking.joint_pos], 1)
+    env.backend.set_state(torch.arange(5), qpos, torch.zeros(5, 6 + env.num_actions))
+    robot, ref, rewards, term = env.evaluate()
+    assert not bool(term.unstable.any()) and float(term.err_quat.max()) < 1e-3
+    torch.testing.assert_close(robot.body_pos, ref.tracking.body_pos, atol=1e-5, rtol=0)

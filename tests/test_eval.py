@@ -20,9 +20,10 @@ from stubborn.cli.main import app
 from stubborn.trainer.backend import MujocoCpuBackend
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
-from stubborn.trainer.evaluate import Evaluator, PushTest, ghost_qpos, inference_policy, read_checkpoint
+from stubborn.trainer.checkpoint import inference_policy, load_checkpoint, read_checkpoint
+from stubborn.trainer.evaluate import Evaluator, PushTest, ghost_qpos
 from stubborn.trainer.torch_math import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse
-from stubborn.trainer.train import StubbornRunner, load_checkpoint
+from stubborn.trainer.train import StubbornRunner
 
 from test_env import ROBOT, write_library
 
@@ -213,7 +214,7 @@ def test_export_cli_writes_onnx_matching_the_torch_policy(ckpt, tmp_path):
     session = ort.InferenceSession(str(out))
     gen = torch.Generator().manual_seed(1)
     for batch in (1, 16):
-        obs = 2.0 * torch.randn(batch, 160, generator=gen)
+        obs = 2.0 * torch.randn(batch, sum(map(int, meta["observation_dims"].split(","))), generator=gen)
         with torch.inference_mode():
             expected = policy(TensorDict({"actor": obs}, batch_size=[batch])).numpy()
         got = session.run(["actions"], {"obs": obs.numpy()})[0]

@@ -1,4 +1,5 @@
-"""`stubborn train` end to end on a tiny library: iterations, checkpoints, resume, Ctrl-C, config."""
+"""`stubborn train` end to end on a tiny library: iterations, checkpoints, resume, Ctrl-C, config,
+the time budget, iteration callbacks, and checkpoints that move between devices."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ from typer.testing import CliRunner
 
 from stubborn.cli.main import app
 from stubborn.trainer.config import TrainCfg, apply_overrides, from_dict, to_dict
-from stubborn.trainer.train import CheckpointMismatch, StubbornRunner, load_checkpoint, train
+from stubborn.trainer.checkpoint import CheckpointMismatch, load_checkpoint
+from stubborn.trainer.train import StubbornRunner, train
 
 from test_env import write_library
 
@@ -46,6 +48,8 @@ def test_cli_trains_two_iterations_then_resumes(lib, tmp_path):
     first = load_checkpoint(run / "model_2.pt")
     assert first["iter"] == 2
     assert first["obs_layout"]["actor"][0] == ("command", 58)
+    assert "anchor_pos" not in dict(first["obs_layout"]["actor"])  # proprioceptive by default
+    assert "anchor_pos" in dict(first["obs_layout"]["critic"])
     weights = first["sampler"]["weights"]
     assert float(weights.min()) < 1.0  # 24 steps on 20-30 frame clips: episodes ended and updated AdpS
     assert list(run.glob("events.out.tfevents.*"))
@@ -65,7 +69,7 @@ def test_resume_restores_sampler_weights_and_refuses_other_library(lib, tmp_path
     cfg = tiny_cfg(lib, tmp_path / "a", max_iterations=1)
     runner = train(cfg)
     # every optimizer step's learning rate of the update is kept (5 epochs x 4 mini-batches)
-    lrs = runner.update_learning_rates
+    lrs = runner.alg.learning_rates
     assert len(lrs) == 5 * 4 and all(1e-5 <= lr <= 1e-2 for lr in lrs)
     assert lrs[-1] == runner.alg.learning_rate
     saved = load_checkpoint(tmp_path / "a" / "model_1.pt")
@@ -148,3 +152,96 @@ def test_cli_refuses_bad_input(lib, tmp_path):
     assert result.exit_code == 2 and "30.0 Hz" in result.output
     result = cli.invoke(app, ["train", "--motions", lib, "--set", "env.nope=1", "--run-dir", str(tmp_path / "r")])
     assert result.exit_code == 2 and "env.nope" in result.output
+
+
+def test_callbacks_run_every_k_iterations_and_log_their_scalars(lib, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = tiny_cfg(lib, tmp_path, max_iterations=4, save_interval=100)
+    calls = []
+
+    def probe(runner, iteration, policy):
+        calls.append((iteration, policy.training, runner.alg.get_policy().training))
+        obs = runner.env.get_observations()
+        with torch.inference_mode():
+            actions = policy(obs)
+        return {"probe/mean_abs_action": float(actions.abs().mean()), "probe/iteration": iteration}
+
+    env = type_env()(cfg.env, lib, seed=1)
+    runner = StubbornRunner(env, cfg, tmp_path)
+    runner.add_callback(2, probe)
+    runner.learn(4)
+    assert [c[0] for c in calls] == [2, 4]
+    assert all(not policy_training for _, policy_training, _ in calls)  # a copy in eval mode
+    assert runner.alg.get_policy().training  # training's own actor untouched
+    events = EventAccumulator(str(tmp_path))
+    events.Reload()
+    steps = [(e.step, e.value) for e in events.Scalars("probe/iteration")]
+    assert steps == [(1, 2.0), (3, 4.0)]  # logged at the iteration (0-based) that completed them
+    with pytest.raises(ValueError, match="at least 1"):
+        runner.add_callback(0, probe)
+
+
+def test_time_budget_stops_with_a_checkpoint(lib, tmp_path):
+    cfg = tiny_cfg(lib, tmp_path, max_iterations=50, save_interval=100, max_minutes=1e-9)
+    runner = train(cfg)
+    assert runner.current_learning_iteration == 1
+    assert load_checkpoint(tmp_path / "model_1.pt")["iter"] == 1
+
+
+def _cuda_tagged_save(state, path):
+    """torch.save as on a GPU machine: every storage is recorded as living on cuda:0."""
+    import torch.serialization as ser
+
+    entry = (-1, lambda storage: "cuda:0", lambda storage, location: None)
+    ser._package_registry.insert(0, entry)
+    try:
+        torch.save(state, path)
+    finally:
+        ser._package_registry.remove(entry)
+
+
+def test_checkpoint_from_a_cuda_machine_resumes_on_cpu(lib, tmp_path):
+    """Tensors tagged cuda:0 and a CUDA (Philox, 16-byte) env generator state: loads on a CPU-only
+    machine, the env's generator is reseeded deterministically from the saved state."""
+    cfg = tiny_cfg(lib, tmp_path / "a", max_iterations=1)
+    train(cfg)
+    state = load_checkpoint(tmp_path / "a" / "model_1.pt")
+    state["rng"] = {**state["rng"], "env": torch.arange(16, dtype=torch.uint8), "env_device": "cuda",
+                    "cuda": [torch.arange(16, dtype=torch.uint8)]}
+    gpu = tmp_path / "gpu.pt"
+    _cuda_tagged_save(state, gpu)
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="CUDA"):
+            torch.load(gpu, weights_only=False)  # the file really names a CUDA device
+    gens = []
+    for seed in (5, 6):
+        runner = StubbornRunner(type_env()(cfg.env, lib, seed=seed), cfg, None)
+        runner.load(gpu)
+        assert runner.current_learning_iteration == 1
+        assert all(v.device.type == "cpu" for v in runner.alg.get_policy().state_dict().values())
+        gens.append(runner.env.gen.get_state())
+    torch.testing.assert_close(gens[0], gens[1])  # same reseed whatever the env's own seed
+    runner.learn(1)  # and training goes on
+    assert runner.current_learning_iteration == 2
+
+    # The same file through `stubborn train --resume` on this machine.
+    result = CliRunner().invoke(app, ["train", "--resume", str(gpu), "--max-iterations", "2",
+                                      "--run-dir", str(tmp_path / "b")])
+    assert result.exit_code == 0, result.output
+    assert load_checkpoint(tmp_path / "b" / "model_2.pt")["rng"]["env_device"] == "cpu"
+
+
+def test_resume_refuses_other_networks(lib, tmp_path):
+    cfg = tiny_cfg(lib, tmp_path, max_iterations=1)
+    train(cfg)
+    other = tiny_cfg(lib, tmp_path, max_iterations=2)
+    other.policy.actor_hidden_dims = [16]
+    with pytest.raises(CheckpointMismatch, match="networks"):
+        train(other, resume=tmp_path / "model_1.pt")
+
+
+def type_env():
+    from stubborn.trainer.env import TrackingEnv
+
+    return TrackingEnv

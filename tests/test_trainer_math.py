@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from stubborn.trainer.rewards import RewardCfg, TrackingState, compute_rewards
+from stubborn.trainer.rewards import RewardCfg, RewardInputs, TrackingState, compute_rewards
 from stubborn.trainer.sampling import (
     AdaptiveSampler,
     AdaptiveSamplingCfg,
@@ -215,6 +215,39 @@ def test_pt_thresholds_and_errors():
     # either condition alone is unstable; the height condition uses |e_z| (robot too high)
     assert probabilistic_termination(cfg, **root_inputs(10, angle=1.6)).unstable.all()
     assert probabilistic_termination(cfg, **root_inputs(10, dz=-0.3)).unstable.all()
+
+
+def test_pt_orientation_error_ignores_heading_and_catches_tilt():
+    """Tilt reading (default): a robot tracking perfectly but facing 120 degrees away is never
+    unstable, even with p_term = 1; a 100-degree tilt is, whatever the headings. The paper's
+    literal full-rotation reading flags the heading offset."""
+    g = gen(9)
+    n = 500
+    ref_q = quat_mul(quat_from_yaw(torch.rand(n, generator=g, dtype=F64) * 6.3),
+                     quat_axis(0, 0.3 * torch.randn(n, generator=g, dtype=F64)))  # tilted, any heading
+    turned = quat_mul(quat_from_yaw(torch.full((n,), math.radians(120.0), dtype=F64)), ref_q)
+    z = torch.full((n,), 0.76, dtype=F64)
+    cfg = TerminationCfg(p_term=1.0)
+    for _ in range(20):
+        out = probabilistic_termination(cfg, z, z, ref_q, turned, generator=g)
+        assert not out.unstable.any() and not out.terminated.any()
+    assert float(out.err_quat.max()) < 1e-6
+    full = probabilistic_termination(TerminationCfg(orientation_error="full"), z, z, ref_q, turned)
+    assert full.unstable.all()
+    torch.testing.assert_close(full.err_quat, torch.full((n,), math.radians(120.0), dtype=F64))
+    # 100 degrees of tilt about a random horizontal axis, plus any heading change
+    axis_angle = torch.rand(n, generator=g, dtype=F64) * 6.3
+    tilt = torch.zeros(n, 4, dtype=F64)
+    half = math.radians(100.0) / 2
+    tilt[:, 0], tilt[:, 1], tilt[:, 2] = math.cos(half), math.sin(half) * torch.cos(axis_angle), \
+        math.sin(half) * torch.sin(axis_angle)
+    upright = quat_from_yaw(torch.rand(n, generator=g, dtype=F64) * 6.3)
+    fallen = quat_mul(quat_from_yaw(torch.rand(n, generator=g, dtype=F64) * 6.3), tilt)
+    out = probabilistic_termination(cfg, z, z, upright, fallen)
+    assert out.unstable.all() and out.terminated.all()
+    torch.testing.assert_close(out.err_quat, torch.full((n,), math.radians(100.0), dtype=F64))
+    with pytest.raises(ValueError, match="orientation_error"):
+        probabilistic_termination(TerminationCfg(orientation_error="yaw"), z, z, upright, fallen)
 
 
 def test_hard_termination_is_immediate():
@@ -461,10 +494,10 @@ def test_rewards_at_reference_equal_weights(scale_by_dt):
     n = w["root_pos_w"].shape[0]
     # the reference is the robot seen from another heading and place: still a perfect match
     ref = move_world(w, torch.full((n,), 2.0, dtype=F64), torch.ones(n, 3, dtype=F64))
-    r = compute_rewards(cfg, states(w), states(ref), *no_action_or_contacts(n))
+    r = compute_rewards(cfg, RewardInputs(states(w), states(ref), *no_action_or_contacts(n)))
     scale = cfg.dt if scale_by_dt else 1.0
     for name in TRACKING:
-        torch.testing.assert_close(r[name], torch.full((n,), getattr(cfg, f"{name}_weight") * scale, dtype=F64))
+        torch.testing.assert_close(r[name], torch.full((n,), getattr(cfg, name).weight * scale, dtype=F64))
     assert torch.all(r["action_rate"] == 0) and torch.all(r["undesired_contacts"] == 0)
     torch.testing.assert_close(r["total"], torch.full((n,), 3.5 * scale, dtype=F64))
 
@@ -482,7 +515,7 @@ def test_rewards_known_error_exact_values():
     action, prev = z(29), z(29)
     action[0, :2] = torch.tensor([1.0, 2.0], dtype=F64)  # ||a_t - a_{t-1}||^2 = 5
     forces = torch.tensor([[[0.5, 0, 0], [0, 2.0, 0], [0, 0, 1.0], [3.0, 4.0, 0]]], dtype=F64)  # 2 above 1 N
-    r = compute_rewards(cfg, robot, ref, action, prev, forces)
+    r = compute_rewards(cfg, RewardInputs(robot, ref, action, prev, forces))
     expected = {
         "joint_pos": math.exp(-0.02 / 29 / 0.1),
         "joint_vel": 0.5 * math.exp(-1.0 / 29 / 5),
@@ -495,14 +528,15 @@ def test_rewards_known_error_exact_values():
     for name, value in expected.items():
         assert r[name].item() == pytest.approx(value, rel=1e-12), name
     assert r["total"].item() == pytest.approx(sum(expected.values()), rel=1e-12)
-    r_dt = compute_rewards(RewardCfg(), robot, ref, action, prev, forces)
+    r_dt = compute_rewards(RewardCfg(), RewardInputs(robot, ref, action, prev, forces))
     assert r_dt["total"].item() == pytest.approx(0.02 * sum(expected.values()), rel=1e-12)
     # the literal reading: squared errors summed over joints
-    r_sum = compute_rewards(RewardCfg(scale_by_dt=False, joint_error="sum"), robot, ref, action, prev, forces)
+    inputs = RewardInputs(robot, ref, action, prev, forces)
+    r_sum = compute_rewards(RewardCfg(scale_by_dt=False, joint_error="sum"), inputs)
     assert r_sum["joint_pos"].item() == pytest.approx(math.exp(-0.02 / 0.1), rel=1e-12)
     assert r_sum["joint_vel"].item() == pytest.approx(0.5 * math.exp(-1.0 / 5), rel=1e-12)
     with pytest.raises(ValueError, match="joint_error"):
-        compute_rewards(RewardCfg(joint_error="max"), robot, ref, action, prev, forces)
+        compute_rewards(RewardCfg(joint_error="max"), RewardInputs(robot, ref, action, prev, forces))
 
 
 def test_rewards_invariant_to_drift():
@@ -520,7 +554,7 @@ def test_rewards_invariant_to_drift():
     forces = torch.randn(n, 4, 3, generator=g, dtype=F64)
 
     def rewards(robot, ref):
-        return compute_rewards(cfg, states(robot), states(ref), action, prev, forces)
+        return compute_rewards(cfg, RewardInputs(states(robot), states(ref), action, prev, forces))
 
     base = rewards(w_robot, w_ref)
 
@@ -532,4 +566,21 @@ def test_rewards_invariant_to_drift():
         torch.testing.assert_close(common[name], base[name])
         torch.testing.assert_close(drift[name], base[name])
     for name in TRACKING:
-        assert torch.all(base[name] > 0.05 * cfg.dt) and torch.all(base[name] < getattr(cfg, f"{name}_weight") * cfg.dt)
+        assert torch.all(base[name] > 0.05 * cfg.dt) and torch.all(base[name] < getattr(cfg, name).weight * cfg.dt)
+
+
+def test_reward_terms_are_the_table_rows_and_configurable():
+    from stubborn.trainer.config import TrainCfg, apply_overrides
+    from stubborn.trainer.rewards import reward_terms
+
+    names = [name for name, _, _ in reward_terms(RewardCfg())]
+    assert names == [*TRACKING, "action_rate", "undesired_contacts"]
+    assert [t.weight for _, _, t in reward_terms(RewardCfg())] == [1.0, 0.5, 0.5, 0.5, 1.0, -0.01, -1.0]
+    cfg = apply_overrides(TrainCfg(), ["env.rewards.joint_pos.weight=2.0", "env.rewards.body_pos_rel.param=0.04"])
+    w = random_world(gen(14))
+    n = w["root_pos_w"].shape[0]
+    ref = dict(w, joint_pos=w["joint_pos"] + 0.1)
+    inputs = RewardInputs(states(w), states(ref), *no_action_or_contacts(n))
+    base, changed = compute_rewards(RewardCfg(), inputs), compute_rewards(cfg.env.rewards, inputs)
+    torch.testing.assert_close(changed["joint_pos"], 2.0 * base["joint_pos"])
+    assert cfg.env.rewards.body_pos_rel.param == 0.04 and cfg.env.rewards.contact_force_threshold == 1.0

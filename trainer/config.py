@@ -17,33 +17,10 @@ from dataclasses import dataclass, field
 
 import yaml
 
+from .observations import ObservationsCfg
 from .rewards import RewardCfg
 from .sampling import AdaptiveSamplingCfg
 from .termination import TerminationCfg
-
-
-@dataclass
-class ObsNoiseCfg:
-    """Additive uniform noise U(-a, a) on the actor's observation terms (BeyondMimic's magnitudes).
-
-    The reference command and the last action are known exactly on the robot (they come from the
-    motion file and the policy itself), so, as in BeyondMimic, they get none by default.
-    """
-
-    enabled: bool = True
-    command: float = 0.0
-    anchor_pos: float = 0.25
-    """m."""
-    anchor_ori: float = 0.05
-    """On the 6D rotation feature."""
-    base_ang_vel: float = 0.2
-    """rad/s."""
-    projected_gravity: float = 0.05
-    joint_pos: float = 0.01
-    """rad."""
-    joint_vel: float = 0.5
-    """rad/s."""
-    actions: float = 0.0
 
 
 @dataclass
@@ -127,7 +104,7 @@ class EnvCfg:
     termination: TerminationCfg = field(default_factory=TerminationCfg)
     sampling: AdaptiveSamplingCfg = field(default_factory=AdaptiveSamplingCfg)
     rewards: RewardCfg = field(default_factory=RewardCfg)
-    obs_noise: ObsNoiseCfg = field(default_factory=ObsNoiseCfg)
+    observations: ObservationsCfg = field(default_factory=ObservationsCfg)
     reset: ResetCfg = field(default_factory=ResetCfg)
     push: PushCfg = field(default_factory=PushCfg)
     domain_rand: DomainRandCfg = field(default_factory=DomainRandCfg)
@@ -205,6 +182,12 @@ class TrainCfg:
             raise ValueError("env.termination.hard_warmup_iterations must be >= 0")
         if env.rewards.joint_error not in ("mean", "sum"):
             raise ValueError(f"env.rewards.joint_error must be 'mean' or 'sum', got {env.rewards.joint_error!r}")
+        if env.termination.orientation_error not in ("tilt", "full"):
+            raise ValueError("env.termination.orientation_error must be 'tilt' or 'full', "
+                             f"got {env.termination.orientation_error!r}")
+        obs = env.observations
+        if not any(getattr(obs, f.name).actor for f in dataclasses.fields(obs) if "func" in f.metadata):
+            raise ValueError("env.observations: no term is in the actor group")
         if env.termination.p_term < 0 or env.termination.p_term > 1 or not math.isfinite(env.termination.p_term):
             raise ValueError("env.termination.p_term must lie in [0, 1]")
 
@@ -287,3 +270,20 @@ def apply_overrides(cfg: TrainCfg, overrides: list[str]) -> TrainCfg:
 
 def dump_yaml(cfg: TrainCfg) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def rsl_rl_config(cfg: TrainCfg) -> dict:
+    """The ``train_cfg`` dict rsl-rl 5.5.1's ``OnPolicyRunner`` reads."""
+    p = cfg.policy
+    model = {"class_name": "MLPModel", "activation": p.activation, "obs_normalization": p.obs_normalization}
+    return {
+        "num_steps_per_env": cfg.runner.num_steps_per_env,
+        "save_interval": cfg.runner.save_interval,
+        "obs_groups": {"actor": ["actor"], "critic": ["critic"]},
+        "actor": {**model, "hidden_dims": list(p.actor_hidden_dims),
+                  "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": p.init_std,
+                                       "std_type": "scalar"}},
+        "critic": {**model, "hidden_dims": list(p.critic_hidden_dims)},
+        "algorithm": {"class_name": "PPO", **to_dict(cfg.algorithm)},
+        "check_for_nan": True,
+    }

@@ -14,26 +14,12 @@ yaw-aligned root frames Psi (``p~``, ``R~``; root = pelvis); only the root's hei
 gravity-relative orientation stay in the world frame. Every observation and reward below is
 therefore unchanged when the whole world (robot and reference) is rotated about z or shifted.
 
-Observations (rsl-rl groups "actor" and "critic", concatenated in this order; J = 29 joints,
-B = 14 tracked bodies, C = 30 contact bodies; anchor = torso_link):
+Observations (rsl-rl groups "actor" and "critic"): the terms of
+:class:`~stubborn.trainer.observations.ObservationsCfg`, each defined once there (function, size,
+noise, groups); by default the actor reads proprioception and the reference only (157 columns),
+the critic everything (319).
 
-actor (160), with additive uniform noise (:class:`~stubborn.trainer.config.ObsNoiseCfg`):
-    command            2J  reference joint positions (rad) and velocities (rad/s)
-    anchor_pos         3   reference anchor relative to the robot anchor, robot anchor frame, m:
-                           R~_a^T (p~_a^ref - p~_a + (0, 0, z_root^ref - z_root))
-    anchor_ori         6   relative anchor orientation R~_a^T R~_a^ref, 6D (first two columns)
-    base_ang_vel       3   root angular velocity, root frame, rad/s
-    projected_gravity  3   gravity direction in the root frame
-    joint_pos          J   joint positions minus the default pose, rad
-    joint_vel          J   joint velocities, rad/s
-    actions            J   last action
-critic (160 + 3B + 6B + 3 + C = 319), no noise: the actor terms, then
-    body_pos           3B  robot body positions p~ in the yaw-aligned root frame, m
-    body_ori           6B  robot body orientations R~ in the yaw-aligned root frame, 6D
-    base_lin_vel       3   root linear velocity, root frame, m/s
-    contacts           C   1 where the body's floor contact force exceeds 1 N, else 0
-
-Actions: joint position targets = default pose + action_scale * action (REFERENCE.md section 2),
+Actions: joint position targets = default pose + action_scale * action (BeyondMimic's),
 held for the 4 substeps of a policy step after the randomized action delay.
 
 Domain randomization (paper Table: domain randomization), drawn per env at every reset, mapped to
@@ -66,27 +52,11 @@ from stubborn.motionlib.trajectory import FRAME_FIELDS
 
 from .backend import MujocoCpuBackend, PhysicsBackend, PhysicsParams
 from .config import EnvCfg
-from .rewards import TrackingState, compute_rewards
+from .observations import Dims, ObsInputs, compute_groups, noise_scale, obs_layout, observation_terms
+from .rewards import RewardInputs, TrackingState, compute_rewards
 from .sampling import AdaptiveSampler, EpisodeErrorTracker, keypoint_error
 from .termination import TerminationOut, probabilistic_termination
-from .torch_math import (
-    projected_gravity,
-    quat_conj,
-    quat_mul,
-    quat_rotate_inverse,
-    quat_to_rot6d,
-    to_yaw_frame,
-    yaw_align,
-)
-
-
-def obs_layout(num_joints: int, num_bodies: int, num_contacts: int) -> dict[str, list[tuple[str, int]]]:
-    """Names and sizes of the observation terms of each group, in concatenation order."""
-    J, B = num_joints, num_bodies
-    actor = [("command", 2 * J), ("anchor_pos", 3), ("anchor_ori", 6), ("base_ang_vel", 3),
-             ("projected_gravity", 3), ("joint_pos", J), ("joint_vel", J), ("actions", J)]
-    privileged = [("body_pos", 3 * B), ("body_ori", 6 * B), ("base_lin_vel", 3), ("contacts", num_contacts)]
-    return {"actor": actor, "critic": actor + privileged}
+from .torch_math import quat_mul, quat_rotate_inverse, to_yaw_frame, yaw_align
 
 
 @dataclass
@@ -160,12 +130,11 @@ class TrackingEnv(VecEnv):
         self.anchor = self.body_names.index(robot.anchor_body)
         undesired = [i for i, b in enumerate(self.backend.contact_body_names) if b not in robot.allowed_contacts]
         self.undesired_contacts = torch.tensor(undesired, device=self.device)
-        self.obs_layout = obs_layout(J, len(self.body_names), len(self.backend.contact_body_names))
-        self.num_actor_obs = sum(n for _, n in self.obs_layout["actor"])
-        noise = cfg.obs_noise
-        self._noise_scale = torch.cat([
-            torch.full((n,), getattr(noise, name) if noise.enabled else 0.0) for name, n in self.obs_layout["actor"]
-        ]).to(self.device)
+        dims = Dims(J, len(self.body_names), len(self.backend.contact_body_names))
+        self.obs_terms = observation_terms(cfg.observations, dims)
+        self.obs_layout = obs_layout(cfg.observations, dims)
+        """Group -> [(term, columns)] in concatenation order (what checkpoints and ONNX record)."""
+        self._noise_scale = noise_scale(cfg.observations, dims, self.device)
 
         f32 = dict(dtype=torch.float32, device=self.device)
         self.default_joint_pos = torch.as_tensor(robot.default_joint_pos, **f32)
@@ -248,41 +217,31 @@ class TrackingEnv(VecEnv):
         q = self.backend.qpos
         contacts = self.backend.contact_forces.index_select(1, self.undesired_contacts)
         # paper Table: reward terms.
-        rewards = compute_rewards(self.cfg.rewards, robot, ref.tracking, self.actions, self.prev_actions,
-                                  contacts)
-        # paper Eqs. (1)-(2): PT on the root height and orientation errors, world frame.
+        rewards = compute_rewards(self.cfg.rewards, RewardInputs(robot, ref.tracking, self.actions,
+                                                                 self.prev_actions, contacts))
+        # paper Eqs. (1)-(2): PT on the root height (world) and orientation errors.
         term = probabilistic_termination(self.termination, ref.root_pos[:, 2], q[:, 2], ref.root_quat,
                                          q[:, 3:7], generator=self.gen)
         return robot, ref, rewards, term
 
-    def compute_observations(self, robot: TrackingState, ref: _Reference) -> TensorDict:
-        """Observation groups of the module docstring for the current state."""
+    def obs_inputs(self, robot: TrackingState, ref: _Reference) -> ObsInputs:
+        """What the observation terms read at the current state."""
         q, v = self.backend.qpos, self.backend.qvel
-        root_quat = q[:, 3:7]
-        a = self.anchor
-        qa, qa_ref = robot.body_quat[:, a], ref.tracking.body_quat[:, a]
-        rel = ref.tracking.body_pos[:, a] - robot.body_pos[:, a]
-        rel[:, 2] += ref.root_pos[:, 2] - q[:, 2]  # the root height stays in the world frame
-        N = self.num_envs
-        critic = torch.cat([
-            ref.tracking.joint_pos, ref.tracking.joint_vel,
-            quat_rotate_inverse(qa, rel),
-            quat_to_rot6d(quat_mul(quat_conj(qa), qa_ref)),
-            v[:, 3:6],
-            projected_gravity(root_quat),
-            q[:, 7:] - self.default_joint_pos,
-            v[:, 6:],
-            self.actions,
-            robot.body_pos.reshape(N, -1),
-            quat_to_rot6d(robot.body_quat).reshape(N, -1),
-            quat_rotate_inverse(root_quat, v[:, :3]),
-            (self.backend.contact_forces.norm(dim=-1) > self.cfg.rewards.contact_force_threshold).float(),
-        ], dim=1)
-        actor = critic[:, : self.num_actor_obs]
-        if self.cfg.obs_noise.enabled:
+        return ObsInputs(robot=robot, ref=ref.tracking, root_pos_w=q[:, :3], root_quat_w=q[:, 3:7],
+                         root_lin_vel_w=v[:, :3], root_ang_vel_b=v[:, 3:6], ref_root_pos_w=ref.root_pos,
+                         default_joint_pos=self.default_joint_pos, last_action=self.actions,
+                         contact_forces=self.backend.contact_forces,
+                         contact_threshold=self.cfg.rewards.contact_force_threshold, anchor=self.anchor)
+
+    def compute_observations(self, robot: TrackingState, ref: _Reference) -> TensorDict:
+        """The observation groups (:mod:`~stubborn.trainer.observations`) at the current state;
+        the actor's copy gets its terms' noise."""
+        groups = compute_groups(self.obs_terms, self.obs_inputs(robot, ref))
+        if self.cfg.observations.noise:
+            actor = groups["actor"]
             noise = torch.rand(actor.shape, generator=self.gen, device=self.device) * 2.0 - 1.0
-            actor = actor + noise * self._noise_scale
-        return TensorDict({"actor": actor, "critic": critic}, batch_size=[N], device=self.device)
+            groups["actor"] = actor + noise * self._noise_scale
+        return TensorDict(groups, batch_size=[self.num_envs], device=self.device)
 
     def get_observations(self) -> TensorDict:
         return self._obs

@@ -64,19 +64,17 @@ from pathlib import Path
 from typing import Callable
 
 import torch
-from rsl_rl.models import MLPModel
-from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
 from stubborn.motionlib.library import LibraryError, MotionLibrary
-from stubborn.motionlib.robot import RobotConfig, load_robot_config
+from stubborn.motionlib.robot import load_robot_config
 
 from .backend import PhysicsBackend
 from .config import EnvCfg, ResetCfg, TrainCfg, from_dict
-from .env import TrackingEnv, obs_layout
+from .checkpoint import check_compatible, inference_policy, read_checkpoint
+from .env import TrackingEnv
 from .sampling import keypoint_error
 from .torch_math import quat_from_yaw, quat_mul, quat_rotate, yaw_from_quat
-from .train import CheckpointMismatch, check_compatible, load_checkpoint, rsl_rl_config
 
 Policy = Callable[[TensorDict], torch.Tensor]
 """Observations (TensorDict with an "actor" group, (N, obs) each) -> actions (N, J)."""
@@ -84,47 +82,6 @@ Policy = Callable[[TensorDict], torch.Tensor]
 SUCCESS_HEIGHT = 0.25
 """m: pelvis height error below which a clip counts as tracked (PT's theta_pos)."""
 _NEVER = 1 << 40  # an episode cap no clip reaches
-
-
-# ------------------------------------------------------------------------------------ policies
-def read_checkpoint(path: str | Path, robot: RobotConfig | None = None) -> dict:
-    """A Stubborn checkpoint whose robot and actor observations are this Stubborn's.
-
-    Raises :class:`CheckpointMismatch` (a ValueError) for a file that is no Stubborn checkpoint, a
-    checkpoint of another robot, or one whose policy reads another observation layout.
-    """
-    robot = robot or load_robot_config()
-    try:
-        state = load_checkpoint(path)
-    except (ValueError, OSError):
-        raise
-    except Exception as exc:  # torch.load on arbitrary bytes raises anything from UnpicklingError to RuntimeError
-        raise CheckpointMismatch(f"{path}: not a Stubborn checkpoint ({type(exc).__name__}: {exc})") from None
-    if state["robot_fingerprint"] != robot.fingerprint:
-        raise CheckpointMismatch(f"{path}: trained for robot {state['robot_fingerprint']}, this robot is "
-                                 f"{robot.fingerprint} ({robot.name})")
-    saved = [tuple(t) for t in state["obs_layout"]["actor"]]
-    expected = obs_layout(robot.num_joints, len(robot.tracked_bodies), 0)["actor"]
-    if saved != expected:
-        raise CheckpointMismatch(f"{path}: the policy reads observations {_layout_str(saved)}; this Stubborn "
-                                 f"builds {_layout_str(expected)}")
-    return state
-
-
-def _layout_str(layout) -> str:
-    return ", ".join(f"{name}({n})" for name, n in layout)
-
-
-def inference_policy(state: dict, device: str | torch.device = "cpu") -> MLPModel:
-    """The checkpoint's actor (rsl-rl ``MLPModel``, observation normalizer included) in eval mode;
-    called on observations it returns the deterministic action (the Gaussian's mean)."""
-    cfg = from_dict(TrainCfg, state["config"])
-    actor_class, actor_cfg = resolve_class(rsl_rl_config(cfg)["actor"])
-    obs_dim = sum(n for _, n in state["obs_layout"]["actor"])
-    probe = TensorDict({"actor": torch.zeros(1, obs_dim)}, batch_size=[1])
-    actor = actor_class(probe, {"actor": ["actor"]}, "actor", len(state["joint_names"]), **actor_cfg)
-    actor.load_state_dict(state["actor_state_dict"])
-    return actor.to(device).eval()
 
 
 # ---------------------------------------------------------------------------------- settings
@@ -163,7 +120,7 @@ def eval_env_cfg(cfg: EnvCfg, num_envs: int, threads: int | None = None) -> EnvC
     cfg.num_envs = num_envs
     cfg.nthread = threads or cfg.nthread
     cfg.episode_length = cfg.sampling.t_max = _NEVER
-    cfg.obs_noise.enabled = False
+    cfg.observations.noise = False
     cfg.domain_rand.enabled = False
     cfg.push.enabled = False
     cfg.termination.probabilistic = True

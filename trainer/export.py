@@ -1,7 +1,8 @@
 """ONNX export of a tracking policy for deployment, with the metadata BeyondMimic/mjlab stacks read.
 
-The graph maps ``obs`` (batch, 160) float32, the actor observation of :mod:`stubborn.trainer.env`
-(terms and order in the ``observation_names`` / ``observation_dims`` metadata), to ``actions``
+The graph maps ``obs`` (batch, D) float32, the actor observation of
+:mod:`stubborn.trainer.observations` (terms and order in the ``observation_names`` /
+``observation_dims`` metadata; D = 157 for the default proprioceptive layout), to ``actions``
 (batch, 29), the deterministic action (the Gaussian's mean); joint position targets are
 ``default_joint_pos + action_scale * actions``, tracked by PD gains ``joint_stiffness`` /
 ``joint_damping``. The observation normalizer is folded into the first linear layer, so the graph
@@ -12,8 +13,14 @@ Metadata (``metadata_props``; lists are comma-separated, as mjlab writes them):
     joint_names, joint_stiffness (N m/rad), joint_damping (N m s/rad), default_joint_pos (rad),
     action_scale (rad per unit action), observation_names, anchor_body_name, body_names (the tracked
     bodies), command_names ("motion"), run_path (the checkpoint's file name), and Stubborn's own:
-    observation_dims (sizes of observation_names' terms), robot_fingerprint, policy_dt (s),
-    iteration (PPO iterations of the checkpoint).
+    observation_dims (sizes of observation_names' terms), observation_layout ("proprioceptive":
+    the actor reads joint encoders, IMU, last action and the reference only; "privileged": it also
+    reads observation_privileged_terms, which need a state estimator, e.g. anchor_pos and the
+    world root height), root_body_name, robot_fingerprint, policy_dt (s), iteration (PPO
+    iterations of the checkpoint).
+
+That is everything a deployment stack needs besides the robot model: :mod:`stubborn.trainer.sim2sim`
+runs a policy from this file and its metadata alone.
 
 Stubborn's observation terms are named after what they are, not after mjlab's terms: ``anchor_pos``
 and ``anchor_ori`` are taken in the yaw-aligned root frames (drift invariant), which mjlab's
@@ -36,7 +43,8 @@ from rsl_rl.modules import EmpiricalNormalization
 
 from stubborn.motionlib.robot import RobotConfig, load_robot_config
 
-from .evaluate import inference_policy, read_checkpoint
+from .checkpoint import checkpoint_config, inference_policy, read_checkpoint
+from .observations import Dims, layout_kind
 
 
 def fold_normalizer(onnx_module: torch.nn.Module) -> torch.nn.Module:
@@ -62,6 +70,8 @@ def fold_normalizer(onnx_module: torch.nn.Module) -> torch.nn.Module:
 def policy_metadata(state: dict, checkpoint: str | Path, robot: RobotConfig) -> dict[str, str]:
     """The ``metadata_props`` of the exported model (module docstring)."""
     layout = state["obs_layout"]["actor"]
+    dims = Dims(robot.num_joints, len(robot.tracked_bodies), 0)
+    kind, privileged = layout_kind(checkpoint_config(state).env.observations, dims)
     return {
         "joint_names": _csv(robot.joint_names),
         "joint_stiffness": _csv(robot.kp),
@@ -70,6 +80,9 @@ def policy_metadata(state: dict, checkpoint: str | Path, robot: RobotConfig) -> 
         "action_scale": _csv(robot.action_scale),
         "observation_names": _csv(name for name, _ in layout),
         "observation_dims": _csv(int(n) for _, n in layout),
+        "observation_layout": kind,
+        "observation_privileged_terms": _csv(privileged),
+        "root_body_name": robot.root_body,
         "anchor_body_name": robot.anchor_body,
         "body_names": _csv(robot.tracked_bodies),
         "command_names": "motion",

@@ -38,7 +38,9 @@ Gaps in the table and the choices made here:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Callable, NamedTuple
 
 import torch
 
@@ -46,29 +48,18 @@ from .torch_math import to_yaw_frame, yaw_align
 
 
 @dataclass
-class RewardCfg:
-    """Weights and exp denominators of the paper's reward table: term = w exp(-err / denom)."""
+class RewardTermCfg:
+    """Weight and parameter of one row of the reward table."""
 
-    joint_pos_weight: float = 1.0
-    joint_pos_denom: float = 0.1
-    joint_vel_weight: float = 0.5
-    joint_vel_denom: float = 5.0
-    body_lin_vel_weight: float = 0.5
-    body_lin_vel_denom: float = 0.5**2
-    body_ang_vel_weight: float = 0.5
-    body_ang_vel_denom: float = 0.5
-    body_pos_rel_weight: float = 1.0
-    body_pos_rel_denom: float = 0.1**2
-    action_rate_weight: float = -0.01
-    undesired_contacts_weight: float = -1.0
-    contact_force_threshold: float = 1.0
-    """Newtons: a contact counts when the force norm exceeds it (table: I(F_c > 1.0))."""
-    joint_error: str = "mean"
-    """How ||p_j||^2 and ||v_j||^2 reduce over joints: "mean" or "sum" (module docstring)."""
-    scale_by_dt: bool = True
-    """Multiply each weighted term by ``dt``, as IsaacLab's reward manager does."""
-    dt: float = 0.02
-    """Control step, s (50 Hz, paper Method)."""
+    weight: float
+    param: float = 0.0
+    """The row's constant: the exp denominator of a tracking term (sigma^2 of exp(-err / sigma^2)),
+    the force threshold (N) of the contact term, unused by the action rate."""
+
+
+def _term(func: Callable[[RewardInputs, RewardCfg, float], torch.Tensor], weight: float,
+          param: float = 0.0) -> RewardTermCfg:
+    return field(default_factory=lambda: RewardTermCfg(weight, param), metadata={"func": func})
 
 
 @dataclass
@@ -111,9 +102,14 @@ class TrackingState:
         )
 
 
-def _sq_sum(err: torch.Tensor) -> torch.Tensor:
-    """Sum of squares over the last axis, (N, J) -> (N,)."""
-    return err.square().sum(dim=-1)
+class RewardInputs(NamedTuple):
+    """What the reward terms read, N envs."""
+
+    robot: TrackingState
+    ref: TrackingState
+    action: torch.Tensor  # (N, A) a_t
+    prev_action: torch.Tensor  # (N, A) a_{t-1}
+    undesired_contact_forces: torch.Tensor  # (N, C, 3) N, net floor force on undesired bodies
 
 
 def _sq_joint(err: torch.Tensor, reduction: str) -> torch.Tensor:
@@ -121,7 +117,7 @@ def _sq_joint(err: torch.Tensor, reduction: str) -> torch.Tensor:
     if reduction == "mean":
         return err.square().mean(dim=-1)
     if reduction == "sum":
-        return _sq_sum(err)
+        return err.square().sum(dim=-1)
     raise ValueError(f"rewards.joint_error must be 'mean' or 'sum', got {reduction!r}")
 
 
@@ -130,49 +126,75 @@ def _sq_body_mean(err: torch.Tensor) -> torch.Tensor:
     return err.square().sum(dim=-1).mean(dim=-1)
 
 
-def compute_rewards(
-    cfg: RewardCfg,
-    robot: TrackingState,
-    ref: TrackingState,
-    action: torch.Tensor,
-    prev_action: torch.Tensor,
-    undesired_contact_forces: torch.Tensor,
-) -> dict[str, torch.Tensor]:
+def joint_pos_exp(s: RewardInputs, cfg: RewardCfg, denom: float) -> torch.Tensor:
+    return torch.exp(-_sq_joint(s.robot.joint_pos - s.ref.joint_pos, cfg.joint_error) / denom)
+
+
+def joint_vel_exp(s: RewardInputs, cfg: RewardCfg, denom: float) -> torch.Tensor:
+    return torch.exp(-_sq_joint(s.robot.joint_vel - s.ref.joint_vel, cfg.joint_error) / denom)
+
+
+def body_lin_vel_exp(s: RewardInputs, cfg: RewardCfg, denom: float) -> torch.Tensor:
+    return torch.exp(-_sq_body_mean(s.robot.body_lin_vel - s.ref.body_lin_vel) / denom)
+
+
+def body_ang_vel_exp(s: RewardInputs, cfg: RewardCfg, denom: float) -> torch.Tensor:
+    return torch.exp(-_sq_body_mean(s.robot.body_ang_vel - s.ref.body_ang_vel) / denom)
+
+
+def body_pos_exp(s: RewardInputs, cfg: RewardCfg, denom: float) -> torch.Tensor:
+    return torch.exp(-_sq_body_mean(s.robot.body_pos - s.ref.body_pos) / denom)
+
+
+def action_rate_l2(s: RewardInputs, cfg: RewardCfg, _: float) -> torch.Tensor:
+    return (s.action - s.prev_action).square().sum(dim=-1)
+
+
+def contact_count(s: RewardInputs, cfg: RewardCfg, threshold: float) -> torch.Tensor:
+    force = torch.linalg.vector_norm(s.undesired_contact_forces, dim=-1)
+    return (force > threshold).sum(dim=-1).to(s.action.dtype)
+
+
+@dataclass
+class RewardCfg:
+    """The reward table, one field per row (function in the field's metadata, weight and
+    constant in its value), in the table's order: term = weight (x dt) f(err; param)."""
+
+    joint_pos: RewardTermCfg = _term(joint_pos_exp, 1.0, 0.1)
+    joint_vel: RewardTermCfg = _term(joint_vel_exp, 0.5, 5.0)
+    body_lin_vel: RewardTermCfg = _term(body_lin_vel_exp, 0.5, 0.5**2)
+    body_ang_vel: RewardTermCfg = _term(body_ang_vel_exp, 0.5, 0.5)
+    body_pos_rel: RewardTermCfg = _term(body_pos_exp, 1.0, 0.1**2)
+    action_rate: RewardTermCfg = _term(action_rate_l2, -0.01)
+    undesired_contacts: RewardTermCfg = _term(contact_count, -1.0, 1.0)
+    """param: newtons; a contact counts when the force norm exceeds it (table: I(F_c > 1.0))."""
+    joint_error: str = "mean"
+    """How ||p_j||^2 and ||v_j||^2 reduce over joints: "mean" or "sum" (module docstring)."""
+    scale_by_dt: bool = True
+    """Multiply each weighted term by ``dt``, as IsaacLab's reward manager does."""
+    dt: float = 0.02
+    """Control step, s (50 Hz, paper Method)."""
+
+    @property
+    def contact_force_threshold(self) -> float:
+        """N: the contact term's threshold (the critic's contact flags use the same)."""
+        return self.undesired_contacts.param
+
+
+def reward_terms(cfg: RewardCfg) -> list[tuple[str, Callable, RewardTermCfg]]:
+    """(name, function, weight and constant) of every row, in table order."""
+    return [(f.name, f.metadata["func"], getattr(cfg, f.name)) for f in dataclasses.fields(cfg)
+            if "func" in f.metadata]
+
+
+def compute_rewards(cfg: RewardCfg, inputs: RewardInputs) -> dict[str, torch.Tensor]:
     """Weighted reward terms of the paper's reward table, each (N,), and their sum under "total".
 
-    Args:
-        cfg: weights and scales.
-        robot, ref: the robot's and the reference's :class:`TrackingState` (same J and B).
-        action, prev_action: (N, A) policy actions a_t and a_{t-1}.
-        undesired_contact_forces: (N, C, 3) net contact forces on the undesired-contact bodies, N.
-
-    Returns:
-        dict with keys joint_pos, joint_vel, body_lin_vel, body_ang_vel, body_pos_rel, action_rate,
-        undesired_contacts and total; every term already multiplied by its weight (and by dt when
-        ``cfg.scale_by_dt``), so the tracking terms lie in (0, weight (x dt)].
+    Every term is already multiplied by its weight (and by dt when ``cfg.scale_by_dt``), so the
+    tracking terms lie in (0, weight (x dt)].
     """
-    # paper Table: reward terms (one line per row).
-    raw = {
-        "joint_pos": torch.exp(-_sq_joint(robot.joint_pos - ref.joint_pos, cfg.joint_error) / cfg.joint_pos_denom),
-        "joint_vel": torch.exp(-_sq_joint(robot.joint_vel - ref.joint_vel, cfg.joint_error) / cfg.joint_vel_denom),
-        "body_lin_vel": torch.exp(-_sq_body_mean(robot.body_lin_vel - ref.body_lin_vel) / cfg.body_lin_vel_denom),
-        "body_ang_vel": torch.exp(-_sq_body_mean(robot.body_ang_vel - ref.body_ang_vel) / cfg.body_ang_vel_denom),
-        "body_pos_rel": torch.exp(-_sq_body_mean(robot.body_pos - ref.body_pos) / cfg.body_pos_rel_denom),
-        "action_rate": _sq_sum(action - prev_action),
-        "undesired_contacts": (
-            torch.linalg.vector_norm(undesired_contact_forces, dim=-1) > cfg.contact_force_threshold
-        ).sum(dim=-1).to(action.dtype),
-    }
-    weights = {
-        "joint_pos": cfg.joint_pos_weight,
-        "joint_vel": cfg.joint_vel_weight,
-        "body_lin_vel": cfg.body_lin_vel_weight,
-        "body_ang_vel": cfg.body_ang_vel_weight,
-        "body_pos_rel": cfg.body_pos_rel_weight,
-        "action_rate": cfg.action_rate_weight,
-        "undesired_contacts": cfg.undesired_contacts_weight,
-    }
     scale = cfg.dt if cfg.scale_by_dt else 1.0
-    terms = {name: weights[name] * scale * value for name, value in raw.items()}
+    terms = {name: (term.weight * scale) * func(inputs, cfg, term.param)
+             for name, func, term in reward_terms(cfg)}
     terms["total"] = torch.stack(list(terms.values())).sum(dim=0)
     return terms

@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import torch
 
-from .torch_math import quat_error_angle
+from .torch_math import projected_gravity, quat_error_angle
 
 
 @dataclass
@@ -32,6 +32,18 @@ class TerminationCfg:
     """Root height error threshold theta_pos, metres."""
     theta_quat: float = math.pi / 2
     """Root orientation error threshold theta_quat, rad."""
+    orientation_error: str = "tilt"
+    """How e^q_root of Eq. (1) is read: "tilt" (default), the angle between the robot's and the
+    reference's gravity directions, each in its own root frame; "full", the paper's literal
+    2 arccos |<q_ref, q>|, which includes heading.
+
+    Deviation, and why: everything else the policy sees or is rewarded for is yaw-aligned (paper
+    Appendix), so with "full" a robot that tracks perfectly while facing 120 degrees away from the
+    reference reads e^q ~ 120 degrees > theta_quat and is terminated for a drift that no
+    observation, reward or metric shows. The paper does not say whether Eq. (1)'s quaternions are
+    the world-frame ones or the yaw-aligned ones; "tilt" is the yaw-aligned reading (R~ = Rz(psi)^T R
+    differs between robot and reference by exactly the tilt) and is what theta_quat = pi/2 is
+    meant to catch: a robot lying down."""
     probabilistic: bool = True
     """False gives hard termination (the paper's "w/o PT" ablation): done as soon as unstable."""
     hard_warmup_iterations: int = 0
@@ -51,7 +63,8 @@ class TerminationOut(NamedTuple):
     err_z: torch.Tensor
     """(N,) signed root height error e^p_{root,z} = z_ref - z, metres (paper Eq. (1))."""
     err_quat: torch.Tensor
-    """(N,) root orientation error e^q_root in [0, pi], rad (paper Eq. (1))."""
+    """(N,) root orientation error e^q_root in [0, pi], rad (paper Eq. (1), read as
+    ``cfg.orientation_error`` says)."""
 
 
 def termination_at(cfg: TerminationCfg, iteration: int) -> TerminationCfg:
@@ -59,6 +72,23 @@ def termination_at(cfg: TerminationCfg, iteration: int) -> TerminationCfg:
     if cfg.probabilistic and iteration < cfg.hard_warmup_iterations:
         return dataclasses.replace(cfg, probabilistic=False)
     return cfg
+
+
+def root_orientation_error(cfg: TerminationCfg, ref_root_quat: torch.Tensor,
+                           root_quat: torch.Tensor) -> torch.Tensor:
+    """e^q_root (N,) rad in [0, pi] of root orientations (N, 4) wxyz, world frame.
+
+    "tilt": angle(g_ref, g) = atan2(||g_ref x g||, <g_ref, g>) with g = R^T (0, 0, -1) the gravity
+    direction in each one's root frame (atan2: exact near 0 and pi, unlike arccos). "full": paper
+    Eq. (1) literally, 2 arccos |<q_ref, q>|.
+    """
+    if cfg.orientation_error == "full":
+        return quat_error_angle(ref_root_quat, root_quat)
+    if cfg.orientation_error == "tilt":
+        g_ref, g = projected_gravity(ref_root_quat), projected_gravity(root_quat)
+        return torch.atan2(torch.linalg.cross(g_ref, g).norm(dim=-1), (g_ref * g).sum(dim=-1))
+    raise ValueError(f"termination.orientation_error must be 'tilt' or 'full', "
+                     f"got {cfg.orientation_error!r}")
 
 
 def probabilistic_termination(
@@ -82,9 +112,9 @@ def probabilistic_termination(
     Returns:
         :class:`TerminationOut` with ``unstable``, ``terminated`` and the two errors.
     """
-    # paper Eq. (1): root height error and quaternion inner-product orientation error.
+    # paper Eq. (1): root height error and orientation error (tilt by default, see TerminationCfg).
     err_z = ref_root_z - root_z
-    err_quat = quat_error_angle(ref_root_quat, root_quat)
+    err_quat = root_orientation_error(cfg, ref_root_quat, root_quat)
     # paper Eq. (2) condition / Algorithm 1 rho_k.
     unstable = (err_z.abs() > cfg.theta_pos) | (err_quat > cfg.theta_quat)
     if cfg.probabilistic:

@@ -1,231 +1,272 @@
-"""PPO training of the tracking policy: rsl-rl's ``OnPolicyRunner`` with Stubborn's bookkeeping.
+"""PPO training of the tracking policy: rsl-rl's ``OnPolicyRunner``, extended where Stubborn needs to.
 
-:class:`StubbornRunner` keeps rsl-rl's PPO, models and rollout storage, and replaces the learning
-loop's logging and checkpointing:
+rsl-rl's ``learn()`` runs the loop (collection, returns, PPO update) unchanged. Stubborn plugs in
+through rsl-rl's own extension points:
 
-- checkpoints are written atomically (temp file + rename) and hold, besides rsl-rl's actor,
-  critic (with their observation normalizers) and optimizer states, the number of completed
-  iterations, the AdpS weights, the random generator states, the resolved configuration, the robot
-  fingerprint, the library identity and the observation layout (names + sizes), so that resume
-  continues everything and eval/export can refuse a mismatch (envs start fresh episodes on resume);
-- TensorBoard scalars: every env log entry (reward terms, tracking errors, PT terminations per
-  1000 steps, episode length, diverged-physics resets), PPO losses, sampling entropy and the
-  weights of the 10 hardest segments (their names as text), env-steps/s and the time split;
-- one console line per iteration; Ctrl-C saves a checkpoint and returns.
+- :meth:`StubbornRunner.save` / :meth:`~StubbornRunner.load`: Stubborn checkpoints
+  (:mod:`~stubborn.trainer.checkpoint`), as mjlab's tracking runner overrides ``save()``;
+- :class:`RunLogger`, rsl-rl's ``Logger`` which ``learn()`` calls after every env step and every
+  iteration: it writes the TensorBoard scalars (every env log entry: reward terms, tracking errors,
+  PT terminations per 1000 steps, episode length, diverged resets; PPO losses, learning rates,
+  sampling entropy and the 10 hardest segments, env-steps/s), logs one progress line per
+  iteration through :mod:`logging` (logger ``stubborn.trainer.train``), and runs the
+  end-of-iteration work: periodic checkpoints, the hard-termination warm-up
+  (``env.termination.hard_warmup_iterations``), the time budget and the :class:`Callback` list;
+- :class:`StubbornPPO`, rsl-rl's PPO with the update run on ``runner.torch_threads`` threads
+  (collection on one: its tensors are small and torch's threads would spin against the physics
+  threads) and the learning rate of every optimizer step recorded through torch's
+  ``Optimizer.register_step_pre_hook`` (rsl-rl's adaptive schedule changes the rate before each
+  mini-batch; the last value alone, which rsl-rl reports, says little).
 
-rsl-rl's own ``Logger`` is left idle (no ``log_dir``): it prints a page per iteration and records
-the git state of the code, which a run here does not need.
+:meth:`StubbornRunner.learn` wraps rsl-rl's ``learn()`` (it does not copy it): Ctrl-C and a spent
+time budget end training with a checkpoint. ``current_learning_iteration`` counts completed
+iterations: a checkpoint written after iteration k (0-based) holds k + 1, and a resumed run starts
+there. rsl-rl's own console page and git-state files are not written (its logger has no writer).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import statistics
-import tempfile
 import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import torch
+from rsl_rl.algorithms import PPO
+from rsl_rl.models import MLPModel
 from rsl_rl.runners import OnPolicyRunner
-from rsl_rl.utils import check_nan
+from rsl_rl.utils.logger import Logger
 from torch.utils.tensorboard import SummaryWriter
 
-from stubborn.cli.common import console
-
-from .config import TrainCfg, dump_yaml, from_dict, to_dict
+from . import checkpoint as ckpt
+from .config import TrainCfg, dump_yaml, rsl_rl_config, to_dict
 from .env import TrackingEnv
 from .termination import termination_at
 
-CHECKPOINT_VERSION = 1
+log = logging.getLogger(__name__)
 
 
-def rsl_rl_config(cfg: TrainCfg) -> dict:
-    """The ``train_cfg`` dict rsl-rl 5.5.1's ``OnPolicyRunner`` reads."""
-    p = cfg.policy
-    model = {"class_name": "MLPModel", "activation": p.activation, "obs_normalization": p.obs_normalization}
-    return {
-        "num_steps_per_env": cfg.runner.num_steps_per_env,
-        "save_interval": cfg.runner.save_interval,
-        "obs_groups": {"actor": ["actor"], "critic": ["critic"]},
-        "actor": {**model, "hidden_dims": list(p.actor_hidden_dims),
-                  "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": p.init_std,
-                                       "std_type": "scalar"}},
-        "critic": {**model, "hidden_dims": list(p.critic_hidden_dims)},
-        "algorithm": {"class_name": "PPO", **to_dict(cfg.algorithm)},
-        "check_for_nan": True,
-    }
+@dataclass
+class Callback:
+    """Work run after every ``every``-th completed iteration, e.g. a recovery probe.
 
-
-class CheckpointMismatch(ValueError):
-    """A checkpoint does not belong to this robot, library or observation layout."""
-
-
-class StubbornRunner(OnPolicyRunner):
-    """rsl-rl's on-policy runner with atomic, self-describing checkpoints and Stubborn's logs.
-
-    ``current_learning_iteration`` counts completed iterations: a checkpoint written after
-    iteration k (0-based) holds k + 1, and a resumed run starts there.
+    ``fn(runner, iteration, policy)`` gets the number of completed iterations and a copy of the
+    current actor (rsl-rl ``MLPModel`` in eval mode, on the runner's device: calling it on an
+    observation TensorDict returns the deterministic action), so it may run its own envs without
+    touching training's state; the scalars it returns are written to TensorBoard under their keys
+    (e.g. ``{"recovery/push_1.0_success": 0.8}``) at that iteration.
     """
 
-    def __init__(self, env: TrackingEnv, cfg: TrainCfg, run_dir: str | os.PathLike | None):
-        self.train_cfg = cfg
-        self.run_dir = Path(run_dir) if run_dir is not None else None
-        super().__init__(env, rsl_rl_config(cfg), log_dir=None, device=cfg.runner.device)
-        self.env: TrackingEnv
-        self.writer: SummaryWriter | None = None
-        self.iteration_times: dict[str, float] = {}
-        """Seconds of the last iteration: collect (env + policy), env (env.step only), update."""
-        self.reward_buffer: deque[float] = deque(maxlen=100)
-        self.length_buffer: deque[float] = deque(maxlen=100)
-        """Returns and lengths of the last 100 finished episodes."""
-        self.episode_reward = torch.zeros(env.num_envs, device=self.device)
-        self.episode_length = torch.zeros(env.num_envs, device=self.device)
-        self._record_learning_rates()
+    every: int
+    fn: Callable[[StubbornRunner, int, MLPModel], dict[str, float] | None]
 
-    def _record_learning_rates(self) -> None:
-        """Keep the learning rate of every optimizer step of an update.
 
-        rsl-rl's adaptive schedule changes the rate before each mini-batch (x1.5 while the KL to
-        the pre-update policy is below desired_kl / 2, /1.5 above 2 desired_kl). That KL grows over
-        the update's epochs, so the rate typically climbs and then falls back to its floor (1e-5)
-        by the last mini-batch: the last value alone, which rsl-rl reports, says little.
-        """
-        self.update_learning_rates: list[float] = []
-        optimizer = self.alg.optimizer
-        step = optimizer.step
+class _BudgetSpent(Exception):
+    """Raised at an iteration's end when ``runner.max_minutes`` has run out."""
 
-        def step_and_record(*args, **kwargs):
-            self.update_learning_rates.append(optimizer.param_groups[0]["lr"])
-            return step(*args, **kwargs)
 
-        optimizer.step = step_and_record
+class StubbornPPO(PPO):
+    """rsl-rl's PPO; the update runs on ``update_threads`` torch threads (0: leave as is) and
+    ``learning_rates`` holds the rate of each optimizer step of the last update."""
 
-    # ------------------------------------------------------------------------------- training
-    def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
-        """Run ``num_learning_iterations`` more PPO iterations, or fewer if ``runner.max_minutes`` runs
-        out; then write a checkpoint (Ctrl-C: checkpoint and return). ``init_at_random_ep_len`` is
-        rsl-rl's signature only: episodes here already start at AdpS-sampled frames."""
-        env, alg = self.env, self.alg
-        if self.run_dir is not None and self.writer is None:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            self.writer = SummaryWriter(log_dir=str(self.run_dir), flush_secs=10)
-        start_it = self.current_learning_iteration
-        total_it = start_it + num_learning_iterations
-        obs = env.get_observations().to(self.device)
-        alg.train_mode()
-        ep_reward, ep_length = self.episode_reward, self.episode_length
-        steps = self.cfg["num_steps_per_env"]
-        budget = self.train_cfg.runner.max_minutes
-        deadline = time.monotonic() + 60.0 * budget if budget > 0 else float("inf")
-        update_threads = torch.get_num_threads()
+    update_threads: int = 0
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.learning_rates: list[float] = []
+        self.optimizer.register_step_pre_hook(
+            lambda opt, args, kwargs: self.learning_rates.append(opt.param_groups[0]["lr"]))
+
+    def update(self) -> dict[str, float]:
+        self.learning_rates.clear()
+        threads = torch.get_num_threads()
+        if self.update_threads > 0:
+            torch.set_num_threads(self.update_threads)
         try:
-            for it in range(start_it, total_it):
-                env.termination = termination_at(self.train_cfg.env.termination, it)
-                # Collection works on small tensors: torch's intra-op threads would only spin
-                # against the physics threads (measured: env.step 25% slower with 2 of them).
-                torch.set_num_threads(1)
-                t_start = time.perf_counter()
-                env_time = 0.0
-                logs: dict[str, list[torch.Tensor]] = {}
-                with torch.inference_mode():
-                    for _ in range(steps):
-                        actions = alg.act(obs)
-                        t_env = time.perf_counter()
-                        obs, rewards, dones, extras = env.step(actions.to(env.device))
-                        env_time += time.perf_counter() - t_env
-                        check_nan(obs, rewards, dones)
-                        obs, rewards, dones = obs.to(self.device), rewards.to(self.device), dones.to(self.device)
-                        alg.process_env_step(obs, rewards, dones, extras)
-                        for key, value in extras["log"].items():
-                            logs.setdefault(key, []).append(torch.as_tensor(value, dtype=torch.float32,
-                                                                            device=self.device))
-                        ep_reward += rewards
-                        ep_length += 1
-                        done_ids = dones.nonzero().squeeze(-1)
-                        if len(done_ids):
-                            self.reward_buffer.extend(ep_reward[done_ids].tolist())
-                            self.length_buffer.extend(ep_length[done_ids].tolist())
-                            ep_reward[done_ids] = 0.0
-                            ep_length[done_ids] = 0.0
-                    t_collect = time.perf_counter()
-                    alg.compute_returns(obs)
-                torch.set_num_threads(update_threads)
-                self.update_learning_rates.clear()
-                loss = alg.update()
-                t_end = time.perf_counter()
-                self.current_learning_iteration = it + 1
-                self.iteration_times = {"collect": t_collect - t_start, "env": env_time, "update": t_end - t_collect}
-                self._log(it, total_it, logs, loss, t_collect - t_start, env_time, t_end - t_collect)
-                if self.run_dir is not None and (it + 1) % self.cfg["save_interval"] == 0:
-                    self.save(self.run_dir / f"model_{it + 1}.pt")
-                if time.monotonic() >= deadline:
-                    console.print(f"time budget of {budget:g} min spent after {it + 1} iterations")
-                    break
-        except KeyboardInterrupt:
-            if self.run_dir is not None:
-                path = self.run_dir / f"model_{self.current_learning_iteration}.pt"
-                self.save(path)
-                console.print(f"interrupted: saved {path} ({self.current_learning_iteration} iterations)")
-            return
+            return super().update()
         finally:
-            torch.set_num_threads(update_threads)
-            if self.writer is not None:
-                self.writer.flush()
-        if self.run_dir is not None:
-            self.save(self.run_dir / f"model_{self.current_learning_iteration}.pt")
+            torch.set_num_threads(threads)
 
-    def _log(self, it: int, total_it: int, logs: dict, loss: dict, collect_s: float, env_s: float,
-             update_s: float) -> None:
-        env = self.env
+
+class RunLogger(Logger):
+    """rsl-rl's ``Logger`` interface, Stubborn's bookkeeping (module docstring)."""
+
+    def __init__(self, runner: StubbornRunner):
+        super().__init__(log_dir=None, cfg=runner.cfg, env_cfg=runner.env.cfg, num_envs=runner.env.num_envs,
+                         is_distributed=runner.is_distributed, gpu_world_size=runner.gpu_world_size,
+                         gpu_global_rank=runner.gpu_global_rank, device=runner.device)
+        self.runner = runner
+        self.tb: SummaryWriter | None = None
+        self.step_logs: dict[str, list[torch.Tensor]] = {}
+        self.episode_reward = torch.zeros(self.num_envs, device=self.device)
+        self.episode_length = torch.zeros(self.num_envs, device=self.device)
+
+    def open(self, run_dir: Path | None) -> None:
+        if run_dir is not None and self.tb is None:
+            self.tb = SummaryWriter(log_dir=str(run_dir), flush_secs=10)
+
+    def process_env_step(self, rewards, dones, extras, intrinsic_rewards=None) -> None:
+        for key, value in extras["log"].items():
+            self.step_logs.setdefault(key, []).append(torch.as_tensor(value, dtype=torch.float32,
+                                                                      device=self.device))
+        self.episode_reward += rewards
+        self.episode_length += 1
+        done = dones.nonzero().squeeze(-1)
+        if len(done):
+            self.rewbuffer.extend(self.episode_reward[done].tolist())
+            self.lenbuffer.extend(self.episode_length[done].tolist())
+            self.episode_reward[done] = 0.0
+            self.episode_length[done] = 0.0
+
+    def log(self, it: int, start_it: int, total_it: int, collect_time: float, learn_time: float,
+            loss_dict: dict, learning_rate: float, action_std: torch.Tensor, rnd_weight=None, **_) -> None:
+        """rsl-rl calls this once per iteration, after the update of iteration ``it`` (0-based)."""
+        runner = self.runner
+        runner.current_learning_iteration = done = it + 1
+        self._write(it, total_it, collect_time, learn_time, loss_dict, float(action_std.detach().mean()))
+        runner.end_iteration(done)
+
+    def _write(self, it, total_it, collect_s, update_s, loss, std) -> None:
+        env, alg = self.runner.env, self.runner.alg
         n_steps = self.cfg["num_steps_per_env"] * env.num_envs
-        means = {k.lstrip("/"): float(torch.stack(v).mean()) for k, v in logs.items()}
+        means = {k.lstrip("/"): float(torch.stack(v).mean()) for k, v in self.step_logs.items()}
+        self.step_logs.clear()
         entropy = env.sampler.entropy()
-        hardest = env.hardest_segments(10)
-        std = float(self.alg.get_policy().output_std.mean().detach())
-        mean_reward = statistics.mean(self.reward_buffer) if self.reward_buffer else float("nan")
-        mean_length = statistics.mean(self.length_buffer) if self.length_buffer else float("nan")
-        lrs = self.update_learning_rates or [self.alg.learning_rate]
+        lrs = alg.learning_rates or [alg.learning_rate]
         lr_mean = statistics.geometric_mean(lrs)
-        if self.writer is not None:
-            w = self.writer
+        reward = statistics.mean(self.rewbuffer) if self.rewbuffer else float("nan")
+        length = statistics.mean(self.lenbuffer) if self.lenbuffer else float("nan")
+        if self.tb is not None:
+            w = self.tb
             for key, value in means.items():
                 w.add_scalar(key, value, it)
             for key, value in loss.items():
                 w.add_scalar(f"loss/{key}", value, it)
-            w.add_scalar("loss/learning_rate", self.alg.learning_rate, it)
+            w.add_scalar("loss/learning_rate", alg.learning_rate, it)
             w.add_scalar("loss/learning_rate_mean", lr_mean, it)
             w.add_scalar("loss/learning_rate_max", max(lrs), it)
             w.add_scalar("policy/mean_std", std, it)
             w.add_scalar("perf/env_steps_per_s", n_steps / collect_s, it)
-            w.add_scalar("perf/env_step_time_s", env_s, it)
             w.add_scalar("perf/collection_time_s", collect_s, it)
             w.add_scalar("perf/update_time_s", update_s, it)
             w.add_scalar("sampling/entropy", entropy, it)
+            hardest = env.hardest_segments(10)
             for rank, (_, _, weight) in enumerate(hardest):
                 w.add_scalar(f"sampling/hardest_{rank}_weight", weight, it)
             w.add_text("sampling/hardest_segments", "\n".join(
                 f"{rank + 1}. {name} frame {frame}: weight {weight:.3f}"
                 for rank, (name, frame, weight) in enumerate(hardest)), it)
-            if self.reward_buffer:
-                w.add_scalar("train/mean_reward", mean_reward, it)
-                w.add_scalar("train/mean_episode_length", mean_length, it)
-        console.print(
-            f"it {it + 1}/{total_it}  {n_steps / collect_s:,.0f} steps/s "
-            f"(collect {collect_s:.2f}s, env {env_s:.2f}s, update {update_s:.2f}s)  "
-            f"reward {mean_reward:.3f}  ep len {mean_length:.0f}  "
-            f"e_kp {means.get('tracking/keypoint_error', float('nan')):.3f} m  "
-            f"PT/1k {means.get('termination/pt_per_1000_steps', 0.0):.2f}  "
-            f"AdpS H {entropy:.3f}  lr {lr_mean:.1e} (max {max(lrs):.0e})  std {std:.2f}",
-            highlight=False, soft_wrap=True,
-        )
+            if self.rewbuffer:
+                w.add_scalar("train/mean_reward", reward, it)
+                w.add_scalar("train/mean_episode_length", length, it)
+        log.info("it %d/%d  %s steps/s (collect %.2fs, update %.2fs)  reward %.3f  ep len %.0f  "
+                 "e_kp %.3f m  PT/1k %.2f  AdpS H %.3f  lr %.1e (max %.0e)  std %.2f",
+                 it + 1, total_it, f"{n_steps / collect_s:,.0f}", collect_s, update_s, reward, length,
+                 means.get("tracking/keypoint_error", float("nan")),
+                 means.get("termination/pt_per_1000_steps", 0.0), entropy, lr_mean, max(lrs), std)
+
+    def scalars(self, values: dict[str, float], iteration: int) -> None:
+        if self.tb is not None:
+            for key, value in values.items():
+                self.tb.add_scalar(key, float(value), iteration - 1)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.flush()
+
+
+class StubbornRunner(OnPolicyRunner):
+    """rsl-rl's on-policy runner with Stubborn checkpoints, logs and end-of-iteration work.
+
+    Args:
+        env: the training env.
+        cfg: the resolved configuration.
+        run_dir: where checkpoints and TensorBoard logs go (None: nowhere).
+        callbacks: :class:`Callback` s run at the end of iterations (more: :meth:`add_callback`).
+    """
+
+    def __init__(self, env: TrackingEnv, cfg: TrainCfg, run_dir: str | os.PathLike | None,
+                 callbacks: list[Callback] | None = None):
+        self.train_cfg = cfg
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.callbacks: list[Callback] = list(callbacks or [])
+        train_cfg = rsl_rl_config(cfg)
+        train_cfg["algorithm"]["class_name"] = StubbornPPO
+        super().__init__(env, train_cfg, log_dir=None, device=cfg.runner.device)
+        self.env: TrackingEnv
+        self.alg: StubbornPPO
+        self.alg.update_threads = cfg.runner.torch_threads or torch.get_num_threads()
+        self.logger = RunLogger(self)
+        self._deadline = float("inf")
+
+    def add_callback(self, every: int, fn: Callable[[StubbornRunner, int, MLPModel], dict | None]) -> None:
+        """Run ``fn`` after every ``every``-th completed iteration (see :class:`Callback`)."""
+        if every < 1:
+            raise ValueError(f"callback interval must be at least 1 iteration, got {every}")
+        self.callbacks.append(Callback(every, fn))
+
+    # ------------------------------------------------------------------------------- training
+    def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
+        """rsl-rl's ``learn()`` for ``num_learning_iterations`` more iterations, fewer if
+        ``runner.max_minutes`` runs out; then a checkpoint (Ctrl-C: a checkpoint, and return).
+        Episodes already start at AdpS-sampled frames: ``init_at_random_ep_len`` stays off."""
+        self.logger.open(self.run_dir)
+        budget = self.train_cfg.runner.max_minutes
+        self._deadline = time.monotonic() + 60.0 * budget if budget > 0 else float("inf")
+        self.env.termination = termination_at(self.train_cfg.env.termination, self.current_learning_iteration)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # collection; StubbornPPO.update takes its own
+        try:
+            super().learn(num_learning_iterations, init_at_random_ep_len=False)
+        except _BudgetSpent:
+            log.info("time budget of %g min spent after %d iterations", budget, self.current_learning_iteration)
+        except KeyboardInterrupt:
+            path = self._save_numbered()
+            if path is not None:
+                log.info("interrupted: saved %s (%d iterations)", path, self.current_learning_iteration)
+            return
+        finally:
+            torch.set_num_threads(threads)
+            self.logger.close()
+        self._save_numbered()
+
+    def end_iteration(self, done: int) -> None:
+        """After ``done`` completed iterations: checkpoint, callbacks, warm-up, time budget."""
+        if done % self.cfg["save_interval"] == 0:
+            self._save_numbered()
+        due = [cb for cb in self.callbacks if done % cb.every == 0]
+        if due:
+            policy = self.policy_copy()
+            for cb in due:
+                self.logger.scalars(cb.fn(self, done, policy) or {}, done)
+        self.env.termination = termination_at(self.train_cfg.env.termination, done)
+        if time.monotonic() >= self._deadline:
+            raise _BudgetSpent
+
+    def policy_copy(self) -> MLPModel:
+        """A copy of the current actor in eval mode, on the runner's device (training's own stays
+        as it is: eval mode would freeze its observation normalizer)."""
+        state = {"config": to_dict(self.train_cfg), "obs_layout": self.env.obs_layout,
+                 "joint_names": list(self.env.robot.joint_names),
+                 "actor_state_dict": self.alg.get_policy().state_dict()}
+        return ckpt.inference_policy(state, self.device)
+
+    def _save_numbered(self) -> Path | None:
+        if self.run_dir is None:
+            return None
+        path = self.run_dir / f"model_{self.current_learning_iteration}.pt"
+        self.save(path)
+        return path
 
     # ---------------------------------------------------------------------------- checkpoints
     def checkpoint_dict(self) -> dict:
         env = self.env
         state = self.alg.save()
         state.update({
-            "checkpoint_version": CHECKPOINT_VERSION,
             "iter": self.current_learning_iteration,
             "infos": None,
             "sampler": env.sampler.state_dict(),
@@ -238,69 +279,32 @@ class StubbornRunner(OnPolicyRunner):
             "library_frames": env.num_frames,
             "joint_names": list(env.robot.joint_names),
             "num_diverged": env.num_diverged,
-            "rng": {"torch": torch.get_rng_state(), "env": env.gen.get_state()},
+            "rng": ckpt.rng_state(env.gen),
         })
         return state
 
     def save(self, path: str | os.PathLike, infos: dict | None = None) -> None:
-        """Write the checkpoint atomically: a crash never leaves a truncated file at ``path``."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        """Write a Stubborn checkpoint atomically (:func:`~stubborn.trainer.checkpoint.save_checkpoint`)."""
         state = self.checkpoint_dict()
         state["infos"] = infos
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            torch.save(state, tmp)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        ckpt.save_checkpoint(state, path)
 
     def load(self, path: str | os.PathLike, load_cfg: dict | None = None, strict: bool = True,
              map_location: str | None = None) -> dict:
-        """Restore networks, optimizer, iteration count and AdpS weights from a checkpoint."""
-        state = load_checkpoint(path, map_location=map_location or self.device)
-        check_compatible(state, self.env, path)
+        """Restore networks, optimizer, iteration count, AdpS weights and random streams from a
+        checkpoint written on any device; the envs start fresh episodes (as in rsl-rl)."""
+        state = ckpt.load_checkpoint(path, map_location=map_location or self.device)
+        ckpt.check_compatible(state, self.env, path, cfg=self.train_cfg)
         self.alg.load(state, load_cfg, strict)
         self.current_learning_iteration = int(state["iter"])
         self.env.sampler.load_state_dict(state["sampler"])
         self.env.num_diverged = int(state["num_diverged"])
-        # The random streams continue; the envs themselves start fresh episodes (as in rsl-rl).
-        torch.set_rng_state(state["rng"]["torch"].cpu())
-        self.env.gen.set_state(state["rng"]["env"].cpu())
+        ckpt.restore_rng(state, self.env.gen)
         return state
 
 
-def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
-    """Read a Stubborn checkpoint (raises ValueError for anything else)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such checkpoint")
-    state = torch.load(path, map_location=map_location, weights_only=False)
-    if not isinstance(state, dict) or "checkpoint_version" not in state:
-        raise CheckpointMismatch(f"{path}: not a Stubborn checkpoint")
-    if state["checkpoint_version"] != CHECKPOINT_VERSION:
-        raise CheckpointMismatch(f"{path}: checkpoint version {state['checkpoint_version']}, "
-                                 f"this Stubborn reads {CHECKPOINT_VERSION}")
-    return state
-
-
-def check_compatible(state: dict, env: TrackingEnv, path: str | os.PathLike, same_library: bool = True) -> None:
-    """Refuse a checkpoint made for another robot or observation layout; with ``same_library``
-    (resume: the AdpS weights are per library frame) also one trained on another library."""
-    if state["robot_fingerprint"] != env.robot.fingerprint:
-        raise CheckpointMismatch(f"{path}: trained for robot {state['robot_fingerprint']}, "
-                                 f"this robot is {env.robot.fingerprint}")
-    layout = {k: [tuple(t) for t in v] for k, v in state["obs_layout"].items()}
-    if layout != env.obs_layout:
-        raise CheckpointMismatch(f"{path}: observation layout differs from this env's")
-    if same_library and state["library_id"] != env.library_id:
-        raise CheckpointMismatch(f"{path}: trained on {state['library_path']} ({state['library_frames']} frames); "
-                                 f"its AdpS weights do not fit {env.library_path} ({env.num_frames} frames)")
-
-
-def train(cfg: TrainCfg, resume: str | os.PathLike | None = None) -> StubbornRunner:
+def train(cfg: TrainCfg, resume: str | os.PathLike | None = None,
+          callbacks: list[Callback] | None = None) -> StubbornRunner:
     """Train (or resume) until ``cfg.runner.max_iterations`` iterations are completed."""
     cfg.validate()
     if cfg.runner.torch_threads > 0:
@@ -310,10 +314,10 @@ def train(cfg: TrainCfg, resume: str | os.PathLike | None = None) -> StubbornRun
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(dump_yaml(cfg))
-    runner = StubbornRunner(env, cfg, run_dir)
+    runner = StubbornRunner(env, cfg, run_dir, callbacks)
     if resume is not None:
         runner.load(resume)
-        console.print(f"resumed {resume} at iteration {runner.current_learning_iteration}")
+        log.info("resumed %s at iteration %d", resume, runner.current_learning_iteration)
     remaining = cfg.runner.max_iterations - runner.current_learning_iteration
     if remaining > 0:
         runner.learn(remaining)
@@ -322,4 +326,4 @@ def train(cfg: TrainCfg, resume: str | os.PathLike | None = None) -> StubbornRun
 
 def config_from_checkpoint(path: str | os.PathLike) -> TrainCfg:
     """The resolved configuration a checkpoint was trained with."""
-    return from_dict(TrainCfg, load_checkpoint(path)["config"])
+    return ckpt.checkpoint_config(ckpt.load_checkpoint(path))

@@ -7,6 +7,7 @@ import typer
 from stubborn.cli.eval import evaluate, export, play
 from stubborn.cli.motion import export_motion, import_motion, inspect_motion
 from stubborn.cli.retarget import retarget
+from stubborn.cli.sim2sim import sim2sim
 from stubborn.cli.train import train
 
 app = typer.Typer(
@@ -23,6 +24,7 @@ app.command("train")(train)
 app.command("eval")(evaluate)
 app.command("export")(export)
 app.command("play")(play)
+app.command("sim2sim")(sim2sim)
 
 if __name__ == "__main__":
     app()

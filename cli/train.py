@@ -42,9 +42,9 @@ def train(
                                                 "after this many minutes of this invocation"),
     save_interval: Optional[int] = typer.Option(None, "--save-interval", help="Iterations between "
                                                 "checkpoints (default 500)"),
-    actor_anchor_pos: bool = typer.Option(False, "--actor-anchor-pos", help="The actor also reads the "
-                                          "anchor position relative to the reference, with the world root "
-                                          "height (BeyondMimic's layout; needs a state estimator on the robot)"),
+    actor_anchor_pos: bool = typer.Option(
+        False, "--actor-anchor-pos", help="The actor also reads the anchor position relative to the "
+        "reference, with the world root height (BeyondMimic's layout; needs a state estimator)"),
     overrides: Optional[list[str]] = typer.Option(None, "--set", help="Any configuration field, e.g. "
                                         "--set env.termination.p_term=0.01 (repeatable; see config.yaml)"),
 ) -> None:

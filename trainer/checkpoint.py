@@ -53,8 +53,12 @@ class CheckpointMismatch(ValueError):
 def rng_state(env_generator: torch.Generator) -> dict:
     """Every random stream a resumed run continues."""
     cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
-    return {"torch": torch.get_rng_state(), "cuda": cuda, "env": env_generator.get_state(),
-            "env_device": env_generator.device.type}
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": cuda,
+        "env": env_generator.get_state(),
+        "env_device": env_generator.device.type,
+    }
 
 
 def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
@@ -87,12 +91,16 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     try:
         state = torch.load(path, map_location=map_location, weights_only=False)
     except Exception as exc:  # arbitrary bytes raise anything from UnpicklingError to RuntimeError
-        raise CheckpointMismatch(f"{path}: not a Stubborn checkpoint ({type(exc).__name__}: {exc})") from None
+        raise CheckpointMismatch(
+            f"{path}: not a Stubborn checkpoint ({type(exc).__name__}: {exc})"
+        ) from None
     if not isinstance(state, dict) or "checkpoint_version" not in state:
         raise CheckpointMismatch(f"{path}: not a Stubborn checkpoint")
     if state["checkpoint_version"] != CHECKPOINT_VERSION:
-        raise CheckpointMismatch(f"{path}: checkpoint version {state['checkpoint_version']}, this Stubborn "
-                                 f"reads {CHECKPOINT_VERSION}; export it with the Stubborn that wrote it")
+        raise CheckpointMismatch(
+            f"{path}: checkpoint version {state['checkpoint_version']}, this Stubborn "
+            f"reads {CHECKPOINT_VERSION}; export it with the Stubborn that wrote it"
+        )
     return state
 
 
@@ -108,8 +116,11 @@ def expected_layout(state: dict, robot: RobotConfig) -> dict[str, list[tuple[str
     return obs_layout(checkpoint_config(state).env.observations, dims)
 
 
-def read_checkpoint(path: str | os.PathLike, robot: RobotConfig | None = None,
-                    map_location: str | torch.device = "cpu") -> dict:
+def read_checkpoint(
+    path: str | os.PathLike,
+    robot: RobotConfig | None = None,
+    map_location: str | torch.device = "cpu",
+) -> dict:
     """A checkpoint whose robot and actor observations are the ones this Stubborn builds.
 
     Raises :class:`CheckpointMismatch` (a ValueError) for a file that is no Stubborn checkpoint, a
@@ -118,13 +129,17 @@ def read_checkpoint(path: str | os.PathLike, robot: RobotConfig | None = None,
     robot = robot or load_robot_config()
     state = load_checkpoint(path, map_location)
     if state["robot_fingerprint"] != robot.fingerprint:
-        raise CheckpointMismatch(f"{path}: trained for robot {state['robot_fingerprint']}, this robot is "
-                                 f"{robot.fingerprint} ({robot.name})")
+        raise CheckpointMismatch(
+            f"{path}: trained for robot {state['robot_fingerprint']}, this robot is "
+            f"{robot.fingerprint} ({robot.name})"
+        )
     saved = _layout(state)["actor"]
     expected = expected_layout(state, robot)["actor"]
     if saved != expected:
-        raise CheckpointMismatch(f"{path}: the policy reads observations {layout_str(saved)}; from its "
-                                 f"configuration this Stubborn builds {layout_str(expected)}")
+        raise CheckpointMismatch(
+            f"{path}: the policy reads observations {layout_str(saved)}; from its "
+            f"configuration this Stubborn builds {layout_str(expected)}"
+        )
     return state
 
 
@@ -136,26 +151,39 @@ def layout_str(layout) -> str:
     return ", ".join(f"{name}({n})" for name, n in layout)
 
 
-def check_compatible(state: dict, env, path: str | os.PathLike, same_library: bool = True,
-                     cfg: TrainCfg | None = None) -> None:
+def check_compatible(
+    state: dict,
+    env,
+    path: str | os.PathLike,
+    same_library: bool = True,
+    cfg: TrainCfg | None = None,
+) -> None:
     """Refuse a checkpoint made for another robot or observation layout than ``env``'s (a
     :class:`~stubborn.trainer.env.TrackingEnv`); with ``same_library`` (resume: the AdpS weights
     are per library frame) also one trained on another library; with ``cfg`` (resume) one whose
     networks differ from the ones ``cfg`` builds."""
     if state["robot_fingerprint"] != env.robot.fingerprint:
-        raise CheckpointMismatch(f"{path}: trained for robot {state['robot_fingerprint']}, "
-                                 f"this robot is {env.robot.fingerprint}")
+        raise CheckpointMismatch(
+            f"{path}: trained for robot {state['robot_fingerprint']}, "
+            f"this robot is {env.robot.fingerprint}"
+        )
     if _layout(state) != env.obs_layout:
-        raise CheckpointMismatch(f"{path}: the policy reads observations {layout_str(_layout(state)['actor'])}, "
-                                 f"this env builds {layout_str(env.obs_layout['actor'])}")
+        raise CheckpointMismatch(
+            f"{path}: the policy reads observations {layout_str(_layout(state)['actor'])}, "
+            f"this env builds {layout_str(env.obs_layout['actor'])}"
+        )
     if same_library and state["library_id"] != env.library_id:
-        raise CheckpointMismatch(f"{path}: trained on {state['library_path']} ({state['library_frames']} frames); "
-                                 f"its AdpS weights do not fit {env.library_path} ({env.num_frames} frames)")
+        raise CheckpointMismatch(
+            f"{path}: trained on {state['library_path']} ({state['library_frames']} frames); "
+            f"its AdpS weights do not fit {env.library_path} ({env.num_frames} frames)"
+        )
     if cfg is not None:
         saved = to_dict(checkpoint_config(state).policy)
         if to_dict(cfg.policy) != saved:
-            raise CheckpointMismatch(f"{path}: its networks are {saved}; this run's configuration asks for "
-                                     f"{to_dict(cfg.policy)} (drop the policy.* overrides to resume)")
+            raise CheckpointMismatch(
+                f"{path}: its networks are {saved}; this run's configuration asks for "
+                f"{to_dict(cfg.policy)} (drop the policy.* overrides to resume)"
+            )
 
 
 def restore_rng(state: dict, env_generator: torch.Generator) -> None:
@@ -172,8 +200,11 @@ def restore_rng(state: dict, env_generator: torch.Generator) -> None:
         return
     seed = int.from_bytes(hashlib.sha256(saved.numpy().tobytes()).digest()[:8], "little")
     env_generator.manual_seed(seed)
-    log.info("env random state saved on %s, resumed on %s: env generator reseeded from it",
-             rng.get("env_device"), env_generator.device.type)
+    log.info(
+        "env random state saved on %s, resumed on %s: env generator reseeded from it",
+        rng.get("env_device"),
+        env_generator.device.type,
+    )
 
 
 def inference_policy(state: dict, device: str | torch.device = "cpu") -> MLPModel:
@@ -182,6 +213,8 @@ def inference_policy(state: dict, device: str | torch.device = "cpu") -> MLPMode
     actor_class, actor_cfg = resolve_class(rsl_rl_config(checkpoint_config(state))["actor"])
     obs_dim = sum(n for _, n in _layout(state)["actor"])
     probe = TensorDict({"actor": torch.zeros(1, obs_dim)}, batch_size=[1])
-    actor = actor_class(probe, {"actor": ["actor"]}, "actor", len(state["joint_names"]), **actor_cfg)
+    actor = actor_class(
+        probe, {"actor": ["actor"]}, "actor", len(state["joint_names"]), **actor_cfg
+    )
     actor.load_state_dict({k: v.to("cpu") for k, v in state["actor_state_dict"].items()})
     return actor.to(device).eval()

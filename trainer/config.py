@@ -186,7 +186,8 @@ class TrainCfg:
             raise ValueError("env.termination.orientation_error must be 'tilt' or 'full', "
                              f"got {env.termination.orientation_error!r}")
         obs = env.observations
-        if not any(getattr(obs, f.name).actor for f in dataclasses.fields(obs) if "func" in f.metadata):
+        terms = [f.name for f in dataclasses.fields(obs) if "func" in f.metadata]
+        if not any(getattr(obs, name).actor for name in terms):
             raise ValueError("env.observations: no term is in the actor group")
         if env.termination.p_term < 0 or env.termination.p_term > 1 or not math.isfinite(env.termination.p_term):
             raise ValueError("env.termination.p_term must lie in [0, 1]")
@@ -275,7 +276,8 @@ def dump_yaml(cfg: TrainCfg) -> str:
 def rsl_rl_config(cfg: TrainCfg) -> dict:
     """The ``train_cfg`` dict rsl-rl 5.5.1's ``OnPolicyRunner`` reads."""
     p = cfg.policy
-    model = {"class_name": "MLPModel", "activation": p.activation, "obs_normalization": p.obs_normalization}
+    model = {"class_name": "MLPModel", "activation": p.activation,
+             "obs_normalization": p.obs_normalization}
     return {
         "num_steps_per_env": cfg.runner.num_steps_per_env,
         "save_interval": cfg.runner.save_interval,

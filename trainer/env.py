@@ -52,7 +52,14 @@ from stubborn.motionlib.trajectory import FRAME_FIELDS
 
 from .backend import MujocoCpuBackend, PhysicsBackend, PhysicsParams
 from .config import EnvCfg
-from .observations import Dims, ObsInputs, compute_groups, noise_scale, obs_layout, observation_terms
+from .observations import (
+    Dims,
+    ObsInputs,
+    compute_groups,
+    noise_scale,
+    obs_layout,
+    observation_terms,
+)
 from .rewards import RewardInputs, TrackingState, compute_rewards
 from .sampling import AdaptiveSampler, EpisodeErrorTracker, keypoint_error
 from .termination import TerminationOut, probabilistic_termination
@@ -227,11 +234,12 @@ class TrackingEnv(VecEnv):
     def obs_inputs(self, robot: TrackingState, ref: _Reference) -> ObsInputs:
         """What the observation terms read at the current state."""
         q, v = self.backend.qpos, self.backend.qvel
-        return ObsInputs(robot=robot, ref=ref.tracking, root_pos_w=q[:, :3], root_quat_w=q[:, 3:7],
-                         root_lin_vel_w=v[:, :3], root_ang_vel_b=v[:, 3:6], ref_root_pos_w=ref.root_pos,
-                         default_joint_pos=self.default_joint_pos, last_action=self.actions,
-                         contact_forces=self.backend.contact_forces,
-                         contact_threshold=self.cfg.rewards.contact_force_threshold, anchor=self.anchor)
+        return ObsInputs(
+            robot=robot, ref=ref.tracking, root_pos_w=q[:, :3], root_quat_w=q[:, 3:7],
+            root_lin_vel_w=v[:, :3], root_ang_vel_b=v[:, 3:6], ref_root_pos_w=ref.root_pos,
+            default_joint_pos=self.default_joint_pos, last_action=self.actions,
+            contact_forces=self.backend.contact_forces,
+            contact_threshold=self.cfg.rewards.contact_force_threshold, anchor=self.anchor)
 
     def compute_observations(self, robot: TrackingState, ref: _Reference) -> TensorDict:
         """The observation groups (:mod:`~stubborn.trainer.observations`) at the current state;

@@ -137,10 +137,17 @@ class ObsTermCfg:
     critic: bool = True
 
 
-def _term(func: Callable[[ObsInputs], torch.Tensor], size: Callable[[Dims], int], *,
-          proprioceptive: bool = True, **defaults) -> ObsTermCfg:
-    return field(default_factory=lambda: ObsTermCfg(**defaults),
-                 metadata={"func": func, "size": size, "proprioceptive": proprioceptive})
+def _term(
+    func: Callable[[ObsInputs], torch.Tensor],
+    size: Callable[[Dims], int],
+    *,
+    proprioceptive: bool = True,
+    **defaults,
+) -> ObsTermCfg:
+    return field(
+        default_factory=lambda: ObsTermCfg(**defaults),
+        metadata={"func": func, "size": size, "proprioceptive": proprioceptive},
+    )
 
 
 @dataclass
@@ -152,8 +159,9 @@ class ObservationsCfg:
     noise: bool = True
     """Add the actor terms' noise (training); evaluation switches it off."""
     command: ObsTermCfg = _term(command, lambda d: 2 * d.joints)
-    anchor_pos: ObsTermCfg = _term(anchor_pos, lambda d: 3, proprioceptive=False, noise=0.25,
-                                   actor=False)
+    anchor_pos: ObsTermCfg = _term(
+        anchor_pos, lambda d: 3, proprioceptive=False, noise=0.25, actor=False
+    )
     anchor_ori: ObsTermCfg = _term(anchor_ori, lambda d: 6, noise=0.05)
     base_ang_vel: ObsTermCfg = _term(base_ang_vel, lambda d: 3, noise=0.2)
     projected_gravity: ObsTermCfg = _term(gravity_b, lambda d: 3, noise=0.05)
@@ -188,14 +196,26 @@ def observation_terms(cfg: ObservationsCfg, dims: Dims) -> list[ObsTerm]:
         term: ObsTermCfg = getattr(cfg, f.name)
         groups = tuple(g for g in GROUPS if getattr(term, g))
         if groups:
-            out.append(ObsTerm(f.name, f.metadata["func"], int(f.metadata["size"](dims)),
-                               float(term.noise), groups, bool(f.metadata["proprioceptive"])))
+            out.append(
+                ObsTerm(
+                    f.name,
+                    f.metadata["func"],
+                    int(f.metadata["size"](dims)),
+                    float(term.noise),
+                    groups,
+                    bool(f.metadata["proprioceptive"]),
+                )
+            )
     return out
 
 
 def term_functions() -> dict[str, Callable[[ObsInputs], torch.Tensor]]:
     """Term name -> function, for a consumer that has only a layout's names (sim2sim)."""
-    return {f.name: f.metadata["func"] for f in dataclasses.fields(ObservationsCfg) if "func" in f.metadata}
+    return {
+        f.name: f.metadata["func"]
+        for f in dataclasses.fields(ObservationsCfg)
+        if "func" in f.metadata
+    }
 
 
 def obs_layout(cfg: ObservationsCfg, dims: Dims) -> dict[str, list[tuple[str, int]]]:
@@ -207,14 +227,20 @@ def obs_layout(cfg: ObservationsCfg, dims: Dims) -> dict[str, list[tuple[str, in
 def layout_kind(cfg: ObservationsCfg, dims: Dims) -> tuple[str, list[str]]:
     """("proprioceptive", []) when the actor reads proprioception only, else ("privileged",
     the actor terms that need a state estimator or external sensing)."""
-    extra = [t.name for t in observation_terms(cfg, dims) if "actor" in t.groups and not t.proprioceptive]
+    extra = [
+        t.name for t in observation_terms(cfg, dims) if "actor" in t.groups and not t.proprioceptive
+    ]
     return ("privileged" if extra else "proprioceptive"), extra
 
 
-def noise_scale(cfg: ObservationsCfg, dims: Dims, device: torch.device | str = "cpu") -> torch.Tensor:
+def noise_scale(
+    cfg: ObservationsCfg, dims: Dims, device: torch.device | str = "cpu"
+) -> torch.Tensor:
     """(actor obs,) half-widths of the actor's noise, zeros when ``cfg.noise`` is off."""
     terms = [t for t in observation_terms(cfg, dims) if "actor" in t.groups]
-    return torch.cat([torch.full((t.size,), t.noise if cfg.noise else 0.0) for t in terms]).to(device)
+    return torch.cat([torch.full((t.size,), t.noise if cfg.noise else 0.0) for t in terms]).to(
+        device
+    )
 
 
 def compute_groups(terms: list[ObsTerm], s: ObsInputs) -> dict[str, torch.Tensor]:

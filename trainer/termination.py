@@ -37,13 +37,13 @@ class TerminationCfg:
     reference's gravity directions, each in its own root frame; "full", the paper's literal
     2 arccos |<q_ref, q>|, which includes heading.
 
-    Deviation, and why: everything else the policy sees or is rewarded for is yaw-aligned (paper
-    Appendix), so with "full" a robot that tracks perfectly while facing 120 degrees away from the
-    reference reads e^q ~ 120 degrees > theta_quat and is terminated for a drift that no
-    observation, reward or metric shows. The paper does not say whether Eq. (1)'s quaternions are
-    the world-frame ones or the yaw-aligned ones; "tilt" is the yaw-aligned reading (R~ = Rz(psi)^T R
-    differs between robot and reference by exactly the tilt) and is what theta_quat = pi/2 is
-    meant to catch: a robot lying down."""
+    Deviation (a gap in the paper), and why: everything else the policy sees or is rewarded for is
+    yaw-aligned (paper Appendix), so with "full" a robot that tracks perfectly while facing 120
+    degrees away from the reference reads e^q ~ 120 degrees > theta_quat and is terminated for a
+    drift that no observation, reward or metric shows. The paper does not say whether Eq. (1)'s
+    quaternions are world-frame or yaw-aligned; "tilt" keeps what the yaw-aligned frames keep
+    (the direction of the vertical in the body) and is what theta_quat = pi/2 is meant to catch:
+    a robot lying down or on its back while the reference stands."""
     probabilistic: bool = True
     """False gives hard termination (the paper's "w/o PT" ablation): done as soon as unstable."""
     hard_warmup_iterations: int = 0

@@ -1,4 +1,4 @@
-"""PPO training of the tracking policy: rsl-rl's ``OnPolicyRunner``, extended where Stubborn needs to.
+"""PPO training of the tracking policy: rsl-rl's ``OnPolicyRunner``, extended where Stubborn must.
 
 rsl-rl's ``learn()`` runs the loop (collection, returns, PPO update) unchanged. Stubborn plugs in
 through rsl-rl's own extension points:
@@ -79,7 +79,8 @@ class StubbornPPO(PPO):
         super().__init__(*args, **kwargs)
         self.learning_rates: list[float] = []
         self.optimizer.register_step_pre_hook(
-            lambda opt, args, kwargs: self.learning_rates.append(opt.param_groups[0]["lr"]))
+            lambda opt, args, kwargs: self.learning_rates.append(opt.param_groups[0]["lr"])
+        )
 
     def update(self) -> dict[str, float]:
         self.learning_rates.clear()
@@ -96,9 +97,16 @@ class RunLogger(Logger):
     """rsl-rl's ``Logger`` interface, Stubborn's bookkeeping (module docstring)."""
 
     def __init__(self, runner: StubbornRunner):
-        super().__init__(log_dir=None, cfg=runner.cfg, env_cfg=runner.env.cfg, num_envs=runner.env.num_envs,
-                         is_distributed=runner.is_distributed, gpu_world_size=runner.gpu_world_size,
-                         gpu_global_rank=runner.gpu_global_rank, device=runner.device)
+        super().__init__(
+            log_dir=None,
+            cfg=runner.cfg,
+            env_cfg=runner.env.cfg,
+            num_envs=runner.env.num_envs,
+            is_distributed=runner.is_distributed,
+            gpu_world_size=runner.gpu_world_size,
+            gpu_global_rank=runner.gpu_global_rank,
+            device=runner.device,
+        )
         self.runner = runner
         self.tb: SummaryWriter | None = None
         self.step_logs: dict[str, list[torch.Tensor]] = {}
@@ -111,8 +119,9 @@ class RunLogger(Logger):
 
     def process_env_step(self, rewards, dones, extras, intrinsic_rewards=None) -> None:
         for key, value in extras["log"].items():
-            self.step_logs.setdefault(key, []).append(torch.as_tensor(value, dtype=torch.float32,
-                                                                      device=self.device))
+            self.step_logs.setdefault(key, []).append(
+                torch.as_tensor(value, dtype=torch.float32, device=self.device)
+            )
         self.episode_reward += rewards
         self.episode_length += 1
         done = dones.nonzero().squeeze(-1)
@@ -122,12 +131,25 @@ class RunLogger(Logger):
             self.episode_reward[done] = 0.0
             self.episode_length[done] = 0.0
 
-    def log(self, it: int, start_it: int, total_it: int, collect_time: float, learn_time: float,
-            loss_dict: dict, learning_rate: float, action_std: torch.Tensor, rnd_weight=None, **_) -> None:
+    def log(
+        self,
+        it: int,
+        start_it: int,
+        total_it: int,
+        collect_time: float,
+        learn_time: float,
+        loss_dict: dict,
+        learning_rate: float,
+        action_std: torch.Tensor,
+        rnd_weight=None,
+        **_,
+    ) -> None:
         """rsl-rl calls this once per iteration, after the update of iteration ``it`` (0-based)."""
         runner = self.runner
         runner.current_learning_iteration = done = it + 1
-        self._write(it, total_it, collect_time, learn_time, loss_dict, float(action_std.detach().mean()))
+        self._write(
+            it, total_it, collect_time, learn_time, loss_dict, float(action_std.detach().mean())
+        )
         runner.end_iteration(done)
 
     def _write(self, it, total_it, collect_s, update_s, loss, std) -> None:
@@ -157,17 +179,34 @@ class RunLogger(Logger):
             hardest = env.hardest_segments(10)
             for rank, (_, _, weight) in enumerate(hardest):
                 w.add_scalar(f"sampling/hardest_{rank}_weight", weight, it)
-            w.add_text("sampling/hardest_segments", "\n".join(
-                f"{rank + 1}. {name} frame {frame}: weight {weight:.3f}"
-                for rank, (name, frame, weight) in enumerate(hardest)), it)
+            w.add_text(
+                "sampling/hardest_segments",
+                "\n".join(
+                    f"{rank + 1}. {name} frame {frame}: weight {weight:.3f}"
+                    for rank, (name, frame, weight) in enumerate(hardest)
+                ),
+                it,
+            )
             if self.rewbuffer:
                 w.add_scalar("train/mean_reward", reward, it)
                 w.add_scalar("train/mean_episode_length", length, it)
-        log.info("it %d/%d  %s steps/s (collect %.2fs, update %.2fs)  reward %.3f  ep len %.0f  "
-                 "e_kp %.3f m  PT/1k %.2f  AdpS H %.3f  lr %.1e (max %.0e)  std %.2f",
-                 it + 1, total_it, f"{n_steps / collect_s:,.0f}", collect_s, update_s, reward, length,
-                 means.get("tracking/keypoint_error", float("nan")),
-                 means.get("termination/pt_per_1000_steps", 0.0), entropy, lr_mean, max(lrs), std)
+        log.info(
+            "it %d/%d  %s steps/s (collect %.2fs, update %.2fs)  reward %.3f  ep len %.0f  "
+            "e_kp %.3f m  PT/1k %.2f  AdpS H %.3f  lr %.1e (max %.0e)  std %.2f",
+            it + 1,
+            total_it,
+            f"{n_steps / collect_s:,.0f}",
+            collect_s,
+            update_s,
+            reward,
+            length,
+            means.get("tracking/keypoint_error", float("nan")),
+            means.get("termination/pt_per_1000_steps", 0.0),
+            entropy,
+            lr_mean,
+            max(lrs),
+            std,
+        )
 
     def scalars(self, values: dict[str, float], iteration: int) -> None:
         if self.tb is not None:
@@ -189,8 +228,13 @@ class StubbornRunner(OnPolicyRunner):
         callbacks: :class:`Callback` s run at the end of iterations (more: :meth:`add_callback`).
     """
 
-    def __init__(self, env: TrackingEnv, cfg: TrainCfg, run_dir: str | os.PathLike | None,
-                 callbacks: list[Callback] | None = None):
+    def __init__(
+        self,
+        env: TrackingEnv,
+        cfg: TrainCfg,
+        run_dir: str | os.PathLike | None,
+        callbacks: list[Callback] | None = None,
+    ):
         self.train_cfg = cfg
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.callbacks: list[Callback] = list(callbacks or [])
@@ -203,7 +247,9 @@ class StubbornRunner(OnPolicyRunner):
         self.logger = RunLogger(self)
         self._deadline = float("inf")
 
-    def add_callback(self, every: int, fn: Callable[[StubbornRunner, int, MLPModel], dict | None]) -> None:
+    def add_callback(
+        self, every: int, fn: Callable[[StubbornRunner, int, MLPModel], dict | None]
+    ) -> None:
         """Run ``fn`` after every ``every``-th completed iteration (see :class:`Callback`)."""
         if every < 1:
             raise ValueError(f"callback interval must be at least 1 iteration, got {every}")
@@ -217,17 +263,25 @@ class StubbornRunner(OnPolicyRunner):
         self.logger.open(self.run_dir)
         budget = self.train_cfg.runner.max_minutes
         self._deadline = time.monotonic() + 60.0 * budget if budget > 0 else float("inf")
-        self.env.termination = termination_at(self.train_cfg.env.termination, self.current_learning_iteration)
+        self.env.termination = termination_at(
+            self.train_cfg.env.termination, self.current_learning_iteration
+        )
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # collection; StubbornPPO.update takes its own
         try:
             super().learn(num_learning_iterations, init_at_random_ep_len=False)
         except _BudgetSpent:
-            log.info("time budget of %g min spent after %d iterations", budget, self.current_learning_iteration)
+            log.info(
+                "time budget of %g min spent after %d iterations",
+                budget,
+                self.current_learning_iteration,
+            )
         except KeyboardInterrupt:
             path = self._save_numbered()
             if path is not None:
-                log.info("interrupted: saved %s (%d iterations)", path, self.current_learning_iteration)
+                log.info(
+                    "interrupted: saved %s (%d iterations)", path, self.current_learning_iteration
+                )
             return
         finally:
             torch.set_num_threads(threads)
@@ -250,9 +304,12 @@ class StubbornRunner(OnPolicyRunner):
     def policy_copy(self) -> MLPModel:
         """A copy of the current actor in eval mode, on the runner's device (training's own stays
         as it is: eval mode would freeze its observation normalizer)."""
-        state = {"config": to_dict(self.train_cfg), "obs_layout": self.env.obs_layout,
-                 "joint_names": list(self.env.robot.joint_names),
-                 "actor_state_dict": self.alg.get_policy().state_dict()}
+        state = {
+            "config": to_dict(self.train_cfg),
+            "obs_layout": self.env.obs_layout,
+            "joint_names": list(self.env.robot.joint_names),
+            "actor_state_dict": self.alg.get_policy().state_dict(),
+        }
         return ckpt.inference_policy(state, self.device)
 
     def _save_numbered(self) -> Path | None:
@@ -266,31 +323,38 @@ class StubbornRunner(OnPolicyRunner):
     def checkpoint_dict(self) -> dict:
         env = self.env
         state = self.alg.save()
-        state.update({
-            "iter": self.current_learning_iteration,
-            "infos": None,
-            "sampler": env.sampler.state_dict(),
-            "config": to_dict(self.train_cfg),
-            "obs_layout": env.obs_layout,
-            "robot_fingerprint": env.robot.fingerprint,
-            "library_fingerprint": env.library_fingerprint,
-            "library_id": env.library_id,
-            "library_path": env.library_path,
-            "library_frames": env.num_frames,
-            "joint_names": list(env.robot.joint_names),
-            "num_diverged": env.num_diverged,
-            "rng": ckpt.rng_state(env.gen),
-        })
+        state.update(
+            {
+                "iter": self.current_learning_iteration,
+                "infos": None,
+                "sampler": env.sampler.state_dict(),
+                "config": to_dict(self.train_cfg),
+                "obs_layout": env.obs_layout,
+                "robot_fingerprint": env.robot.fingerprint,
+                "library_fingerprint": env.library_fingerprint,
+                "library_id": env.library_id,
+                "library_path": env.library_path,
+                "library_frames": env.num_frames,
+                "joint_names": list(env.robot.joint_names),
+                "num_diverged": env.num_diverged,
+                "rng": ckpt.rng_state(env.gen),
+            }
+        )
         return state
 
     def save(self, path: str | os.PathLike, infos: dict | None = None) -> None:
-        """Write a Stubborn checkpoint atomically (:func:`~stubborn.trainer.checkpoint.save_checkpoint`)."""
+        """Write a Stubborn checkpoint atomically (:func:`.checkpoint.save_checkpoint`)."""
         state = self.checkpoint_dict()
         state["infos"] = infos
         ckpt.save_checkpoint(state, path)
 
-    def load(self, path: str | os.PathLike, load_cfg: dict | None = None, strict: bool = True,
-             map_location: str | None = None) -> dict:
+    def load(
+        self,
+        path: str | os.PathLike,
+        load_cfg: dict | None = None,
+        strict: bool = True,
+        map_location: str | None = None,
+    ) -> dict:
         """Restore networks, optimizer, iteration count, AdpS weights and random streams from a
         checkpoint written on any device; the envs start fresh episodes (as in rsl-rl)."""
         state = ckpt.load_checkpoint(path, map_location=map_location or self.device)
@@ -303,8 +367,9 @@ class StubbornRunner(OnPolicyRunner):
         return state
 
 
-def train(cfg: TrainCfg, resume: str | os.PathLike | None = None,
-          callbacks: list[Callback] | None = None) -> StubbornRunner:
+def train(
+    cfg: TrainCfg, resume: str | os.PathLike | None = None, callbacks: list[Callback] | None = None
+) -> StubbornRunner:
     """Train (or resume) until ``cfg.runner.max_iterations`` iterations are completed."""
     cfg.validate()
     if cfg.runner.torch_threads > 0:

@@ -40,6 +40,7 @@ U[1, 3] s a root velocity kick U(+-0.5, +-0.5, +-0.2) m/s, U(+-0.52, +-0.52, +-0
 from __future__ import annotations
 
 import hashlib
+import time
 from dataclasses import dataclass
 
 import torch
@@ -163,6 +164,8 @@ class TrackingEnv(VecEnv):
         self.push_timer = torch.zeros(N, **long)
         self.e_kp = torch.zeros(N, **f32)
         self.num_diverged = 0
+        self.step_time_s = 0.0
+        """Wall time spent in :meth:`step` so far (the runner reads and resets it per iteration)."""
         self._substep = torch.arange(self.decimation, device=self.device)
 
         self.reset(torch.arange(N, device=self.device))
@@ -256,6 +259,7 @@ class TrackingEnv(VecEnv):
 
     # -------------------------------------------------------------------------------------- step
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        t_start = time.perf_counter()
         N, S = self.num_envs, self.decimation
         self.prev_actions = self.actions
         # A copy: resets zero rows of the env's action buffers in place, and the caller (rsl-rl's
@@ -305,6 +309,7 @@ class TrackingEnv(VecEnv):
             self.e_kp = keypoint_error(robot.body_pos, ref.tracking.body_pos)
         log["/physics/diverged_resets_total"] = float(self.num_diverged)
         self._obs = self.compute_observations(robot, ref)
+        self.step_time_s += time.perf_counter() - t_start
         return self._obs, reward, dones, {"time_outs": time_outs, "log": log}
 
     def _push(self) -> None:

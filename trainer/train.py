@@ -155,6 +155,8 @@ class RunLogger(Logger):
     def _write(self, it, total_it, collect_s, update_s, loss, std) -> None:
         env, alg = self.runner.env, self.runner.alg
         n_steps = self.cfg["num_steps_per_env"] * env.num_envs
+        env_s, env.step_time_s = env.step_time_s, 0.0
+        self.runner.iteration_times = {"collect": collect_s, "env": env_s, "update": update_s}
         means = {k.lstrip("/"): float(torch.stack(v).mean()) for k, v in self.step_logs.items()}
         self.step_logs.clear()
         entropy = env.sampler.entropy()
@@ -174,6 +176,7 @@ class RunLogger(Logger):
             w.add_scalar("policy/mean_std", std, it)
             w.add_scalar("perf/env_steps_per_s", n_steps / collect_s, it)
             w.add_scalar("perf/collection_time_s", collect_s, it)
+            w.add_scalar("perf/env_step_time_s", env_s, it)
             w.add_scalar("perf/update_time_s", update_s, it)
             w.add_scalar("sampling/entropy", entropy, it)
             hardest = env.hardest_segments(10)
@@ -191,12 +194,13 @@ class RunLogger(Logger):
                 w.add_scalar("train/mean_reward", reward, it)
                 w.add_scalar("train/mean_episode_length", length, it)
         log.info(
-            "it %d/%d  %s steps/s (collect %.2fs, update %.2fs)  reward %.3f  ep len %.0f  "
+            "it %d/%d  %s steps/s (collect %.2fs, env %.2fs, update %.2fs)  reward %.3f  ep len %.0f  "
             "e_kp %.3f m  PT/1k %.2f  AdpS H %.3f  lr %.1e (max %.0e)  std %.2f",
             it + 1,
             total_it,
             f"{n_steps / collect_s:,.0f}",
             collect_s,
+            env_s,
             update_s,
             reward,
             length,
@@ -245,6 +249,8 @@ class StubbornRunner(OnPolicyRunner):
         self.alg: StubbornPPO
         self.alg.update_threads = cfg.runner.torch_threads or torch.get_num_threads()
         self.logger = RunLogger(self)
+        self.iteration_times: dict[str, float] = {}
+        """Seconds of the last iteration: collect (env + policy), env (env.step only), update."""
         self._deadline = float("inf")
 
     def add_callback(

@@ -55,7 +55,7 @@ def libs(tmp_path_factory):
 def quiet_cfg(num_envs: int, **changes) -> EnvCfg:
     """No observation noise, no randomization, no pushes: deterministic physics for the checks."""
     cfg = EnvCfg(num_envs=num_envs)
-    cfg.observations.noise = False
+    cfg.observations.noise_enabled = False
     cfg.domain_rand.enabled = False
     cfg.push.enabled = False
     return dataclasses.replace(cfg, **changes)
@@ -344,7 +344,7 @@ def test_every_named_observation_slice_holds_its_term(libs, actor_anchor_pos):
 def test_actor_noise_follows_the_terms(libs):
     """Each actor column gets exactly its term's U(-a, a); the critic none."""
     cfg = quiet_cfg(64)
-    cfg.observations.noise = True
+    cfg.observations.noise_enabled = True
     env = TrackingEnv(cfg, libs["base"], seed=0)
     robot, ref, _, _ = env.evaluate()
     clean = torch.cat([expected_terms(env)[n] for n, _ in env.obs_layout["actor"]], 1)

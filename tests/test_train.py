@@ -245,3 +245,17 @@ def type_env():
     from stubborn.trainer.env import TrackingEnv
 
     return TrackingEnv
+
+
+def test_progress_goes_through_logging_and_the_trainer_never_imports_the_cli(lib, tmp_path, caplog):
+    import subprocess
+    import sys
+
+    cfg = tiny_cfg(lib, tmp_path, max_iterations=2, save_interval=100)
+    with caplog.at_level("INFO", logger="stubborn.trainer"):
+        train(cfg)
+    lines = [r.getMessage() for r in caplog.records if r.name == "stubborn.trainer.train"]
+    assert [line.split()[1] for line in lines if line.startswith("it ")] == ["1/2", "2/2"]
+    code = ("import sys, stubborn.trainer.train, stubborn.trainer.sim2sim; "
+            "sys.exit(any(m.startswith('stubborn.cli') for m in sys.modules))")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

@@ -248,7 +248,7 @@ class TrackingEnv(VecEnv):
         """The observation groups (:mod:`~stubborn.trainer.observations`) at the current state;
         the actor's copy gets its terms' noise."""
         groups = compute_groups(self.obs_terms, self.obs_inputs(robot, ref))
-        if self.cfg.observations.noise:
+        if self.cfg.observations.noise_enabled:
             actor = groups["actor"]
             noise = torch.rand(actor.shape, generator=self.gen, device=self.device) * 2.0 - 1.0
             groups["actor"] = actor + noise * self._noise_scale

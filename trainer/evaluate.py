@@ -120,7 +120,7 @@ def eval_env_cfg(cfg: EnvCfg, num_envs: int, threads: int | None = None) -> EnvC
     cfg.num_envs = num_envs
     cfg.nthread = threads or cfg.nthread
     cfg.episode_length = cfg.sampling.t_max = _NEVER
-    cfg.observations.noise = False
+    cfg.observations.noise_enabled = False
     cfg.domain_rand.enabled = False
     cfg.push.enabled = False
     cfg.termination.probabilistic = True

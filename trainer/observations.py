@@ -156,7 +156,7 @@ class ObservationsCfg:
     BeyondMimic's; the reference and the last action are known exactly on the robot (motion file,
     policy output), so, as there, they get none."""
 
-    noise: bool = True
+    noise_enabled: bool = True
     """Add the actor terms' noise (training); evaluation switches it off."""
     command: ObsTermCfg = _term(command, lambda d: 2 * d.joints)
     anchor_pos: ObsTermCfg = _term(
@@ -236,11 +236,11 @@ def layout_kind(cfg: ObservationsCfg, dims: Dims) -> tuple[str, list[str]]:
 def noise_scale(
     cfg: ObservationsCfg, dims: Dims, device: torch.device | str = "cpu"
 ) -> torch.Tensor:
-    """(actor obs,) half-widths of the actor's noise, zeros when ``cfg.noise`` is off."""
+    """(actor obs,) half-widths of the actor's noise, zeros when ``cfg.noise_enabled`` is off."""
     terms = [t for t in observation_terms(cfg, dims) if "actor" in t.groups]
-    return torch.cat([torch.full((t.size,), t.noise if cfg.noise else 0.0) for t in terms]).to(
-        device
-    )
+    return torch.cat(
+        [torch.full((t.size,), t.noise if cfg.noise_enabled else 0.0) for t in terms]
+    ).to(device)
 
 
 def compute_groups(terms: list[ObsTerm], s: ObsInputs) -> dict[str, torch.Tensor]:

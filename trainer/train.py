@@ -114,7 +114,8 @@ class RunLogger(Logger):
         self.episode_length = torch.zeros(self.num_envs, device=self.device)
 
     def open(self, run_dir: Path | None) -> None:
-        if run_dir is not None and self.tb is None:
+        # rsl-rl's rule under torchrun: only rank 0 writes (``disable_logs`` on the others).
+        if run_dir is not None and self.tb is None and not self.disable_logs:
             self.tb = SummaryWriter(log_dir=str(run_dir), flush_secs=10)
 
     def process_env_step(self, rewards, dones, extras, intrinsic_rewards=None) -> None:
@@ -193,9 +194,11 @@ class RunLogger(Logger):
             if self.rewbuffer:
                 w.add_scalar("train/mean_reward", reward, it)
                 w.add_scalar("train/mean_episode_length", length, it)
+        if self.disable_logs:
+            return
         log.info(
-            "it %d/%d  %s steps/s (collect %.2fs, env %.2fs, update %.2fs)  reward %.3f  ep len %.0f  "
-            "e_kp %.3f m  PT/1k %.2f  AdpS H %.3f  lr %.1e (max %.0e)  std %.2f",
+            "it %d/%d  %s steps/s (collect %.2fs, env %.2fs, update %.2fs)  reward %.3f  "
+            "ep len %.0f  e_kp %.3f m  PT/1k %.2f  AdpS H %.3f  lr %.1e (max %.0e)  std %.2f",
             it + 1,
             total_it,
             f"{n_steps / collect_s:,.0f}",
@@ -319,7 +322,7 @@ class StubbornRunner(OnPolicyRunner):
         return ckpt.inference_policy(state, self.device)
 
     def _save_numbered(self) -> Path | None:
-        if self.run_dir is None:
+        if self.run_dir is None or self.gpu_global_rank != 0:
             return None
         path = self.run_dir / f"model_{self.current_learning_iteration}.pt"
         self.save(path)

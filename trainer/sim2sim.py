@@ -281,12 +281,12 @@ class Sim2Sim:
                 float(((jv - prev_v) - (jv_ref - prev_v_ref)).abs().mean()) / meta.policy_dt,
             ]
             scored += 1
-            max_dz = max(max_dz, abs(float(rk["root_pos"][0, 2]) - q[2]))
+            max_dz = max(max_dz, abs(float(rk["root_pos"][0, 2]) - float(q[2])))
             prev_v, prev_v_ref = jv, jv_ref
             if record:
                 frames.append((q.copy(), self._ref_qpos(rk, order)))
             obs = self._observation(robot, q, v, rk, ref_t, action)
-        mean = sums / scored if scored else np.full(4, math.nan)
+        mean = (sums / scored if scored else np.full(4, math.nan)).tolist()
         result = ClipResult(
             clip=name,
             trial=0,
@@ -297,7 +297,7 @@ class Sim2Sim:
             mpjve_mrad_s=1000 * mean[2],
             delta_acc_rad_s2=mean[3],
             max_root_height_error_m=max_dz,
-            success=max_dz < success_height and not diverged,
+            success=bool(max_dz < success_height and not diverged),
             diverged=diverged,
         )
         recording = None

@@ -260,7 +260,7 @@ class TrackingEnv(VecEnv):
     # -------------------------------------------------------------------------------------- step
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         t_start = time.perf_counter()
-        N, S = self.num_envs, self.decimation
+        N = self.num_envs
         self.prev_actions = self.actions
         # A copy: resets zero rows of the env's action buffers in place, and the caller (rsl-rl's
         # rollout storage) still holds the tensor it passed.

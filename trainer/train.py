@@ -30,7 +30,6 @@ import logging
 import os
 import statistics
 import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable

@@ -8,7 +8,7 @@ import time
 import mujoco
 import numpy as np
 
-from stubborn.motionlib.model import build_mj_model
+from stubborn.motionlib.robot import build_mj_model
 
 
 def fallen_state(model: mujoco.MjModel) -> mujoco.MjData:

@@ -2,7 +2,7 @@
 
 Both backends get the same targets, weights, posture task, joint and velocity limits and the same
 cleanup; mink also has self-collision avoidance and the floor constraint on the soles, which placo
-lacks here (retarget/ik_placo.py). Runs in one process, one core; the backend's construction (URDF
+lacks here (retarget/ik/placo_backend.py). Runs in one process, one core; the backend's construction (URDF
 loading) is excluded from the per-frame figures.
 
 Usage: OMP_NUM_THREADS=1 python benchmarks/retarget_solvers.py [--clips 4] [--seconds 30]
@@ -11,13 +11,17 @@ Usage: OMP_NUM_THREADS=1 python benchmarks/retarget_solvers.py [--clips 4] [--se
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
 
-from stubborn.retarget.bvh import to_human_motion
+from stubborn.retarget.io.bvh import to_human_motion
 from stubborn.retarget.pipeline import RetargetConfig, Retargeter
-from stubborn.retarget.synthetic import make_lafan1_walk
-from stubborn.retarget.synthetic_variants import make_varied_clip
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/fixtures: the synthetic clips
+from tests.fixtures.synthetic import make_lafan1_walk  # noqa: E402
+from tests.fixtures.synthetic_variants import make_varied_clip  # noqa: E402
 
 FIGURES = (
     "keypoint_err_mean_mm", "keypoint_err_p95_mm", "joint_limit_violations", "floor_penetration_max_mm",

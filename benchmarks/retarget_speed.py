@@ -1,7 +1,7 @@
 """Retargeting speed and quality, end to end, on synthetic LAFAN1-like clips.
 
 Writes `--clips` synthetic BVH files in the LAFAN1 layout (half plain walks, half walks with a fast
-upper body, retarget/synthetic_variants.py), then retargets them into a motion library exactly as
+upper body, tests/fixtures/synthetic_variants.py), then retargets them into a motion library exactly as
 `stubborn retarget` does (read, targets, IK, cleanup, quality, resample + FK in the workers, HDF5
 writes in the parent) with 1 and with 2 worker processes. Prints end-to-end source frames/s, the
 per-stage time per frame, and the quality figures (mean and worst over clips).
@@ -16,6 +16,7 @@ Usage: OMP_NUM_THREADS=1 python benchmarks/retarget_speed.py [--clips 8] [--seco
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -24,11 +25,13 @@ import numpy as np
 
 from stubborn.motionlib.library import LibraryWriter
 from stubborn.retarget.batch import ClipJob, retarget_jobs
-from stubborn.retarget.bvh import write_clip
-from stubborn.retarget.ik_mink import IKParams
+from stubborn.retarget.ik import IKParams
+from stubborn.retarget.io.bvh import write_clip
 from stubborn.retarget.pipeline import RetargetConfig
-from stubborn.retarget.synthetic import make_lafan1_walk
-from stubborn.retarget.synthetic_variants import make_varied_clip
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/fixtures: the synthetic clips
+from tests.fixtures.synthetic import make_lafan1_walk  # noqa: E402
+from tests.fixtures.synthetic_variants import make_varied_clip  # noqa: E402
 
 LAFAN1_FRAMES = 496_672
 STAGES = ("read", "targets", "ik", "cleanup", "quality", "resample_fk")

@@ -60,9 +60,9 @@ def retarget(
     from stubborn.motionlib.library import LibraryWriter
     from stubborn.motionlib.robot import data_path
     from stubborn.retarget.batch import ClipJob
-    from stubborn.retarget.ik_mink import IKParams
+    from stubborn.retarget.ik import IKParams
     from stubborn.retarget.pipeline import SOLVERS, RetargetConfig
-    from stubborn.retarget.sources import FORMATS, clip_name, find_motion_files
+    from stubborn.retarget.io import SOURCE_FORMATS as FORMATS, clip_name, find_motion_files
 
     if solver not in SOLVERS:
         fail(f"--solver must be one of {', '.join(SOLVERS)}, got {solver!r}")

@@ -121,7 +121,7 @@ def export_beyondmimic(lib: MotionLibrary, clip: str, out: str | os.PathLike, fp
     Libraries at another rate are resampled through the writer's own pipeline so every field stays
     consistent. Written atomically.
     """
-    from stubborn.motionlib.model import BatchedFK, build_mj_model
+    from stubborn.motionlib.robot import BatchedFK, build_mj_model
     from stubborn.motionlib.trajectory import library_frames
 
     info = lib.clip(clip)

@@ -34,7 +34,7 @@ import h5py
 import numpy as np
 
 import stubborn
-from stubborn.motionlib.model import BatchedFK, body_names, build_mj_model
+from stubborn.motionlib.robot import BatchedFK, body_names, build_mj_model
 from stubborn.motionlib.robot import RobotConfig, load_robot_config
 from stubborn.motionlib.trajectory import FRAME_FIELDS, RobotTrajectory, library_frames
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from stubborn.motionlib.model import build_mj_spec
+from stubborn.motionlib.robot import build_mj_spec
 
 
 def render_qpos(

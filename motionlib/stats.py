@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from stubborn.motionlib.library import ClipInfo, MotionLibrary
-from stubborn.motionlib.model import build_mj_model, joint_qpos_indices
+from stubborn.motionlib.robot import build_mj_model, joint_qpos_indices
 
 
 def joint_limits() -> np.ndarray:

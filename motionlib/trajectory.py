@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stubborn.motionlib import quat as Q
-from stubborn.motionlib.model import BatchedFK
+from stubborn.motionlib.robot import BatchedFK
 
 FRAME_FIELDS = (
     "root_pos",  # (N, 3) m, world

@@ -16,12 +16,10 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from stubborn.motionlib.model import BatchedFK
-from stubborn.motionlib.trajectory import RobotTrajectory, library_frames
-from stubborn.retarget.amass import NotAMotionError
-from stubborn.retarget.human import MotionFileError
-from stubborn.retarget.pipeline import RetargetConfig, Retargeter
-from stubborn.retarget.sources import read_motion
+from ..motionlib.robot import BatchedFK
+from ..motionlib.trajectory import RobotTrajectory, library_frames
+from .io import MotionFileError, NotAMotionError, read_motion
+from .pipeline import RetargetConfig, Retargeter
 
 
 @dataclass(frozen=True)
@@ -35,7 +33,7 @@ class ClipJob:
 
 
 @dataclass
-class ClipResult:
+class RetargetResult:
     """status: "ok", "failed" or "skipped" (not a motion). For "ok": traj (quality attached) and
     frames (library fields at the library rate). error / frame: why and where it failed (frame
     None when not tied to one). times: stage -> seconds. source_frames: frames read."""
@@ -57,14 +55,14 @@ class _Worker:
         self.fk = BatchedFK(robot.model, robot.cfg)
         self.library_fps = library_fps
 
-    def __call__(self, job: ClipJob) -> ClipResult:
+    def __call__(self, job: ClipJob) -> RetargetResult:
         t0 = time.perf_counter()
         try:
             human = read_motion(job.path, job.name, job.fmt, job.body_model)
         except NotAMotionError as exc:
-            return ClipResult(job, "skipped", error=str(exc))
+            return RetargetResult(job, "skipped", error=str(exc))
         except MotionFileError as exc:
-            return ClipResult(job, "failed", error=str(exc), frame=exc.frame)
+            return RetargetResult(job, "failed", error=str(exc), frame=exc.frame)
         t1 = time.perf_counter()
         try:
             traj, times = self.retargeter.retarget(human)
@@ -72,13 +70,13 @@ class _Worker:
             t2 = time.perf_counter()
             frames = library_frames(traj, self.library_fps, self.fk)
         except MotionFileError as exc:
-            return ClipResult(job, "failed", error=str(exc), frame=exc.frame, source_frames=human.num_frames)
+            return RetargetResult(job, "failed", error=str(exc), frame=exc.frame, source_frames=human.num_frames)
         except Exception as exc:  # one clip's bug must not stop the others: report it with its cause
             where = traceback.extract_tb(exc.__traceback__)[-1]
-            return ClipResult(job, "failed", error=f"{job.path}: {type(exc).__name__}: {exc} "
+            return RetargetResult(job, "failed", error=f"{job.path}: {type(exc).__name__}: {exc} "
                               f"({Path(where.filename).name}:{where.lineno})", source_frames=human.num_frames)
         times = {"read": t1 - t0, **times, "resample_fk": time.perf_counter() - t2}
-        return ClipResult(job, "ok", traj=traj, frames=frames, times=times, source_frames=human.num_frames)
+        return RetargetResult(job, "ok", traj=traj, frames=frames, times=times, source_frames=human.num_frames)
 
 
 _worker: _Worker | None = None
@@ -90,11 +88,11 @@ def _init(config: RetargetConfig, library_fps: float) -> None:
     _worker = _Worker(config, library_fps)
 
 
-def _run(job: ClipJob) -> ClipResult:
+def _run(job: ClipJob) -> RetargetResult:
     return _worker(job)
 
 
-def retarget_jobs(jobs: list[ClipJob], config: RetargetConfig, library_fps: float, workers: int = 1) -> Iterator[ClipResult]:
+def retarget_jobs(jobs: list[ClipJob], config: RetargetConfig, library_fps: float, workers: int = 1) -> Iterator[RetargetResult]:
     """Results of `jobs` in order; `workers` > 1 uses that many processes."""
     if workers <= 1 or len(jobs) <= 1:
         worker = _Worker(config, library_fps)

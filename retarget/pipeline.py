@@ -11,17 +11,20 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from stubborn.motionlib.trajectory import RobotTrajectory
-from stubborn.retarget.bodymap import BodyMap, body_map_for, load_body_map
-from stubborn.retarget.cleanup import CleanupParams, cleanup
-from stubborn.retarget.collisions import CollisionScanner
-from stubborn.retarget.contacts import ContactParams, blend_frames
-from stubborn.retarget.human import HumanMotion, MotionFileError
-from stubborn.retarget.ik_mink import IKParams, MinkIK
-from stubborn.retarget.quality import quality_report
-from stubborn.retarget.replant import LegReplanter
-from stubborn.retarget.robot_model import robot_geometry
-from stubborn.retarget.targets import build_targets
+from ..motionlib.robot import robot_geometry
+from ..motionlib.trajectory import RobotTrajectory
+from .ik import IKFailed, IKParams, IKSolver, MinkIK, PlacoIK
+from .io import HumanMotion, MotionFileError
+from .mapping import (
+    BodyMap,
+    CalibrationParams,
+    ContactParams,
+    blend_frames,
+    body_map_for,
+    build_targets,
+    load_body_map,
+)
+from .post import CleanupParams, CollisionScanner, LegReplanter, cleanup, quality_report
 
 SOLVERS = ("mink", "placo")
 
@@ -37,6 +40,7 @@ class RetargetConfig:
     max_ik_fps: float = 60.0
     ik: IKParams = field(default_factory=IKParams)
     contact: ContactParams = field(default_factory=ContactParams)
+    calibration: CalibrationParams = field(default_factory=CalibrationParams)
     cleanup: CleanupParams = field(default_factory=CleanupParams)
 
 
@@ -60,9 +64,9 @@ class Retargeter:
         self.config = config
         self.robot = robot_geometry()
         self.scanner = CollisionScanner(self.robot)
-        self.replant = LegReplanter(self.robot)
+        self.replant = LegReplanter(self.robot, config.cleanup.replant)
         self._maps: dict[str, BodyMap] = {}
-        self._solvers: dict[str, object] = {}
+        self._solvers: dict[str, IKSolver] = {}
 
     def body_map(self, human: HumanMotion) -> BodyMap:
         key = self.config.body_map or body_map_for(human.source_format)
@@ -70,16 +74,12 @@ class Retargeter:
             self._maps[key] = load_body_map(key)
         return self._maps[key]
 
-    def _solver(self, bmap: BodyMap):
+    def _solver(self, bmap: BodyMap) -> IKSolver:
         key = str(bmap.path)
         if key not in self._solvers:
             bodies = tuple(b.robot for b in bmap.bodies)
-            if self.config.solver == "placo":
-                from stubborn.retarget.ik_placo import PlacoIK
-
-                self._solvers[key] = PlacoIK(self.robot, bodies, self.config.ik)
-            else:
-                self._solvers[key] = MinkIK(self.robot, bodies, self.config.ik)
+            backend = PlacoIK if self.config.solver == "placo" else MinkIK
+            self._solvers[key] = backend(self.robot, bodies, self.config.ik)
         return self._solvers[key]
 
     def retarget(self, human: HumanMotion) -> tuple[RobotTrajectory, dict[str, float]]:
@@ -88,14 +88,14 @@ class Retargeter:
         t0 = time.perf_counter()
         human = decimate(human, self.config.max_ik_fps)
         bmap = self.body_map(human)
-        targets = build_targets(human, bmap, self.robot, self.config.contact)
+        targets = build_targets(human, bmap, self.robot, self.config.contact, self.config.calibration)
         t1 = time.perf_counter()
-        solver = self._solver(bmap)
         try:
-            qpos = solver.solve(targets, human.fps)
-        except Exception as exc:  # a QP failure names the frame it happened on
-            frame = getattr(solver, "frame", None)
-            raise IKError(human.source_file, f"IK failed ({type(exc).__name__}: {exc})", frame=frame) from exc
+            qpos = self._solver(bmap).solve(targets, human.fps).qpos
+        except IKFailed as exc:
+            cause = exc.cause
+            problem = f"IK failed ({type(cause).__name__}: {cause})"
+            raise IKError(human.source_file, problem, frame=exc.frame) from cause
         if not np.isfinite(qpos).all():
             frame = int(np.argmax(~np.isfinite(qpos).all(axis=1)))
             raise IKError(human.source_file, "IK produced NaN/Inf", frame=frame)

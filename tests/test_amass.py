@@ -15,7 +15,8 @@ from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
 
 from stubborn.motionlib import quat
-from stubborn.retarget.amass import (
+from stubborn.retarget.io import MotionFileError
+from stubborn.retarget.io.amass import (
     PELVIS_REST_C,
     R_C,
     ROOT_ORIENT_FACING_X,
@@ -27,14 +28,13 @@ from stubborn.retarget.amass import (
     read_amass,
     smpl_forward_kinematics,
 )
-from stubborn.retarget.amass_synthetic import (
+from tests.fixtures.amass_synthetic import (
     FOOT_JOINT_HEIGHT,
     make_amass_walk,
     write_shape_npz,
     write_smplh_npz,
     write_smplx_npz,
 )
-from stubborn.retarget.human import MotionFileError
 
 J = {name: i for i, name in enumerate(SMPL_JOINT_NAMES)}
 WRITERS = {"amass-smplh": write_smplh_npz, "amass-smplx": write_smplx_npz}

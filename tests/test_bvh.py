@@ -11,7 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from stubborn.motionlib import quat as Q
-from stubborn.retarget.bvh import (
+from stubborn.retarget.io import MotionFileError
+from stubborn.retarget.io.bvh import (
     LAFAN1_JOINT_NAMES,
     POSITION_CHANNELS,
     ROTATION_CHANNELS,
@@ -25,8 +26,7 @@ from stubborn.retarget.bvh import (
     write_bvh,
     write_clip,
 )
-from stubborn.retarget.human import MotionFileError
-from stubborn.retarget.synthetic import ANKLE_HEIGHT, TOE_HEIGHT, make_lafan1_walk
+from tests.fixtures.synthetic import ANKLE_HEIGHT, TOE_HEIGHT, make_lafan1_walk
 
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample_walk.bvh"
 ALL_CHANNELS = POSITION_CHANNELS + ROTATION_CHANNELS
@@ -414,3 +414,8 @@ def test_committed_sample_matches_the_generator():
     walk = make_lafan1_walk(seconds=4.0, fps=30.0, seed=0)
     np.testing.assert_allclose(sample.motion, walk.motion, atol=2e-6)  # 6 decimals, allowing last-digit drift
     np.testing.assert_allclose(bvh_fk(sample)[0], bvh_fk(walk)[0], atol=1e-4)
+
+
+def test_bundled_sample_is_the_generators_default_walk(tmp_path):
+    write_clip(tmp_path / "sample.bvh", make_lafan1_walk())
+    assert (tmp_path / "sample.bvh").read_bytes() == SAMPLE.read_bytes()

@@ -10,7 +10,7 @@ import torch
 
 from stubborn.motionlib import quat as Q
 from stubborn.motionlib.library import SCHEMA_VERSION, LibraryError, LibraryWriter, MotionLibrary
-from stubborn.motionlib.model import BatchedFK, build_mj_model
+from stubborn.motionlib.robot import BatchedFK, build_mj_model
 from stubborn.motionlib.trajectory import (
     FRAME_FIELDS,
     RobotTrajectory,

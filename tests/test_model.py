@@ -6,15 +6,15 @@ import pinocchio as pin
 import pytest
 
 from stubborn.motionlib import quat as Q
-from stubborn.motionlib.model import (
+from stubborn.motionlib.robot import (
     BatchedFK,
     body_names,
     build_mj_model,
     build_pin_model,
     joint_qpos_indices,
+    load_robot_config,
     mj_qpos_to_pin_q,
 )
-from stubborn.motionlib.robot import load_robot_config
 
 
 @pytest.fixture(scope="module")

@@ -2,26 +2,37 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from stubborn.motionlib import quat as Q
-from stubborn.retarget import contacts as C
-from stubborn.retarget.amass import ROOT_ORIENT_FACING_X, SMPL_JOINT_NAMES, smpl_forward_kinematics
-from stubborn.retarget.amass_synthetic import make_amass_walk, write_shape_npz, write_smplh_npz, write_smplx_npz
+from stubborn.motionlib.robot import robot_geometry
 from stubborn.retarget.batch import ClipJob, retarget_jobs
-from stubborn.retarget.bodymap import load_body_map
-from stubborn.retarget.bvh import format_bvh, to_human_motion, write_clip
-from stubborn.retarget.calibration import calibrated_offsets
-from stubborn.retarget.cleanup import CleanupParams
+from stubborn.retarget.io import clip_name, find_motion_files, read_motion
+from stubborn.retarget.io.amass import (
+    ROOT_ORIENT_FACING_X,
+    SMPL_JOINT_NAMES,
+    read_amass,
+    smpl_forward_kinematics,
+)
+from stubborn.retarget.io.bvh import format_bvh, to_human_motion, write_clip
+from stubborn.retarget.mapping import contacts as C
+from stubborn.retarget.mapping import load_body_map
+from stubborn.retarget.mapping.calibration import CalibrationParams, calibrated_offsets
+from stubborn.retarget.mapping.scaling import chain_scales
 from stubborn.retarget.pipeline import RetargetConfig, Retargeter, decimate
-from stubborn.retarget.robot_model import robot_geometry
-from stubborn.retarget.scaling import chain_scales
-from stubborn.retarget.sources import clip_name, find_motion_files, read_motion
-from stubborn.retarget.synthetic import make_lafan1_walk
-from stubborn.retarget.synthetic_variants import make_varied_clip
+from stubborn.retarget.post import CleanupParams
+from tests.fixtures.amass_synthetic import (
+    make_amass_walk,
+    write_shape_npz,
+    write_smplh_npz,
+    write_smplx_npz,
+)
+from tests.fixtures.synthetic import make_lafan1_walk
+from tests.fixtures.synthetic_variants import make_varied_clip
 
 F, L, U = np.eye(3)
 
@@ -256,6 +267,31 @@ def test_sources_find_files_recursively_and_name_clips(tmp_path):
     assert clip_name(*find_motion_files([single])[0]) == "walk1_subject1"
     with pytest.raises(FileNotFoundError):
         find_motion_files([tmp_path / "missing"])
+
+
+def test_one_clip_naming_rule(tmp_path):
+    """Below the folder as given (a linked file keeps its place), else resolved, else the stem."""
+    for folder in ("lib/walks", "lib/CMU", "elsewhere"):
+        (tmp_path / folder).mkdir(parents=True)
+    target = _good_bvh(tmp_path / "elsewhere" / "walk1_subject1.bvh")
+    link = tmp_path / "lib" / "walks" / "linked.bvh"
+    link.symlink_to(target)
+    assert clip_name(link, tmp_path / "lib") == "walks/linked"
+    assert clip_name(target, tmp_path / "lib") == "walk1_subject1"
+    assert clip_name(target) == "walk1_subject1"
+    npz = write_smplh_npz(tmp_path / "lib" / "CMU" / "01_01_poses.npz", *make_amass_walk(1.0, 30.0), fps=30.0)
+    assert read_amass(npz, root_dir=tmp_path / "lib").name == clip_name(npz, tmp_path / "lib") == "CMU/01_01_poses"
+
+
+def test_every_output_constant_is_in_the_run_record(walk_human):
+    """The record a library stores is asdict(RetargetConfig): its fields decide the output."""
+    record = dataclasses.asdict(RetargetConfig())
+    assert record["contact"]["planted_percentile"] == 5.0 and record["calibration"]["flip_below"] == -0.3
+    assert record["cleanup"]["replant"]["iterations"] == 3 and record["ik"]["backtracks"] == 4
+    flip_all = RetargetConfig(calibration=CalibrationParams(flip_below=2.0))  # every cosine is below 2
+    bmap = load_body_map("lafan1")
+    _, flipped = calibrated_offsets(walk_human, bmap, flip_all.calibration)
+    assert len(flipped) == len(bmap.bodies)
 
 
 def test_amass_files_go_through_the_same_pipeline(tmp_path):

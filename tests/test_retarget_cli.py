@@ -9,9 +9,13 @@ from typer.testing import CliRunner
 
 from stubborn.cli.main import app
 from stubborn.motionlib.library import MotionLibrary
-from stubborn.retarget.amass_synthetic import make_amass_walk, write_shape_npz, write_smplh_npz
-from stubborn.retarget.bvh import write_clip
-from stubborn.retarget.synthetic import make_lafan1_walk
+from stubborn.retarget.io.bvh import write_clip
+from tests.fixtures.amass_synthetic import (
+    make_amass_walk,
+    write_shape_npz,
+    write_smplh_npz,
+)
+from tests.fixtures.synthetic import make_lafan1_walk
 
 runner = CliRunner()
 

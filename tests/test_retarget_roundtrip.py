@@ -18,16 +18,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from stubborn.motionlib import quat as Q
-from stubborn.motionlib.model import BatchedFK
-from stubborn.retarget import contacts as C
-from stubborn.retarget.bodymap import load_body_map
-from stubborn.retarget.bvh import LAFAN1_JOINT_NAMES, Y_UP_TO_Z_UP, write_bvh
+from stubborn.motionlib.robot import BatchedFK, robot_geometry
+from stubborn.retarget.io import read_motion
+from stubborn.retarget.io.bvh import LAFAN1_JOINT_NAMES, Y_UP_TO_Z_UP, write_bvh
+from stubborn.retarget.mapping import IKTargets, load_body_map
+from stubborn.retarget.mapping import contacts as C
 from stubborn.retarget.pipeline import Retargeter
-from stubborn.retarget.replant import LegReplanter
-from stubborn.retarget.robot_model import robot_geometry
-from stubborn.retarget.sources import read_motion
-from stubborn.retarget.synthetic import lafan1_skeleton
-from stubborn.retarget.targets import IKTargets
+from stubborn.retarget.post import LegReplanter
+from tests.fixtures.synthetic import lafan1_skeleton
 
 FPS = 30.0
 SECONDS = 4.0

@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from mujoco import rollout
 
-from stubborn.motionlib.model import build_mj_model, build_mj_spec
+from stubborn.motionlib.robot import build_mj_model, build_mj_spec
 from stubborn.motionlib.robot import RobotConfig
 
 from .torch_math import quat_rotate_inverse

@@ -1,4 +1,4 @@
-"""What the retargeter needs to know about the G1, all derived from `build_mj_model()`.
+"""Geometry of the G1 derived from `build_mj_model()`: default pose, soles, collision pairs.
 
 Nothing here is hand-tuned: lengths and points come from the model in its default pose, the soles
 from the URDF's foot contact spheres, collision pairs from `data/g1.toml`.
@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from stubborn.motionlib.model import build_mj_model
-from stubborn.motionlib.robot import RobotConfig, load_robot_config
+from .config import RobotConfig, load_robot_config
+from .model import build_mj_model, collision_geoms, joint_qpos_indices
 
 
 @dataclass(frozen=True)
@@ -42,12 +42,14 @@ class RobotGeometry:
 
     default_qpos: (nq,) default pose, root at the configured height, identity orientation.
     joint_qpos: (J,) qpos addresses of the configured joints, in config order.
+    joint_range: (J, 2) rad, lower and upper limit of the configured joints, in config order.
     """
 
     cfg: RobotConfig
     model: mujoco.MjModel
     default_qpos: np.ndarray
     joint_qpos: np.ndarray
+    joint_range: np.ndarray
     body_pos: dict  # name -> (3,) m, world, default pose
     body_rot: dict  # name -> (3, 3), world, default pose
     soles: dict  # "left"/"right" -> Sole
@@ -80,10 +82,12 @@ class RobotGeometry:
 
 @functools.lru_cache(maxsize=2)
 def robot_geometry(cfg: RobotConfig | None = None) -> RobotGeometry:
+    """The geometry of the robot `cfg` (default: the bundled G1), built once per configuration."""
     cfg = cfg or load_robot_config()
     model = build_mj_model(cfg)
     data = mujoco.MjData(model)
-    joint_qpos = np.array([model.joint(n).qposadr[0] for n in cfg.joint_names])
+    joint_qpos = joint_qpos_indices(model, cfg)
+    joint_range = model.jnt_range[[model.joint(n).id for n in cfg.joint_names]].copy()
     qpos = model.qpos0.copy()
     qpos[:3] = [0.0, 0.0, cfg.default_root_height]
     qpos[3:7] = [1.0, 0.0, 0.0, 0.0]
@@ -98,16 +102,9 @@ def robot_geometry(cfg: RobotConfig | None = None) -> RobotGeometry:
         soles[foot] = _sole(model, body)
     pairs = []
     for a, b in cfg.self_pairs:
-        pairs.append((_collision_geoms(model, a), _collision_geoms(model, b)))
+        pairs.append((collision_geoms(model, a), collision_geoms(model, b)))
     floor = next(model.geom(g).name for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE)
-    return RobotGeometry(cfg, model, qpos, joint_qpos, body_pos, body_rot, soles, floor, tuple(pairs))
-
-
-def _collision_geoms(model: mujoco.MjModel, body: str) -> tuple[str, ...]:
-    bid = model.body(body).id
-    return tuple(
-        model.geom(g).name for g in range(model.ngeom) if model.geom_bodyid[g] == bid and model.geom_conaffinity[g]
-    )
+    return RobotGeometry(cfg, model, qpos, joint_qpos, joint_range, body_pos, body_rot, soles, floor, tuple(pairs))
 
 
 def _sole(model: mujoco.MjModel, body: str) -> Sole:

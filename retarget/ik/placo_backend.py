@@ -1,6 +1,6 @@
-"""The second IK backend: Pinocchio + placo on the same URDF, with the mink backend's interface.
+"""The second `IKSolver`: Pinocchio + placo on the same URDF.
 
-Same tasks as retarget/ik_mink.py as far as placo allows: a soft frame task per mapped body
+Same tasks as `mink_backend.py` as far as placo allows: a soft frame task per mapped body
 (position and orientation weights from the targets, per frame), a soft joints task toward the
 default pose, joint limits and joint velocity limits (the robot's, as in mink). Not available the
 same way: self-collision avoidance (placo's needs the URDF collision meshes through hpp-fcl and a
@@ -18,11 +18,10 @@ import os
 
 import numpy as np
 
-from stubborn.motionlib import quat as Q
-from stubborn.motionlib.robot import example_robot_data_share
-from stubborn.retarget.ik_mink import IKParams
-from stubborn.retarget.robot_model import RobotGeometry
-from stubborn.retarget.targets import IKTargets
+from ...motionlib import quat as Q
+from ...motionlib.robot import RobotGeometry, example_robot_data_share
+from ..mapping import IKTargets
+from .base import IKFailed, IKParams, IKSolution
 
 
 def _import_placo():
@@ -36,7 +35,7 @@ def _import_placo():
 
 
 class PlacoIK:
-    """IK of a whole clip with placo: `solve(targets, fps) -> qpos (T, nq)` (MuJoCo layout)."""
+    """The placo `IKSolver` (module docstring)."""
 
     def __init__(self, robot: RobotGeometry, body_names: tuple[str, ...], params: IKParams = IKParams()):
         placo = _import_placo()
@@ -60,7 +59,6 @@ class PlacoIK:
         self.posture = self.solver.add_joints_task()
         self.posture.set_joints(dict(zip(cfg.joint_names, cfg.default_joint_pos.tolist())))
         self.posture.configure("posture", "soft", params.posture_weight)
-        self.frame = 0
 
     def _set_targets(self, targets: IKTargets, t: int) -> None:
         R = Q.to_matrix(targets.quat[t])
@@ -97,27 +95,28 @@ class PlacoIK:
                 return i + 1
         return iters
 
-    def solve(self, targets: IKTargets, fps: float) -> np.ndarray:
+    def solve(self, targets: IKTargets, fps: float) -> IKSolution:
         p = self.params
         T = targets.num_frames
-        q0 = self.robot.start_qpos(targets)
-        self.frame = 0
-        self._set_q(q0)
-        self._set_targets(targets, 0)
-        self.solver.dt = p.first_dt
-        self.first_frame_iters = self._iterate(p.first_iters, p.first_tol)
         out = np.empty((T, self.robot.model.nq))
-        out[0] = self._get_q()
-        self.solver.dt = 1.0 / fps / p.max_iters
-        self.iterations = 0
-        for t in range(1, T):
-            self.frame = t
-            guess = out[t - 1].copy()
-            if t >= 2:
-                guess[:3] = 2 * out[t - 1, :3] - out[t - 2, :3]
-                guess[3:7] = Q.normalize(Q.mul(Q.mul(out[t - 1, 3:7], Q.conj(out[t - 2, 3:7])), out[t - 1, 3:7]))
-            self._set_q(guess)
-            self._set_targets(targets, t)
-            self.iterations += self._iterate(p.max_iters, p.tol)
-            out[t] = self._get_q()
-        return out
+        t = 0
+        try:
+            self._set_q(self.robot.start_qpos(targets))
+            self._set_targets(targets, 0)
+            self.solver.dt = p.first_dt
+            first_frame_iters = self._iterate(p.first_iters, p.first_tol)
+            out[0] = self._get_q()
+            self.solver.dt = 1.0 / fps / p.max_iters
+            iterations = 0
+            for t in range(1, T):
+                guess = out[t - 1].copy()
+                if t >= 2:
+                    guess[:3] = 2 * out[t - 1, :3] - out[t - 2, :3]
+                    guess[3:7] = Q.normalize(Q.mul(Q.mul(out[t - 1, 3:7], Q.conj(out[t - 2, 3:7])), out[t - 1, 3:7]))
+                self._set_q(guess)
+                self._set_targets(targets, t)
+                iterations += self._iterate(p.max_iters, p.tol)
+                out[t] = self._get_q()
+        except Exception as exc:  # a QP failure names the frame it happened on
+            raise IKFailed(t, exc) from exc
+        return IKSolution(out, first_frame_iters, iterations)

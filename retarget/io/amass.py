@@ -14,7 +14,7 @@ Frames (all right-handed, metres):
   facing world -y with its left towards +x. ``ROOT_ORIENT_FACING_X`` (= R_C^T, 120 deg about
   (1, 1, 1)) stands it upright facing +x with its left towards +y.
 * Robot-like body frame ("b"): x forward, y left, z up. ``R_C`` maps b axes into c axes:
-  v_c = R_C v_b, i.e. (x, y, z)_b -> (y, z, x)_c. REFERENCE.md's offset table is given in b.
+  v_c = R_C v_b, i.e. (x, y, z)_b -> (y, z, x)_c. The offset table below is given in b.
 
 FK (standard SMPL, as smplx's ``batch_rigid_transform``: the root transform is [R_root | J_pelvis],
 so the body rotates about its pelvis joint and ``trans`` is added afterwards):
@@ -26,7 +26,7 @@ Output orientations: ``joint_quat_w[t, j] = quat(R_j R_C)``, the world orientati
 with robot-like axes (x forward, y left, z up of the body part in the rest pose). In the zero pose with
 ``root_orient = ROOT_ORIENT_FACING_X`` every joint quaternion is the identity. With these,
 ``joint_pos_w[:, j] = joint_pos_w[:, parent] + rotate(joint_quat_w[:, parent], rest_offsets[j])``
-where ``rest_offsets`` are the offsets in b (REFERENCE.md's table values).
+where ``rest_offsets`` are the offsets in b (the table `_OFFSETS_B`).
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from stubborn.motionlib import quat
-from stubborn.retarget.human import HumanMotion, MotionFileError
+from ...motionlib import quat
+from .human import HumanMotion, MotionFileError, clip_name
 
 SMPL_JOINT_NAMES = [
     "Pelvis", "L_Hip", "R_Hip", "Spine1", "L_Knee", "R_Knee", "Spine2", "L_Ankle", "R_Ankle", "Spine3",
@@ -54,7 +54,7 @@ R_C = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 ROOT_ORIENT_Z_UP = np.array([np.pi / 2, 0.0, 0.0])
 ROOT_ORIENT_FACING_X = Rotation.from_matrix(R_C.T).as_rotvec()
 
-# Zero-shape offsets from the parent joint (metres) in the robot-like frame b, REFERENCE.md section 4.
+# Zero-shape offsets from the parent joint (metres) in the robot-like frame b.
 _OFFSETS_B = np.array([
     [0.0, 0.0, 0.0],            # Pelvis (root: no parent)
     [-0.0068, 0.0695, -0.0914],  # L_Hip
@@ -173,8 +173,7 @@ def read_amass(
 
     Args:
         path: the ``*.npz`` file.
-        root_dir: AMASS root folder; the clip name is the path relative to it without extension
-            (e.g. ``CMU/01/01_01_poses``), or the file stem when not given or not above the file.
+        root_dir: AMASS root folder the clip is named below (``human.clip_name``).
         body_model_path: optional SMPL+H / SMPL-X model (file or folder, as ``smplx.create`` takes);
             when given, the subject's betas shape the skeleton instead of the zero-shape one.
 
@@ -198,7 +197,7 @@ def read_amass(
         skeleton = skeleton_from_body_model(body_model_path, fmt.removeprefix("amass-"), model_gender, betas)
     joint_pos_w, joint_quat_w = smpl_forward_kinematics(trans, root_orient, pose_body, skeleton)
     return HumanMotion(
-        name=_clip_name(path, root_dir),
+        name=clip_name(path, root_dir),
         source_file=str(path),
         source_format=fmt,
         fps=fps,
@@ -344,13 +343,3 @@ def _read_gender(path, npz) -> str:
     raw = _load(path, npz, "gender").ravel()
     value = raw[0] if raw.size else "unknown"
     return (value.decode() if isinstance(value, bytes) else str(value)).strip().lower()
-
-
-def _clip_name(path: str | Path, root_dir: str | Path | None) -> str:
-    path = Path(path)
-    if root_dir is not None:
-        try:
-            return path.resolve().relative_to(Path(root_dir).resolve()).with_suffix("").as_posix()
-        except ValueError:
-            pass  # not under root_dir: fall back to the stem
-    return path.stem

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -12,7 +13,7 @@ class HumanMotion:
     """Global joint poses of a human skeleton, Z-up, metres, quaternions wxyz.
 
     Attributes:
-        name: clip name (file stem, or dataset/subject/stem for AMASS).
+        name: clip name (see `clip_name`).
         source_file: path of the file it was read from.
         source_format: "lafan1-bvh", "bvh", "amass-smplh", "amass-smplx", ...
         fps: source frame rate (Hz).
@@ -58,3 +59,17 @@ class MotionFileError(ValueError):
         self.problem = problem
         self.frame = frame
         self.line = line
+
+
+def clip_name(path: str | Path, root: str | Path | None = None) -> str:
+    """A clip's library name: its path below the folder `root` without suffix (e.g.
+    `CMU/01/01_01_poses`), or the file stem when `root` is None or not above the file."""
+    path = Path(path)
+    if root is not None:
+        root = Path(root)
+        for p, r in ((path, root), (path.resolve(), root.resolve())):  # as given, then resolved
+            try:
+                return p.relative_to(r).with_suffix("").as_posix()
+            except ValueError:
+                pass
+    return path.stem

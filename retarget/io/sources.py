@@ -9,14 +9,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from stubborn.retarget import amass, bvh
-from stubborn.retarget.human import HumanMotion, MotionFileError
+from . import amass, bvh
+from .human import HumanMotion, MotionFileError
 
-FORMATS = ("bvh", "amass")
+SOURCE_FORMATS = ("bvh", "amass")
 _SUFFIX = {".bvh": "bvh", ".npz": "amass"}
 
 
-def detect_format(path: Path) -> str | None:
+def detect_source_format(path: Path) -> str | None:
     """"bvh", "amass" or None (not a motion file this tool reads) from the file name."""
     return _SUFFIX.get(path.suffix.lower())
 
@@ -29,7 +29,7 @@ def find_motion_files(paths: list[Path], fmt: str | None = None) -> list[tuple[P
     for p in paths:
         if p.is_dir():
             for f in sorted(q for q in p.rglob("*") if q.is_file() and not q.name.startswith(".")):
-                if (detect_format(f) if fmt is None else detect_format(f) == fmt):
+                if (detect_source_format(f) if fmt is None else detect_source_format(f) == fmt):
                     found.append((f, p))
         elif p.exists():
             found.append((p, None))
@@ -38,18 +38,11 @@ def find_motion_files(paths: list[Path], fmt: str | None = None) -> list[tuple[P
     return found
 
 
-def clip_name(path: Path, root: Path | None) -> str:
-    """The clip's library name: path below the folder argument without suffix, or the file stem."""
-    if root is None:
-        return path.stem
-    return path.relative_to(root).with_suffix("").as_posix()
-
-
 def read_motion(path: Path, name: str, fmt: str | None = None, body_model: Path | None = None) -> HumanMotion:
     """Read one file as `fmt` (default: by suffix). `body_model`: a user's SMPL+H/SMPL-X model for
     AMASS files (the built-in zero-shape skeleton otherwise). Raises MotionFileError /
     amass.NotAMotionError."""
-    fmt = fmt or detect_format(path)
+    fmt = fmt or detect_source_format(path)
     if fmt == "bvh":
         motion = bvh.to_human_motion(bvh.parse_bvh(path), name=name)
     elif fmt == "amass":

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from stubborn.motionlib import quat as Q
-from stubborn.motionlib.robot import data_path
-from stubborn.retarget.human import HumanMotion, MotionFileError
+from ...motionlib import quat as Q
+from ...motionlib.robot import data_path
+from ..io import HumanMotion, MotionFileError
 
 FEET = ("left", "right")
 

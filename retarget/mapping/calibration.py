@@ -11,16 +11,23 @@ offset is composed with a half turn about the bone axis. Real LAFAN1 and AMASS n
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from stubborn.motionlib import quat as Q
-from stubborn.retarget.bodymap import BodyMap
-from stubborn.retarget.human import HumanMotion
-
-FLIP_BELOW = -0.3  # mean cosine between implied and observed lateral axes that triggers a flip
+from ...motionlib import quat as Q
+from ..io import HumanMotion
+from .bodymap import BodyMap
 
 
-def calibrated_offsets(human: HumanMotion, bmap: BodyMap) -> tuple[np.ndarray, list[str]]:
+@dataclass(frozen=True)
+class CalibrationParams:
+    flip_below: float = -0.3  # mean cosine between implied and observed lateral axes that flips
+
+
+def calibrated_offsets(
+    human: HumanMotion, bmap: BodyMap, params: CalibrationParams = CalibrationParams()
+) -> tuple[np.ndarray, list[str]]:
     """(K, 4) wxyz offsets for bmap.bodies, and the robot bodies whose offset was flipped."""
     pos, quat = human.joint_pos_w, human.joint_quat_w
     lower = set(bmap.root_chain.segments) | {bmap.root}
@@ -35,7 +42,7 @@ def calibrated_offsets(human: HumanMotion, bmap: BodyMap) -> tuple[np.ndarray, l
         lateral = Q.rotate(quat[:, j], np.broadcast_to(Q.rotate(body.offset, np.array([0.0, 1.0, 0.0])), (len(ref), 3)))
         agreement = float(np.mean(np.sum(lateral * ref, axis=-1)))
         offset = body.offset
-        if agreement < FLIP_BELOW:
+        if agreement < params.flip_below:
             axis = _bone_axis(human, j)
             offset = Q.mul(np.concatenate([[0.0], axis]), offset)  # half turn about the bone, human frame
             flipped.append(body.robot)

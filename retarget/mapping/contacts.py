@@ -1,19 +1,9 @@
-"""Foot contacts from the human data, the per-clip ground, and planted robot foot targets.
+"""Foot contacts from the human data: which of a foot's heel and toe joints rest on the floor.
 
-Contacts: a heel (ankle joint) or toe joint is in contact while it is low (height above its own
-planted height, which is found per clip) and slow (horizontal speed), with hysteresis so that
-noise does not chatter. Thresholds are in the human's metres, before scaling.
-
-Planting: during contact the robot foot target is rewritten so the foot rests on the floor and
-does not slide. While the toe is down (foot flat, or heel rising) the foot pivots about its front
-contact spheres, which stay put on the floor; its pitch is the one that brings the ankle to the
-human's (scaled) ankle height, zero within a small dead zone (a flat foot), and its roll is zero.
-The G1 foot is one rigid sole: where the human heel rises about the toe joint (the toe segment,
-whose orientation the map uses for the foot, staying flat) the whole robot foot must tilt, and
-computing the tilt from the ankle height makes "flat" and "heel rising" one continuous motion.
-On the heel only (heel strike, toes up) the foot keeps the human orientation and pivots about its
-back spheres. The change is blended out over a few frames either side of each contact so the
-target stays continuous.
+A heel (ankle joint) or toe joint is in contact while it is low (height above its own planted
+height, which is found per clip) and slow (horizontal speed), with hysteresis so that noise does
+not chatter. Thresholds are in the human's metres, before scaling. Planting the robot foot on
+those contacts is `planting.py`'s job.
 """
 
 from __future__ import annotations
@@ -21,9 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from stubborn.motionlib import quat as Q
-from stubborn.retarget.robot_model import Sole
 
 NONE, FLAT, TOE, HEEL = 0, 1, 2, 3
 ANCHOR = {FLAT: "toe", TOE: "toe", HEEL: "heel"}  # the sole point held still in each state
@@ -37,14 +24,13 @@ class ContactParams:
     speed_on: float = 0.30  # ... and below this horizontal speed
     height_off: float = 0.05  # leave contact above this height ...
     speed_off: float = 0.60  # ... or above this speed
-    slow_speed: float = 0.20  # frames this slow count for the planted-height estimate
+    slow_speed: float = 0.20  # frames this slow count for the planted-height estimate ...
+    planted_percentile: float = 5.0  # ... which is this percentile of their heights ...
+    min_slow_frames: int = 5  # ... when at least this many frames are slow, else
+    fallback_percentile: float = 2.0  # this percentile of all frames' heights
     blend_time: float = 0.15  # planting blended out over this long either side of a contact
     planted_weight_gain: float = 5.0  # foot position weight multiplier while in contact
     flat_dead_zone: float = 0.005  # m (robot), ankle rise above flat that still counts as flat
-
-
-def blend_frames(params: ContactParams, fps: float) -> int:
-    return max(1, int(round(params.blend_time * fps)))
 
 
 def horizontal_speed(pos: np.ndarray, fps: float) -> np.ndarray:
@@ -60,7 +46,9 @@ def planted_height(tracks: list[np.ndarray], fps: float, params: ContactParams) 
     percentile of its heights while slow (all frames if it is hardly ever slow)."""
     z = np.concatenate([t[:, 2] for t in tracks])
     slow = np.concatenate([horizontal_speed(t, fps) < params.slow_speed for t in tracks])
-    return float(np.percentile(z[slow], 5) if slow.sum() >= 5 else np.percentile(z, 2))
+    if slow.sum() >= params.min_slow_frames:
+        return float(np.percentile(z[slow], params.planted_percentile))
+    return float(np.percentile(z, params.fallback_percentile))
 
 
 def detect(height: np.ndarray, speed: np.ndarray, params: ContactParams) -> np.ndarray:
@@ -78,85 +66,3 @@ def detect(height: np.ndarray, speed: np.ndarray, params: ContactParams) -> np.n
 def contact_state(heel: np.ndarray, toe: np.ndarray) -> np.ndarray:
     """(T,) int NONE/FLAT/TOE/HEEL from the heel and toe contacts (T,) bool."""
     return np.where(heel & toe, FLAT, np.where(toe, TOE, np.where(heel, HEEL, NONE)))
-
-
-def plant_foot(
-    pos: np.ndarray, quat: np.ndarray, state: np.ndarray, sole: Sole, fps: float, params: ContactParams
-) -> tuple[np.ndarray, np.ndarray]:
-    """Planted foot body targets: pos (T, 3) m and quat (T, 4) wxyz from the raw ones.
-
-    state: (T,) contact_state. The floor is z = 0; sole anchors are at sphere-centre height, so a
-    planted anchor sits at z = sole.radius.
-    """
-    T = len(pos)
-    out_p, out_q = pos.copy(), quat.copy()
-    anchors = {st: sole.anchors[name] for st, name in ANCHOR.items()}
-    toe_down = (state == FLAT) | (state == TOE)
-    pivot_q = quat.copy()
-    pivot_q[toe_down] = _toe_pivot(pos[toe_down, 2] - params.flat_dead_zone, quat[toe_down], anchors[TOE], sole.radius)
-    rotated = {st: Q.rotate(pivot_q, np.broadcast_to(a, (T, 3))) for st, a in anchors.items()}
-    anchor_w = None
-    for t in np.flatnonzero(state != NONE).tolist():
-        s = int(state[t])
-        if t == 0 or state[t - 1] == NONE or ANCHOR[int(state[t - 1])] != ANCHOR[s]:
-            # The held point changes: start from the pose actually reached (the planted one if the
-            # contact goes on), so the target does not jump.
-            base_p, base_q = (out_p[t - 1], out_q[t - 1]) if t > 0 and state[t - 1] != NONE else (pos[t], quat[t])
-            anchor_w = base_p + Q.rotate(base_q, anchors[s])
-            anchor_w[2] = sole.radius
-        out_p[t], out_q[t] = anchor_w - rotated[s][t], pivot_q[t]
-    return _blend(pos, quat, out_p, out_q, state != NONE, blend_frames(params, fps))
-
-
-def _toe_pivot(ankle_z: np.ndarray, quat: np.ndarray, toe: np.ndarray, radius: float) -> np.ndarray:
-    """(N, 4) foot orientations: the heading of `quat` (N, 4), pitched down about the toe anchor
-    (3,) (in the foot frame, x forward, z up) so that the foot origin is at height ankle_z (N,) m
-    while the anchor sits at z = radius: a_x sin(p) - a_z cos(p) = ankle_z - radius."""
-    amp = np.hypot(toe[0], toe[2])
-    phase = np.arctan2(-toe[2], toe[0])
-    pitch = np.arcsin(np.clip((ankle_z - radius) / amp, -1.0, 1.0)) - phase
-    pitch = np.clip(pitch, 0.0, 0.5 * np.pi - phase)
-    half = 0.5 * pitch
-    ry = np.stack([np.cos(half), np.zeros_like(half), np.sin(half), np.zeros_like(half)], axis=-1)
-    return Q.mul(Q.from_yaw(Q.yaw(quat)), ry)
-
-
-def fade_weights(contact: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndarray]:
-    """For every frame: the nearest contact frame (T,) int and a weight (T,) that is 1 on contact
-    frames and falls linearly to 0 over `frames` frames away from them (0 everywhere if none)."""
-    T = len(contact)
-    idx = np.arange(T)
-    last = np.maximum.accumulate(np.where(contact, idx, -1))  # nearest contact frame at or before t
-    nxt = np.minimum.accumulate(np.where(contact, idx, T)[::-1])[::-1]  # ... at or after t
-    d_last = np.where(last >= 0, idx - last, T)
-    d_next = np.where(nxt < T, nxt - idx, T)
-    src = np.clip(np.where(d_last <= d_next, last, nxt), 0, T - 1)
-    w = np.clip(1.0 - np.minimum(d_last, d_next) / (frames + 1), 0.0, 1.0)
-    return src, w
-
-
-def _blend(pos, quat, new_p, new_q, contact, frames) -> tuple[np.ndarray, np.ndarray]:
-    """Carry the contact frames' correction (new - raw) into the `frames` frames around each
-    contact, fading linearly to zero, so the target has no jump where a contact starts or ends."""
-    src, w = fade_weights(contact, frames)
-    around = (~contact) & (w > 0)
-    if not around.any():
-        return new_p, new_q
-    s = src[around]
-    dp = new_p[s] - pos[s]
-    dq = Q.mul(new_q[s], Q.conj(quat[s]))
-    ident = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), dq.shape)
-    new_p[around] = pos[around] + w[around, None] * dp
-    new_q[around] = Q.mul(Q.slerp(ident, dq, w[around]), quat[around])
-    return new_p, new_q
-
-
-def lift_above_floor(pos: np.ndarray, quat: np.ndarray, sole: Sole) -> np.ndarray:
-    """pos (T, 3) raised where a contact sphere of the foot pose would be below z = 0."""
-    T = len(pos)
-    lowest = np.min(
-        [Q.rotate(quat, np.broadcast_to(c, (T, 3)))[:, 2] for c in sole.centres], axis=0
-    ) + pos[:, 2] - sole.radius
-    out = pos.copy()
-    out[:, 2] += np.maximum(0.0, -lowest)
-    return out

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from stubborn.retarget.bodymap import BodyMap
-from stubborn.retarget.human import HumanMotion
-from stubborn.retarget.robot_model import RobotGeometry
+from ...motionlib.robot import RobotGeometry
+from ..io import HumanMotion
+from .bodymap import BodyMap
 
 
 def chain_scales(bmap: BodyMap, human: HumanMotion, robot: RobotGeometry) -> dict[str, float]:

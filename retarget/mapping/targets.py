@@ -1,8 +1,8 @@
 """IK targets of the mapped G1 bodies for every frame of a human motion.
 
 Pipeline (all frames at once): check the skeleton against the map, calibrate orientation offsets,
-scale the human (retarget/scaling.py) about the per-clip ground, turn each mapped joint into a
-target pose of its robot body, then plant the feet during contacts (retarget/contacts.py) and
+scale the human (`scaling.py`) about the per-clip ground, turn each mapped joint into a
+target pose of its robot body, then plant the feet during contacts (`contacts.py`, `planting.py`) and
 keep every foot target above the floor.
 """
 
@@ -12,13 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stubborn.motionlib import quat as Q
-from stubborn.retarget import contacts as C
-from stubborn.retarget.bodymap import FEET, BodyMap
-from stubborn.retarget.calibration import calibrated_offsets
-from stubborn.retarget.human import HumanMotion
-from stubborn.retarget.robot_model import RobotGeometry
-from stubborn.retarget.scaling import chain_scales, scale_positions
+from ...motionlib import quat as Q
+from ...motionlib.robot import RobotGeometry
+from ..io import HumanMotion
+from . import contacts as C
+from . import planting as P
+from .bodymap import FEET, BodyMap
+from .calibration import CalibrationParams, calibrated_offsets
+from .scaling import chain_scales, scale_positions
 
 
 @dataclass
@@ -51,12 +52,16 @@ class IKTargets:
 
 
 def build_targets(
-    human: HumanMotion, bmap: BodyMap, robot: RobotGeometry, params: C.ContactParams = C.ContactParams()
+    human: HumanMotion,
+    bmap: BodyMap,
+    robot: RobotGeometry,
+    params: C.ContactParams = C.ContactParams(),
+    calibration: CalibrationParams = CalibrationParams(),
 ) -> IKTargets:
     """All IK targets of a clip (see the module docstring)."""
     bmap.check(human)
     fps = human.fps
-    offsets, flipped = calibrated_offsets(human, bmap)
+    offsets, flipped = calibrated_offsets(human, bmap, calibration)
     scales = chain_scales(bmap, human, robot)
     s_root = scales[bmap.root_chain.name]
 
@@ -93,8 +98,8 @@ def build_targets(
         sole = robot.soles[foot]
         anchor_state[foot] = C.contact_state(flags["heel"], flags["toe"])
         contact[foot] = anchor_state[foot] != C.NONE
-        pos[:, k], quat[:, k] = C.plant_foot(pos[:, k], quat[:, k], anchor_state[foot], sole, fps, params)
-        pos[:, k] = C.lift_above_floor(pos[:, k], quat[:, k], sole)
+        pos[:, k], quat[:, k] = P.plant_foot(pos[:, k], quat[:, k], anchor_state[foot], sole, fps, params)
+        pos[:, k] = P.lift_above_floor(pos[:, k], quat[:, k], sole)
         weights[contact[foot], k] *= params.planted_weight_gain
 
     return IKTargets(

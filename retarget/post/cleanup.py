@@ -2,7 +2,7 @@
 stretched leg cannot reach, joint ranges, joint speeds, floor.
 
 Order matters: the filter first (it may overshoot a range or a speed by a little and moves planted
-feet by millimetres), then the planted legs are re-solved (retarget/replant.py); where a planted
+feet by millimetres), then the planted legs are re-solved (`replant.py`); where a planted
 foot still hangs above its spot (a heel strike with the knee straight: the scaled human leg reaches
 further than the G1's) by more than a tolerance, the root is lowered by the excess, less wherever
 that would put a body below the floor, and the legs re-solved, in up to `reach_passes` passes (a
@@ -15,17 +15,17 @@ running maximum over 2r+1 frames averaged over the same 2r+1 frames.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d, uniform_filter1d
 from scipy.signal import butter, filtfilt
 
-from stubborn.motionlib import quat as Q
-from stubborn.retarget.collisions import CollisionScanner
-from stubborn.retarget.replant import LegReplanter
-from stubborn.retarget.robot_model import RobotGeometry
-from stubborn.retarget.targets import IKTargets
+from ...motionlib import quat as Q
+from ...motionlib.robot import RobotGeometry
+from ..mapping import IKTargets
+from .collisions import CollisionScanner
+from .replant import LegReplanter, ReplantParams
 
 
 @dataclass(frozen=True)
@@ -35,6 +35,7 @@ class CleanupParams:
     floor_window: float = 0.1  # s, half width r of the floor-lift and root-lowering envelopes
     reach_tolerance: float = 0.0005  # m a planted foot may stay above its spot before the root is lowered
     reach_passes: int = 3  # lower-and-re-solve passes (0: never lower the root)
+    replant: ReplantParams = field(default_factory=ReplantParams)  # the planted legs' re-solve
 
 
 def lowpass(x: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:
@@ -125,11 +126,9 @@ def lower_to_reach(qpos: np.ndarray, targets: IKTargets, replant: LegReplanter, 
 def cleanup(qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, scanner: CollisionScanner,
             replant: LegReplanter, fps: float, params: CleanupParams, blend_frames: int) -> tuple[np.ndarray, np.ndarray]:
     """Filtered, replanted, limited, floor-free qpos (T, nq) and the floor lift applied (T,) m."""
-    model = robot.model
     out = replant(smooth_qpos(qpos, fps, params), targets, blend_frames)
     out = lower_to_reach(out, targets, replant, scanner, fps, params, blend_frames)
     adr = robot.joint_qpos
-    jnt = [model.joint(n).id for n in robot.cfg.joint_names]
-    out[:, adr] = enforce_joint_limits(out[:, adr], model.jnt_range[jnt, 0], model.jnt_range[jnt, 1],
+    out[:, adr] = enforce_joint_limits(out[:, adr], robot.joint_range[:, 0], robot.joint_range[:, 1],
                                        robot.cfg.velocity_limit, fps)
     return lift_off_floor(out, scanner, fps, params)

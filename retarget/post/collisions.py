@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from stubborn.retarget.robot_model import RobotGeometry
+from ...motionlib.robot import RobotGeometry
 
 
 @dataclass

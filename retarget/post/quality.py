@@ -22,12 +22,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from stubborn.motionlib import quat as Q
-from stubborn.motionlib.model import BatchedFK
-from stubborn.retarget import contacts as C
-from stubborn.retarget.collisions import CollisionScanner
-from stubborn.retarget.robot_model import RobotGeometry
-from stubborn.retarget.targets import IKTargets
+from ...motionlib import quat as Q
+from ...motionlib.robot import BatchedFK, RobotGeometry
+from ..mapping import ANCHOR, NONE, IKTargets
+from .collisions import CollisionScanner
 
 
 def quality_report(
@@ -50,12 +48,10 @@ def quality_report(
     points = body_pos + Q.rotate(body_quat, np.broadcast_to(targets.local_points, body_pos.shape))
     err = np.linalg.norm(points - targets.keypoints, axis=-1)[:, tracked]
 
-    adr = robot.joint_qpos
-    jnt = [model.joint(n).id for n in robot.cfg.joint_names]
-    q = qpos[:, adr]
-    lo, hi = model.jnt_range[jnt, 0], model.jnt_range[jnt, 1]
+    q = qpos[:, robot.joint_qpos]
+    lo, hi = robot.joint_range[:, 0], robot.joint_range[:, 1]
     violations = int(np.sum((q < lo - 1e-6) | (q > hi + 1e-6)))
-    speed = np.abs(np.diff(q, axis=0)) * fps if T > 1 else np.zeros((1, len(jnt)))
+    speed = np.abs(np.diff(q, axis=0)) * fps if T > 1 else np.zeros((1, q.shape[1]))
     jerk = np.abs(np.diff(q, n=3, axis=0)) * fps**3 if T > 3 else np.zeros(1)
 
     slides, floats = [], []
@@ -63,13 +59,13 @@ def quality_report(
         state = targets.anchor_state[foot]
         sole = robot.soles[foot]
         anchor = np.zeros((T, 3))
-        for s, name in C.ANCHOR.items():
+        for s, name in ANCHOR.items():
             sel = state == s
             anchor[sel] = foot_pos[foot][sel] + Q.rotate(foot_quat[foot][sel], np.broadcast_to(sole.anchors[name], (sel.sum(), 3)))
-        held = np.array([C.ANCHOR.get(int(s), "") for s in state])
-        same = (held[1:] == held[:-1]) & (state[1:] != C.NONE)
+        held = np.array([ANCHOR.get(int(s), "") for s in state])
+        same = (held[1:] == held[:-1]) & (state[1:] != NONE)
         slides.append(np.linalg.norm(np.diff(anchor[:, :2], axis=0), axis=-1)[same] * fps)
-        floats.append(anchor[state != C.NONE, 2] - sole.radius)
+        floats.append(anchor[state != NONE, 2] - sole.radius)
     slide = np.concatenate(slides)
     float_ = np.maximum(np.concatenate(floats), 0.0)
     scan = scanner(qpos)

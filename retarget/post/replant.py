@@ -6,7 +6,7 @@ re-solves only that leg's six joints (hip pitch/roll/yaw, knee, ankle pitch/roll
 planted target by damped least squares (a few Gauss-Newton steps from the filtered pose, clipped
 to the joint ranges): the held sole point (front or back spheres) on its spot first, the foot
 orientation second, so a tilt the ankle cannot reach does not lift the held point. Around each
-contact, where the foot targets blend from planted to free (retarget/contacts.py), each frame's
+contact, where the foot targets blend from planted to free (`mapping/planting.py`), each frame's
 leg is solved toward its own target and the correction is faded out with the same weights, so
 no step appears.
 
@@ -18,38 +18,32 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import mujoco
 import numpy as np
 
-from stubborn.motionlib import quat as Q
-from stubborn.motionlib.model import BatchedFK
-from stubborn.retarget.contacts import ANCHOR, fade_weights
-from stubborn.retarget.robot_model import RobotGeometry
-from stubborn.retarget.targets import IKTargets
+from ...motionlib import quat as Q
+from ...motionlib.robot import BatchedFK, RobotGeometry, chain_hinges
+from ..mapping import ANCHOR, IKTargets, fade_weights
 
-ORIENTATION_WEIGHT = 0.1  # m per rad: a planted foot's position matters most, its tilt next
-DAMPING = 1e-3  # the knee is near straight at landing: the leg Jacobian is close to singular
-MAX_STEP = 0.2  # rad per joint and Gauss-Newton step
-ITERATIONS = 3
+
+@dataclass(frozen=True)
+class ReplantParams:
+    orientation_weight: float = 0.1  # m per rad: a planted foot's position first, its tilt next
+    damping: float = 1e-3  # the knee is near straight at landing: the leg Jacobian nearly singular
+    max_step: float = 0.2  # rad per joint and Gauss-Newton step
+    iterations: int = 3  # Gauss-Newton steps
 
 
 class LegReplanter:
-    def __init__(self, robot: RobotGeometry):
+    def __init__(self, robot: RobotGeometry, params: ReplantParams = ReplantParams()):
         self.robot = robot
+        self.params = params
         model = robot.model
         self.fk = BatchedFK(model, robot.cfg)
         names = list(robot.cfg.joint_names)
         self.legs = {}
         for foot, sole in robot.soles.items():
             body = model.body(sole.body).id
-            joints = []
-            b = body
-            while b > 0:
-                for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
-                    if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
-                        joints.append(j)
-                b = model.body_parentid[b]
-            joints = joints[::-1]
+            joints = chain_hinges(model, body)
             self.legs[foot] = _Leg(
                 body=body - 1,  # BatchedFK's body index (world excluded)
                 cols=np.array([names.index(model.joint(j).name) for j in joints]),
@@ -58,7 +52,7 @@ class LegReplanter:
                 lo=model.jnt_range[joints, 0].copy(),
                 hi=model.jnt_range[joints, 1].copy(),
             )
-        self._w = np.array([1.0, 1.0, 1.0, ORIENTATION_WEIGHT, ORIENTATION_WEIGHT, ORIENTATION_WEIGHT])
+        self._w = np.array([1.0, 1.0, 1.0, *[params.orientation_weight] * 3])
 
     def _goals(self, targets: IKTargets, sel: np.ndarray, active: dict[str, np.ndarray]) -> dict:
         """Per foot, at frames ``sel``: the held sole point in the foot frame (the body origin
@@ -88,7 +82,7 @@ class LegReplanter:
         joints = qpos[sel][:, adr]
         solved = joints.copy()
         goals = self._goals(targets, sel, {foot: w > 0 for foot, w in weight.items()})
-        for _ in range(ITERATIONS):
+        for _ in range(self.params.iterations):
             pos, quat = self.fk(root_pos, root_quat, solved)
             for foot, leg in self.legs.items():
                 local, goal_point, goal_quat, active = goals[foot]
@@ -99,8 +93,8 @@ class LegReplanter:
                 J = np.concatenate([np.cross(axes, point[:, None] - pos[:, leg.joint_bodies]), axes], axis=2)
                 J = J.transpose(0, 2, 1) * self._w[None, :, None]  # (N, 6 rows, 6 joints)
                 JT = J.transpose(0, 2, 1)
-                step = np.linalg.solve(JT @ J + DAMPING * np.eye(len(leg.cols)), JT @ (err * self._w)[..., None])[..., 0]
-                step *= np.minimum(1.0, MAX_STEP / np.maximum(np.abs(step).max(axis=1, keepdims=True), 1e-12))
+                step = np.linalg.solve(JT @ J + self.params.damping * np.eye(len(leg.cols)), JT @ (err * self._w)[..., None])[..., 0]
+                step *= np.minimum(1.0, self.params.max_step / np.maximum(np.abs(step).max(axis=1, keepdims=True), 1e-12))
                 step[~active] = 0.0
                 solved[:, leg.cols] = np.clip(solved[:, leg.cols] + step, leg.lo, leg.hi)
         for foot, leg in self.legs.items():

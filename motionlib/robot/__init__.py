@@ -1,0 +1,36 @@
+"""The one G1 robot module: configuration, MuJoCo/Pinocchio models, batched FK and geometry."""
+
+from .config import RobotConfig, data_path, example_robot_data_share, load_robot_config
+from .geometry import RobotGeometry, Sole, robot_geometry
+from .kinematics import BatchedFK
+from .model import (
+    COLLISION_GROUP,
+    body_names,
+    build_mj_model,
+    build_mj_spec,
+    build_pin_model,
+    chain_hinges,
+    collision_geoms,
+    joint_qpos_indices,
+    mj_qpos_to_pin_q,
+)
+
+__all__ = [
+    "COLLISION_GROUP",
+    "BatchedFK",
+    "RobotConfig",
+    "RobotGeometry",
+    "Sole",
+    "body_names",
+    "build_mj_model",
+    "build_mj_spec",
+    "build_pin_model",
+    "chain_hinges",
+    "collision_geoms",
+    "data_path",
+    "example_robot_data_share",
+    "joint_qpos_indices",
+    "load_robot_config",
+    "mj_qpos_to_pin_q",
+    "robot_geometry",
+]

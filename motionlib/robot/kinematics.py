@@ -1,0 +1,138 @@
+"""Batched forward kinematics of the G1 (all frames at once) from the MuJoCo model's tree."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from .. import quat as Q
+from .config import RobotConfig, load_robot_config
+from .model import body_names
+
+
+def _left_matrix(q: np.ndarray) -> np.ndarray:
+    """(4, 4) matrix M with a (x) q == a @ M for any quaternion row a (q fixed, wxyz)."""
+    return Q.mul(np.eye(4), q)  # row i is e_i (x) q, by linearity in a
+
+
+def _rotation_form(v: np.ndarray) -> np.ndarray:
+    """(4, 12) matrix S with R(q) v == ((q @ S).reshape(-1, 3, 4) * q[:, None]).sum(-1).
+
+    R(q) v is a quadratic form in q for fixed v; precomputing it turns a batched rotation of a
+    constant vector into one matrix product.
+    """
+    S = np.zeros((3, 4, 4))
+    basis = np.eye(4)
+    for a in range(4):
+        for b in range(4):
+            # bilinear part of R(q)v evaluated on basis quaternions, symmetrised
+            qa, qb = basis[a], basis[b]
+            S[:, a, b] = 0.5 * (_bilinear_rotate(qa, qb, v) + _bilinear_rotate(qb, qa, v))
+    return S.transpose(1, 0, 2).reshape(4, 12)
+
+
+def _bilinear_rotate(a: np.ndarray, b: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Vector part of a (x) (0, v) (x) conj(b): bilinear in (a, b), equals R(q)v when a = b = q."""
+    vq = np.concatenate([[0.0], v])
+    return Q.mul(Q.mul(a, vq), Q.conj(b))[1:]
+
+
+class BatchedFK:
+    """Forward kinematics and body velocities of all frames at once, from the MuJoCo model's tree.
+
+    Equivalent to MuJoCo's `mj_kinematics` / `mj_comVel` (tested against them) but vectorised over
+    frames: a loop over the ~40 bodies whose every step is a few matrix products over T frames
+    (the constant per-body rotations are precomputed as 4x4 quaternion matrices).
+    """
+
+    def __init__(self, model: mujoco.MjModel, cfg: RobotConfig | None = None):
+        cfg = cfg or load_robot_config()
+        self.body_names = body_names(model)
+        B = len(self.body_names)
+        self.parent = model.body_parentid[1:].copy() - 1  # -1 = world
+        if self.parent[0] != -1 or np.any(self.parent[1:] >= np.arange(1, B)):
+            raise ValueError("the first body must be the free-floating root and parents precede children")
+        offset_pos = model.body_pos[1:]  # (B, 3) m in the parent frame
+        offset_quat = model.body_quat[1:]  # (B, 4) wxyz
+        jnt_index = {n: i for i, n in enumerate(cfg.joint_names)}
+        self.joint_col = np.full(B, -1)
+        axis = np.zeros((B, 3))
+        for b in range(1, model.nbody):
+            if model.body_jntnum[b] == 0:
+                continue
+            j = model.body_jntadr[b]
+            if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+                continue
+            if model.body_jntnum[b] != 1 or model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+                raise ValueError(f"body {model.body(b).name}: only one hinge joint per body is supported")
+            if np.any(model.jnt_pos[j] != 0):
+                raise ValueError(f"joint {model.joint(j).name}: joint offset from body frame unsupported")
+            self.joint_col[b - 1] = jnt_index[model.joint(j).name]
+            axis[b - 1] = model.jnt_axis[j]
+        self.axis = axis
+        self.offset_pos = offset_pos.copy()
+        self.m_offset = np.stack([_left_matrix(q) for q in offset_quat])  # (B, 4, 4)
+        self.m_axis = np.stack([_left_matrix(np.concatenate([[0.0], a])) for a in axis])  # (B, 4, 4)
+        self.s_offset = np.stack([_rotation_form(v) for v in offset_pos])  # (B, 4, 12)
+        self.s_axis = np.stack([_rotation_form(a) for a in axis])  # (B, 4, 12)
+
+    @staticmethod
+    def _rotate_const(q: np.ndarray, S: np.ndarray) -> np.ndarray:
+        return ((q @ S).reshape(-1, 3, 4) * q[:, None, :]).sum(-1)
+
+    def __call__(
+        self, root_pos: np.ndarray, root_quat: np.ndarray, joint_pos: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """root_pos (T, 3) m, root_quat (T, 4) wxyz, joint_pos (T, J) rad ->
+        body_pos_w (T, B, 3) m and body_quat_w (T, B, 4) wxyz, world frame."""
+        pos, quat, _, _ = self._run(root_pos, root_quat, joint_pos)
+        return pos, quat
+
+    def with_velocities(
+        self,
+        root_pos: np.ndarray,
+        root_quat: np.ndarray,
+        joint_pos: np.ndarray,
+        root_lin_vel: np.ndarray,
+        root_ang_vel: np.ndarray,
+        joint_vel: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Also propagate velocities down the tree: root_lin_vel (T, 3) m/s and root_ang_vel (T, 3)
+        rad/s in the world frame, joint_vel (T, J) rad/s -> additionally body_lin_vel_w (T, B, 3)
+        m/s (of each body frame's origin) and body_ang_vel_w (T, B, 3) rad/s, world frame."""
+        return self._run(root_pos, root_quat, joint_pos, root_lin_vel, root_ang_vel, joint_vel)
+
+    def _run(self, root_pos, root_quat, joint_pos, root_lin_vel=None, root_ang_vel=None, joint_vel=None):
+        T = root_pos.shape[0]
+        B = len(self.body_names)
+        vel = root_lin_vel is not None
+        pos = np.empty((T, B, 3))
+        quat = np.empty((T, B, 4))
+        pos[:, 0] = root_pos
+        quat[:, 0] = Q.normalize(root_quat)
+        if vel:
+            lin = np.empty((T, B, 3))
+            ang = np.empty((T, B, 3))
+            lin[:, 0] = root_lin_vel
+            ang[:, 0] = root_ang_vel
+        half = 0.5 * joint_pos
+        cos_h, sin_h = np.cos(half), np.sin(half)
+        for b in range(1, B):
+            p = self.parent[b]
+            qp = quat[:, p]
+            pos[:, b] = pos[:, p] + self._rotate_const(qp, self.s_offset[b])
+            qb = qp @ self.m_offset[b]
+            c = self.joint_col[b]
+            if c >= 0:
+                # q (x) (cos h, sin h axis) = cos h q + sin h q (x) (0, axis)
+                qb = cos_h[:, c, None] * qb + sin_h[:, c, None] * (qb @ self.m_axis[b])
+            quat[:, b] = qb
+            if vel:
+                w = ang[:, p]
+                lin[:, b] = lin[:, p] + np.cross(w, pos[:, b] - pos[:, p])
+                if c >= 0:
+                    w = w + self._rotate_const(qb, self.s_axis[b]) * joint_vel[:, c, None]
+                ang[:, b] = w
+        if vel:
+            return pos, quat, lin, ang
+        return pos, quat, None, None

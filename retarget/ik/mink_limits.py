@@ -1,0 +1,68 @@
+"""Collision avoidance as a bound on the QP step: mink's `CollisionAvoidanceLimit`, corrected.
+
+For every geom pair closer than `collision_detection_distance` (signed distance d, contact-normal
+Jacobian J_n of the pair, both as mink computes them), each step dq of the QP must satisfy
+
+    -J_n dq <= gain * (d - d_min)
+
+so a step closes at most `gain` of the gap above the minimum distance d_min, and inside it the step
+must open the gap by `gain` of the shortfall.
+"""
+
+from __future__ import annotations
+
+import mink
+import mujoco
+import numpy as np
+from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
+
+
+class GapLimit(mink.CollisionAvoidanceLimit):
+    """mink 1.3's bound with the two corrections our step sizes need.
+
+    Why not mink's own bound: it divides the gap by dt though our QP variable is a step (a 1/60 s
+    step may close 60 gaps), and inside d_min it only forbids approaching, so a pair a
+    linearisation error pushed into contact is never pushed out and sinks deeper frame after frame.
+    Pairs (`geom_id_pairs`: adjacent and welded bodies excluded) and rows are mink's.
+    """
+
+    def __init__(self, model: mujoco.MjModel, geom_pairs, gain: float,
+                 minimum_distance_from_collisions: float, collision_detection_distance: float):
+        super().__init__(model, geom_pairs, gain=gain, broadphase=False,
+                         minimum_distance_from_collisions=minimum_distance_from_collisions,
+                         collision_detection_distance=collision_detection_distance)
+        pairs = np.array(self.geom_id_pairs, dtype=int).reshape(-1, 2)
+        rbound = model.geom_rbound
+        bounded = (rbound[pairs[:, 0]] > 0.0) & (rbound[pairs[:, 1]] > 0.0)
+        self._bounded = np.flatnonzero(bounded)  # pairs with finite bounding spheres ...
+        self._unbounded = np.flatnonzero(~bounded)  # ... and the others (planes): never skipped
+        self._g1, self._g2 = pairs[bounded, 0], pairs[bounded, 1]
+        self._reach = rbound[self._g1] + rbound[self._g2]  # m, sum of bounding-sphere radii
+        self.fromto = np.empty(6)  # the last pair's nearest points, from mj_geomDistance
+        self._normal = np.empty(3)
+        self._jac = (np.empty((3, model.nv)), np.empty((3, model.nv)))
+
+    def near_pairs(self, data: mujoco.MjData, distance: float) -> np.ndarray:
+        """Indices into `geom_id_pairs` of the pairs that may be closer than `distance` (m): their
+        bounding spheres are, or one of them has none."""
+        diff = data.geom_xpos[self._g1] - data.geom_xpos[self._g2]
+        bound = self._reach + distance
+        near = np.einsum("ij,ij->i", diff, diff) <= bound * bound
+        return np.concatenate([self._unbounded, self._bounded[near]])
+
+    def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float
+                                ) -> mink.Constraint:
+        model, data = self.model, configuration.data
+        reach = self.collision_detection_distance
+        G = np.zeros((self.max_num_contacts, model.nv))
+        h = np.full(self.max_num_contacts, np.inf)
+        for idx in self.near_pairs(data, reach):
+            g1, g2 = self.geom_id_pairs[idx]
+            dist = mujoco.mj_geomDistance(model, data, g1, g2, reach, self.fromto)
+            if dist >= reach - 1e-12:
+                continue
+            row = compute_contact_normal_jacobian(model, data, g1, g2, self.fromto, self._normal,
+                                                  *self._jac)
+            G[idx] = -row if dist >= 0 else row  # -(distance gradient): the row flips when d < 0
+            h[idx] = self.gain * (dist - self.minimum_distance_from_collisions)
+        return mink.Constraint(G=G, h=h)

@@ -47,8 +47,8 @@ class GapLimit(mink.CollisionAvoidanceLimit):
         bounding spheres are, or one of them has none."""
         diff = data.geom_xpos[self._g1] - data.geom_xpos[self._g2]
         bound = self._reach + distance
-        near = np.einsum("ij,ij->i", diff, diff) <= bound * bound
-        return np.concatenate([self._unbounded, self._bounded[near]])
+        near = self._bounded[np.einsum("ij,ij->i", diff, diff) <= bound * bound]
+        return np.concatenate([self._unbounded, near]) if self._unbounded.size else near
 
     def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float
                                 ) -> mink.Constraint:
@@ -56,7 +56,9 @@ class GapLimit(mink.CollisionAvoidanceLimit):
         reach = self.collision_detection_distance
         G = np.zeros((self.max_num_contacts, model.nv))
         h = np.full(self.max_num_contacts, np.inf)
-        for idx in self.near_pairs(data, reach):
+        # As mink: below `broadphase_min_pairs` pairs the prefilter costs more than it saves.
+        few = self.max_num_contacts < self.broadphase_min_pairs
+        for idx in range(self.max_num_contacts) if few else self.near_pairs(data, reach):
             g1, g2 = self.geom_id_pairs[idx]
             dist = mujoco.mj_geomDistance(model, data, g1, g2, reach, self.fromto)
             if dist >= reach - 1e-12:

@@ -1,15 +1,27 @@
-"""Shared CLI plumbing: clear errors with exit code 2, rich console."""
+"""Shared CLI plumbing: clear errors with exit code 2, rich console, machine-readable output.
+
+Output convention of every command:
+- human-readable output goes to stdout, progress bars and errors to stderr;
+- `--json` prints one JSON document to stdout and nothing else (the human-readable output moves
+  to stderr), for `stubborn CMD ... --json | jq`;
+- where a file is wanted, a path option writes it (`--report PATH`, `-o PATH`);
+- tables fit the terminal; when stdout is not a terminal (a pipe, a log file), they are printed
+  as plain aligned columns with no box and no wrapping, one line per row;
+- messages are never wrapped by Stubborn (soft wrap): a log keeps one line per message.
+"""
 
 from __future__ import annotations
 
 import functools
+import json
 import sys
 
 import typer
 from rich.console import Console
+from rich.table import Table
 
-console = Console()
-err_console = Console(stderr=True)
+console = Console(soft_wrap=True)
+err_console = Console(stderr=True, soft_wrap=True)
 
 EXIT_BAD_INPUT = 2
 
@@ -36,3 +48,44 @@ def fail(message: str, code: int = EXIT_BAD_INPUT):
 
 def is_tty() -> bool:
     return sys.stderr.isatty()
+
+
+# -- machine-readable and log-friendly output ---------------------------------------------------
+
+JSON_HELP = "Print the result as JSON on stdout (other output goes to stderr)"
+
+
+def human_console(as_json: bool) -> Console:
+    """Where human-readable output goes: stdout, or stderr while stdout carries JSON."""
+    return err_console if as_json else console
+
+
+def print_json(doc) -> None:
+    """One JSON document on stdout, untouched by rich (no markup, no wrapping)."""
+    sys.stdout.write(json.dumps(doc, indent=2) + "\n")
+    sys.stdout.flush()
+
+
+def print_table(table: Table, out: Console | None = None) -> None:
+    """A rich table fitted to the terminal, or, when the output is not a terminal, the same
+    table as plain aligned columns at their natural width (readable in a log, easy to grep)."""
+    out = out or console
+    if out.is_terminal:
+        out.print(table)
+        return
+    title, table.title = table.title, None
+    table.box = None
+    table.show_edge = False
+    table.pad_edge = False
+    table.padding = (0, 2, 0, 0)
+    table.expand = False
+    for column in table.columns:
+        column.no_wrap = True
+    wide = Console(width=100_000, no_color=True, highlight=False, emoji=False)
+    with wide.capture() as cap:
+        wide.print(table)
+    lines = [line.rstrip() for line in cap.get().splitlines()]
+    if title:
+        lines.insert(0, str(title))
+    out.file.write("\n".join(lines) + "\n")
+    out.file.flush()

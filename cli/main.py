@@ -14,6 +14,7 @@ app = typer.Typer(
     add_completion=False,
     help="Stubborn: retarget human motion to the Unitree G1 and train one policy that tracks it all.",
     pretty_exceptions_enable=False,
+    rich_markup_mode="markdown",
 )
 app.command("retarget")(retarget)
 app.command("inspect-motion")(inspect_motion)

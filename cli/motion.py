@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Optional
 
@@ -10,7 +9,7 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from stubborn.cli.common import console, fail, user_errors
+from stubborn.cli.common import JSON_HELP, console, fail, human_console, print_json, print_table, user_errors
 from stubborn.motionlib.library import LibraryWriter, MotionLibrary
 from stubborn.motionlib.stats import clip_summary
 
@@ -19,7 +18,7 @@ from stubborn.motionlib.stats import clip_summary
 def inspect_motion(
     library: Path = typer.Argument(..., help="Motion library (.h5)"),
     clip: Optional[str] = typer.Option(None, "--clip", help="Show one clip only"),
-    as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON"),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write joint trajectories and root path of a clip (PNG)"),
     render: Optional[Path] = typer.Option(None, "--render", help="Render a clip headless to .mp4 or .gif"),
     seconds: Optional[float] = typer.Option(None, "--seconds", help="Render at most this many seconds"),
@@ -35,77 +34,141 @@ def inspect_motion(
         "num_joints": len(lib.joint_names), "num_bodies": len(lib.body_names), "runs": lib.runs, "clips": rows,
     }
     if as_json:
-        print(json.dumps(summary, indent=2))
+        print_json(summary)
     else:
-        console.print(f"[bold]{library}[/]: {len(lib.clips)} clips, {lib.num_frames:,} frames, "
-                      f"{lib.duration / 60:.1f} min at {lib.fps:g} Hz; robot {lib.robot_name} "
-                      f"({lib.fingerprint}); schema v{lib.schema_version}; written by {lib.writer}")
-        table = Table(show_lines=False)
-        for col in ("clip", "frames", "s", "root travel m", "max joint speed rad/s", "min limit margin rad", "quality"):
-            table.add_column(col, overflow="fold")
-        for r in rows:
-            q = ", ".join(f"{k}={v:.3g}" for k, v in r["quality"].items())
-            table.add_row(r["name"], str(r["frames"]), f"{r['duration_s']:.1f}", f"{r['root_travel_m']:.2f}",
-                          f"{r['max_joint_speed']:.2f} ({r['max_joint_speed_joint']})",
-                          f"{r['min_limit_margin']:.3f} ({r['min_limit_margin_joint']})", q)
-        console.print(table)
+        _print_library_table(lib, library, rows)
     target = clips[0].name if clips else None
+    out = human_console(as_json)
     if (plot or render) and len(clips) != 1 and not clip:
-        console.print(f"(plotting/rendering the first clip, {target!r}; choose one with --clip)")
+        out.print(f"(plotting/rendering the first clip, {target!r}; choose one with --clip)")
     if plot:
         from stubborn.motionlib.plots import plot_clip
 
-        console.print(f"plot: {plot_clip(lib, target, plot)}")
+        out.print(f"plot: {plot_clip(lib, target, plot)}")
     if render:
         from stubborn.motionlib.render import render_qpos
 
         f = lib.clip_fields(target)
         qpos = np.concatenate([f["root_pos"], f["root_quat"], f["joint_pos"]], axis=1)
-        console.print(f"render: {render_qpos(qpos, lib.fps, render, max_seconds=seconds)}")
+        out.print(f"render: {render_qpos(qpos, lib.fps, render, max_seconds=seconds)}")
+
+
+# Quality figures shown per clip (every metric is in --json).
+_QUALITY_COLUMNS = {
+    "keypoint_err_mean_mm": "kp mm",
+    "floor_penetration_max_mm": "pen mm",
+    "foot_slide_mean_cm_s": "slide cm/s",
+    "self_collision_pct": "self %",
+    "joint_limit_violations": "lim viol",
+}
+
+
+def _print_library_table(lib: MotionLibrary, library: Path, rows: list[dict]) -> None:
+    console.print(f"[bold]{library}[/]: {len(lib.clips)} clips, {lib.num_frames:,} frames, "
+                  f"{lib.duration / 60:.1f} min at {lib.fps:g} Hz; robot {lib.robot_name} "
+                  f"({lib.fingerprint}); schema v{lib.schema_version}; written by {lib.writer}")
+    quality = [k for k in _QUALITY_COLUMNS if any(k in r["quality"] for r in rows)]
+    table = Table()
+    table.add_column("clip", no_wrap=True)
+    for col in ("frames", "s", "travel m", "max speed rad/s", "min margin rad"):
+        table.add_column(col, justify="right")
+    for key in quality:
+        table.add_column(_QUALITY_COLUMNS[key], justify="right")
+
+    def short(joint: str) -> str:
+        return joint.removesuffix("_joint")
+
+    for r in rows:
+        q = r["quality"]
+        table.add_row(r["name"], str(r["frames"]), f"{r['duration_s']:.1f}", f"{r['root_travel_m']:.2f}",
+                      f"{r['max_joint_speed']:.2f} {short(r['max_joint_speed_joint'])}",
+                      f"{r['min_limit_margin']:.3f} {short(r['min_limit_margin_joint'])}",
+                      *(f"{q[k]:.2f}" if k in q else "-" for k in quality))
+    print_table(table)
 
 
 @user_errors
 def import_motion(
-    paths: list[Path] = typer.Argument(..., help="Unitree CSV, GMR .pkl or BeyondMimic .npz files"),
+    paths: list[Path] = typer.Argument(..., help="Unitree CSV, GMR .pkl or motion .npz files"),
     output: Path = typer.Option(..., "-o", "--output", help="Library to write (.h5)"),
-    fmt: Optional[str] = typer.Option(None, "--format", help="unitree-csv | gmr-pkl | beyondmimic-npz (default: by extension)"),
+    fmt: Optional[str] = typer.Option(
+        None, "--format", help="unitree-csv | gmr-pkl | beyondmimic-npz (default: by extension)"),
+    layout: Optional[str] = typer.Option(
+        None, "--layout",
+        help="Body/joint layout of .npz files without body_names: mjlab | beyondmimic | stubborn "
+             "(default: detected from the body count and the kinematics)"),
     fps: Optional[float] = typer.Option(None, "--fps", help="Source frame rate override (CSV default 30)"),
     library_fps: float = typer.Option(50.0, "--library-fps", help="Library rate (Hz)"),
     append: bool = typer.Option(False, "--append", help="Add to an existing library"),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing library"),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
-    """Import robot trajectories from other tools into a motion library (all or nothing)."""
+    """Import robot trajectories from other tools into a motion library (all or nothing).
+
+    Reads Unitree's LAFAN1 CSV, GMR pickles, and motion npz files in mjlab's or BeyondMimic's
+    layout (as `stubborn export-motion` writes them, or as their own csv_to_npz.py does).
+    """
     from stubborn.motionlib.interop import read_trajectory
 
+    out = human_console(as_json)
     # Read and validate everything before writing, so a bad file leaves nothing written.
-    trajs = [read_trajectory(p, fmt, fps) for p in paths]
+    trajs = [read_trajectory(p, fmt, fps, layout) for p in paths]
     names = [t.name for t in trajs]
     dup = {n for n in names if names.count(n) > 1}
     if dup:
         fail(f"duplicate clip names {sorted(dup)}: rename the files")
     writer = LibraryWriter(output, fps=library_fps, append=append, overwrite=overwrite)
-    writer.record_run("import-motion", {"paths": [str(p) for p in paths], "format": fmt, "fps": fps,
-                                        "library_fps": library_fps})
+    writer.record_run("import-motion", {"paths": [str(p) for p in paths], "format": fmt,
+                                        "layout": layout, "fps": fps, "library_fps": library_fps})
+    done = []
     try:
         for t in trajs:
             info = writer.add(t)
-            console.print(f"{t.source_file}: clip {info.name!r}, {info.length} frames")
+            done.append({"name": info.name, "frames": info.length, "source_file": t.source_file,
+                         "source_format": t.source_format, "source_fps": t.fps})
+            out.print(f"{t.source_file} ({t.source_format}): clip {info.name!r}, {info.length} frames",
+                      highlight=False)
     except BaseException:
         writer.abort()
         raise
     writer.commit()
-    console.print(f"wrote {output}")
+    out.print(f"wrote {output}", highlight=False)
+    if as_json:
+        print_json({"output": str(output), "fps": library_fps, "clips": done})
 
 
 @user_errors
 def export_motion(
     library: Path = typer.Argument(..., help="Motion library (.h5)"),
     clip: str = typer.Option(..., "--clip", help="Clip to export"),
-    output: Path = typer.Option(..., "-o", "--output", help="BeyondMimic motion .npz"),
-    fps: float = typer.Option(50.0, "--fps", help="Output rate (BeyondMimic uses 50 Hz)"),
+    output: Path = typer.Option(..., "-o", "--output", help="Motion .npz to write"),
+    layout: str = typer.Option(
+        "mjlab", "--format",
+        help="Whose trainer reads the file: mjlab (its G1: 30 bodies in MJCF order, Unitree joint "
+             "order) | beyondmimic (Isaac Lab's articulation: 30 bodies and 29 joints "
+             "breadth-first). Default: mjlab"),
+    fps: Optional[float] = typer.Option(None, "--fps", help="Output rate (default: the format's, 50 Hz)"),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
 ) -> None:
-    """Export one clip to a BeyondMimic motion npz (their trainer can read it)."""
-    from stubborn.motionlib.interop import export_beyondmimic
+    """Export one clip as a motion npz that mjlab's or BeyondMimic's tracking task reads.
 
+    Keys fps, joint_pos, joint_vel, body_pos_w, body_quat_w (wxyz), body_lin_vel_w,
+    body_ang_vel_w, with the bodies and joints in that trainer's order and count (plus
+    joint_names and body_names, which `stubborn import-motion` reads back).
+    """
+    from stubborn.motionlib.interop import EXPORT_LAYOUTS, export_motion as write_npz, motion_layouts
+
+    if layout not in EXPORT_LAYOUTS:
+        fail(f"--format must be one of {', '.join(EXPORT_LAYOUTS)}, got {layout!r}")
     lib = MotionLibrary.open(library)
-    console.print(f"wrote {export_beyondmimic(lib, clip, output, fps)}")
+    path = write_npz(lib, clip, output, layout, fps)
+    lay = motion_layouts()[layout]
+    with np.load(path) as d:
+        frames = int(d["joint_pos"].shape[0])
+        rate = float(d["fps"][0])
+    human_console(as_json).print(
+        f"wrote {path}: clip {clip!r}, {frames} frames at {rate:g} Hz, {len(lay.body_names)} bodies "
+        f"and {len(lay.joint_names)} joints in {layout}'s order", highlight=False)
+    if as_json:
+        print_json({"output": str(path), "format": layout, "clip": clip, "frames": frames, "fps": rate,
+                    "body_names": list(lay.body_names), "joint_names": list(lay.joint_names)})

@@ -14,7 +14,8 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from stubborn.cli.common import console, err_console, fail, is_tty, user_errors
+from stubborn.cli.common import (
+    JSON_HELP, err_console, fail, human_console, is_tty, print_json, print_table, user_errors)
 
 # Figures shown per clip (the full report goes to the library and to --report).
 _COLUMNS = {
@@ -39,7 +40,8 @@ def retarget(
     fps: float = typer.Option(50.0, "--fps", help="Library frame rate (Hz)"),
     resume: bool = typer.Option(False, "--resume", help="Keep the clips already in the output and skip them"),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output library"),
-    report: Optional[Path] = typer.Option(None, "--report", help="Write the per-clip report as JSON"),
+    report: Optional[Path] = typer.Option(None, "--report", help="Write the per-clip report (JSON) to this file"),
+    as_json: bool = typer.Option(False, "--json", help=JSON_HELP + ": the per-clip report"),
     solver: str = typer.Option("mink", "--solver", help="IK backend: mink | placo"),
     fmt: Optional[str] = typer.Option(None, "--format", help="Force the input format: bvh | amass"),
     body_map: Optional[str] = typer.Option(None, "--body-map", help="Body map toml (default: by format)"),
@@ -63,6 +65,8 @@ def retarget(
     from stubborn.retarget.ik_mink import IKParams
     from stubborn.retarget.pipeline import SOLVERS, RetargetConfig
     from stubborn.retarget.sources import FORMATS, clip_name, find_motion_files
+
+    console = human_console(as_json)
 
     if solver not in SOLVERS:
         fail(f"--solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
@@ -105,21 +109,25 @@ def retarget(
             writer.record_run("retarget", {**dataclasses.asdict(config), "fps": fps, "workers": workers,
                                            "sources": [str(p) for p in paths], "format": fmt,
                                            "body_model": str(body_model) if body_model else None})
-            frames_done = _run(todo, config, fps, workers, writer, results, t_start)
+            frames_done = _run(todo, config, fps, workers, writer, results, t_start, console)
     except KeyboardInterrupt:
         done = sum(r.status == "ok" for r in results)
         err_console.print(f"interrupted: {done} clip(s) written to {output}, the library is valid; "
                           "rerun with --resume to finish")
         raise typer.Exit(130) from None
     elapsed = time.perf_counter() - t_start
-    _print_summary(results, frames_done, elapsed, workers, output)
+    _print_summary(results, frames_done, elapsed, workers, output, console)
+    doc = _report(results, output, elapsed, workers)
     if report:
-        _write_report(report, results, output, elapsed, workers)
+        report.write_text(json.dumps(doc, indent=2))
+        console.print(f"report: {report}", highlight=False)
+    if as_json:
+        print_json(doc)
     if any(r.status == "failed" for r in results):
         raise typer.Exit(1)
 
 
-def _run(todo, config, fps: float, workers: int, writer, results: list, t_start: float) -> int:
+def _run(todo, config, fps: float, workers: int, writer, results: list, t_start: float, console) -> int:
     """Retarget `todo`, append each good clip to `writer`, report the others; returns source frames."""
     from stubborn.retarget.batch import retarget_jobs
 
@@ -145,18 +153,18 @@ def _run(todo, config, fps: float, workers: int, writer, results: list, t_start:
     return frames_done
 
 
-def _print_summary(results, frames: int, elapsed: float, workers: int, output: Path) -> None:
+def _print_summary(results, frames: int, elapsed: float, workers: int, output: Path, console) -> None:
     ok = [r for r in results if r.status == "ok"]
     if ok:
-        table = Table(title="quality per clip")
-        table.add_column("clip", overflow="fold")
+        table = Table(title="quality per clip", title_justify="left")
+        table.add_column("clip", no_wrap=True)
         table.add_column("frames", justify="right")
         for label in _COLUMNS.values():
             table.add_column(label, justify="right")
         for r in ok:
             q = r.traj.quality
             table.add_row(r.job.name, str(r.source_frames), *(f"{q[k]:.2f}" for k in _COLUMNS))
-        console.print(table)
+        print_table(table, console)
     failed = sum(r.status == "failed" for r in results)
     skipped = sum(r.status == "skipped" for r in results)
     console.print(f"{len(ok)} clip(s) written to {output}, {failed} failed, {skipped} skipped; "
@@ -164,7 +172,7 @@ def _print_summary(results, frames: int, elapsed: float, workers: int, output: P
                   f"{workers} worker(s))")
 
 
-def _write_report(path: Path, results, output: Path, elapsed: float, workers: int) -> None:
+def _report(results, output: Path, elapsed: float, workers: int) -> dict:
     clips = []
     for r in results:
         row = {"name": r.job.name, "file": str(r.job.path), "status": r.status, "source_frames": r.source_frames}
@@ -181,6 +189,4 @@ def _write_report(path: Path, results, output: Path, elapsed: float, workers: in
         for key in ok[0]:
             values = np.array([q[key] for q in ok])
             summary[key] = {"mean": float(values.mean()), "max": float(values.max())}
-    doc = {"output": str(output), "elapsed_s": elapsed, "workers": workers, "summary": summary, "clips": clips}
-    path.write_text(json.dumps(doc, indent=2))
-    console.print(f"report: {path}")
+    return {"output": str(output), "elapsed_s": elapsed, "workers": workers, "summary": summary, "clips": clips}

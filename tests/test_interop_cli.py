@@ -1,4 +1,4 @@
-"""Import from Unitree CSV / GMR pickle / BeyondMimic npz, export to BeyondMimic, inspect-motion CLI."""
+"""Import from Unitree CSV / GMR pickle / motion npz, export for mjlab and BeyondMimic, inspect-motion CLI."""
 
 import json
 import pickle
@@ -9,8 +9,9 @@ from typer.testing import CliRunner
 
 from stubborn.cli.main import app
 from stubborn.motionlib import quat as Q
-from stubborn.motionlib.interop import TrajectoryFileError, read_trajectory
+from stubborn.motionlib.interop import TrajectoryFileError, motion_layouts, read_trajectory
 from stubborn.motionlib.library import MotionLibrary
+from stubborn.motionlib.robot import load_robot_config
 from tests.motion_fixtures import walk_trajectory
 
 runner = CliRunner()
@@ -44,24 +45,132 @@ def test_read_formats_convert_quaternions(sources):
         assert got.fps == 30.0
 
 
-def test_import_export_roundtrip_through_beyondmimic(sources):
-    d, tr = sources
+@pytest.fixture()
+def library(sources):
+    d, _ = sources
     lib_path = d / "lib.h5"
-    r = runner.invoke(app, ["import-motion", str(d / "dance1_subject1.csv"), str(d / "walk_gmr.pkl"), "-o", str(lib_path)])
+    r = runner.invoke(app, ["import-motion", str(d / "dance1_subject1.csv"), str(d / "walk_gmr.pkl"),
+                            "-o", str(lib_path)])
     assert r.exit_code == 0, r.output
-    lib = MotionLibrary.open(lib_path)
+    return lib_path
+
+
+def test_import_two_formats(library):
+    lib = MotionLibrary.open(library)
     assert [c.name for c in lib.clips] == ["dance1_subject1", "walk_gmr"]
-    r = runner.invoke(app, ["export-motion", str(lib_path), "--clip", "walk_gmr", "-o", str(d / "bm.npz")])
+    assert [c.source_format for c in lib.clips] == ["unitree-csv", "gmr-pkl"]
+
+
+@pytest.mark.parametrize("layout", ["mjlab", "beyondmimic"])
+def test_export_in_the_consumers_order_and_back(library, tmp_path, layout):
+    out = tmp_path / f"{layout}.npz"
+    args = ["export-motion", str(library), "--clip", "walk_gmr", "-o", str(out), "--json"]
+    r = runner.invoke(app, args + ([] if layout == "mjlab" else ["--format", layout]))  # mjlab: default
     assert r.exit_code == 0, r.output
-    bm = np.load(d / "bm.npz")
-    for key in ("fps", "joint_pos", "joint_vel", "body_pos_w", "body_quat_w", "body_lin_vel_w", "body_ang_vel_w"):
-        assert key in bm.files
-    assert bm["body_pos_w"].shape[1] == len(lib.body_names) and float(bm["fps"][0]) == 50.0
-    # a BeyondMimic file imports back to the same clip
-    back = read_trajectory(d / "bm.npz")
+    assert json.loads(r.stdout)["format"] == layout
+    lay = motion_layouts()[layout]
+    lib = MotionLibrary.open(library)
     c = lib.clip_fields("walk_gmr")
-    np.testing.assert_allclose(back.joint_pos, c["joint_pos"], atol=1e-6)
-    np.testing.assert_allclose(back.root_pos, c["root_pos"], atol=1e-6)
+    with np.load(out) as f:
+        bm = {k: f[k] for k in f.files}
+    assert float(bm["fps"][0]) == 50.0 and bm["body_pos_w"].shape[1:] == (30, 3)
+    assert list(bm["body_names"]) == list(lay.body_names)
+    for i, name in enumerate(lay.body_names):  # every body axis entry is that body of the library
+        b = lib.body_names.index(name)
+        for key in ("body_pos_w", "body_quat_w", "body_lin_vel_w", "body_ang_vel_w"):
+            np.testing.assert_array_equal(bm[key][:, i], c[key][:, b])
+    for i, name in enumerate(lay.joint_names):
+        np.testing.assert_array_equal(bm["joint_pos"][:, i], c["joint_pos"][:, lib.joint_names.index(name)])
+        np.testing.assert_array_equal(bm["joint_vel"][:, i], c["joint_vel"][:, lib.joint_names.index(name)])
+
+    # Read back: with the names the file carries, and without them (as the consumers' own
+    # converters write files), where the layout is detected; or named by a flag.
+    unnamed = tmp_path / f"{layout}_unnamed.npz"
+    np.savez(unnamed, **{k: v for k, v in bm.items() if not k.endswith("_names")})
+    for path, flag in ((out, None), (unnamed, None), (unnamed, layout)):
+        back = read_trajectory(path, layout=flag)
+        assert back.source_format == f"npz ({layout} layout)"
+        np.testing.assert_allclose(back.joint_pos, c["joint_pos"], atol=1e-6)
+        np.testing.assert_allclose(back.root_pos, c["root_pos"], atol=1e-6)
+        np.testing.assert_allclose(back.root_quat, c["root_quat"], atol=1e-6)
+    other = "beyondmimic" if layout == "mjlab" else "mjlab"
+    with pytest.raises(TrajectoryFileError, match="not the 'beyondmimic' layout|not the 'mjlab' layout"):
+        read_trajectory(out, layout=other)
+    r = runner.invoke(app, ["import-motion", str(unnamed), "-o", str(tmp_path / "back.h5"), "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["clips"][0]["source_format"] == f"npz ({layout} layout)"
+
+
+def test_export_resamples_to_the_requested_rate(library, tmp_path):
+    r = runner.invoke(app, ["export-motion", str(library), "--clip", "walk_gmr", "-o", str(tmp_path / "m.npz"),
+                            "--fps", "25"])
+    assert r.exit_code == 0, r.output
+    lib = MotionLibrary.open(library)
+    with np.load(tmp_path / "m.npz") as f:
+        assert float(f["fps"][0]) == 25.0
+        assert abs(len(f["joint_pos"]) - lib.clip("walk_gmr").length / 2) <= 1
+
+
+def test_unknown_layout_without_names_is_refused(tmp_path):
+    T = 10
+    quat = np.tile([1.0, 0, 0, 0], (T, 30, 1))
+    bad = tmp_path / "bad.npz"
+    rng = np.random.default_rng(0)
+    np.savez(bad, fps=np.array([50.0]), joint_pos=rng.normal(size=(T, 29)), joint_vel=np.zeros((T, 29)),
+             body_pos_w=rng.normal(size=(T, 30, 3)), body_quat_w=quat)
+    with pytest.raises(TrajectoryFileError, match="no known layout reproduces"):
+        read_trajectory(bad)
+    np.savez(bad, fps=np.array([50.0]), joint_pos=np.zeros((T, 29)), body_pos_w=np.zeros((T, 12, 3)),
+             body_quat_w=np.tile([1.0, 0, 0, 0], (T, 12, 1)))
+    with pytest.raises(TrajectoryFileError, match="12 bodies and no body_names"):
+        read_trajectory(bad)
+    r = runner.invoke(app, ["export-motion", str(bad), "--clip", "x", "-o", str(tmp_path / "o.npz"),
+                            "--format", "isaacgym"])
+    assert r.exit_code == 2 and "--format must be one of mjlab, beyondmimic" in r.output
+
+
+def _tree(model):
+    """Our G1 model's tree restricted to bodies with a joint (the fixed-joint links are merged into
+    their parents by both consumers' importers): children of each body, in model order."""
+    keep = [b for b in range(1, model.nbody) if model.body_jntnum[b] > 0]
+    children = {b: [] for b in keep}
+    for b in keep[1:]:
+        p = model.body_parentid[b]
+        while p not in children:  # a jointed body under a fixed link hangs on that link's parent
+            p = model.body_parentid[p]
+        children[p].append(b)
+    return keep[0], children
+
+
+def test_layout_orders_follow_from_the_kinematic_tree():
+    """mjlab's order is MuJoCo's depth-first body order of its G1; BeyondMimic's is Isaac Lab's
+    breadth-first articulation order (children in URDF order). Derive both from our model."""
+    from collections import deque
+
+    from stubborn.motionlib.model import build_mj_model
+
+    model = build_mj_model()
+    root, children = _tree(model)
+    name = lambda b: model.body(b).name  # noqa: E731
+    joint = lambda b: model.joint(model.body_jntadr[b]).name  # noqa: E731
+
+    dfs, stack = [], [root]
+    while stack:
+        b = stack.pop()
+        dfs.append(b)
+        stack.extend(reversed(children[b]))
+    bfs, queue = [], deque([root])
+    while queue:
+        b = queue.popleft()
+        bfs.append(b)
+        queue.extend(children[b])
+    layouts = motion_layouts()
+    for lay, order in ((layouts["mjlab"], dfs), (layouts["beyondmimic"], bfs)):
+        assert list(lay.body_names) == [name(b) for b in order]
+        assert list(lay.joint_names) == [joint(b) for b in order[1:]]  # root: free joint
+        assert set(lay.tracked_bodies) <= set(lay.body_names) and len(lay.tracked_bodies) == 14
+        assert lay.anchor_body in lay.tracked_bodies
+    assert list(layouts["mjlab"].joint_names) == list(load_robot_config().joint_names)  # Unitree's
 
 
 def test_bad_csv_is_refused_and_nothing_written(tmp_path):

@@ -65,8 +65,14 @@ def test_quickstart_retargets_the_bundled_sample(tmp_path):
     lib = MotionLibrary.open(out)
     assert [c.name for c in lib.clips] == ["sample_walk"]
     assert np.isfinite(lib.field("body_pos_w")).all()
-    result = runner.invoke(app, ["retarget", "-o", str(out), "--jobs", "1", "--overwrite"])
+    # Not a terminal: the quality table is one plain line per clip, not wrapped to 80 columns.
+    assert any(line.split()[:2] == ["sample_walk", "120"] for line in result.stdout.splitlines())
+    assert "┃" not in result.stdout
+    # --json: stdout is one JSON document (the per-clip report), the rest goes to stderr.
+    result = runner.invoke(app, ["retarget", "-o", str(out), "--jobs", "1", "--overwrite", "--json"])
     assert result.exit_code == 0
+    doc = json.loads(result.stdout)
+    assert doc["clips"][0]["name"] == "sample_walk" and doc["clips"][0]["status"] == "ok"
 
 
 def test_bad_arguments_exit_2(tmp_path):

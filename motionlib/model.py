@@ -10,8 +10,9 @@ MuJoCo model, as built by :func:`build_mj_spec`:
 - sim dt 0.005 s, implicitfast integrator;
 - sites at the feet soles and hands (`<body>_site`);
 - collision: the URDF's mesh collision geoms are turned into capsules fitted by MuJoCo's compiler
-  (same links, about 2.3x faster than convex hulls); the URDF's foot spheres are kept. Every robot
-  geom collides with the floor, so a fallen robot touches the ground with any link. Robot-robot
+  (same links, much cheaper to collide than convex hulls: benchmarks/physics_speed.py prints
+  both); the URDF's foot spheres are kept. Every robot geom collides with the floor, so a fallen
+  robot touches the ground with any link. Robot-robot
   contacts are off (contype 0), except the explicit pairs listed in `data/g1.toml`
   (`collision.self_pairs`): hands/forearms against torso and thighs, and knee against knee,
   the self-collisions that real human motions produce. The other pairs are

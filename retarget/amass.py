@@ -14,7 +14,7 @@ Frames (all right-handed, metres):
   facing world -y with its left towards +x. ``ROOT_ORIENT_FACING_X`` (= R_C^T, 120 deg about
   (1, 1, 1)) stands it upright facing +x with its left towards +y.
 * Robot-like body frame ("b"): x forward, y left, z up. ``R_C`` maps b axes into c axes:
-  v_c = R_C v_b, i.e. (x, y, z)_b -> (y, z, x)_c. REFERENCE.md's offset table is given in b.
+  v_c = R_C v_b, i.e. (x, y, z)_b -> (y, z, x)_c. ``_OFFSETS_B`` below is given in b.
 
 FK (standard SMPL, as smplx's ``batch_rigid_transform``: the root transform is [R_root | J_pelvis],
 so the body rotates about its pelvis joint and ``trans`` is added afterwards):
@@ -26,7 +26,7 @@ Output orientations: ``joint_quat_w[t, j] = quat(R_j R_C)``, the world orientati
 with robot-like axes (x forward, y left, z up of the body part in the rest pose). In the zero pose with
 ``root_orient = ROOT_ORIENT_FACING_X`` every joint quaternion is the identity. With these,
 ``joint_pos_w[:, j] = joint_pos_w[:, parent] + rotate(joint_quat_w[:, parent], rest_offsets[j])``
-where ``rest_offsets`` are the offsets in b (REFERENCE.md's table values).
+where ``rest_offsets`` are the offsets in b (``_OFFSETS_B`` for the built-in skeleton).
 """
 
 from __future__ import annotations
@@ -54,7 +54,8 @@ R_C = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 ROOT_ORIENT_Z_UP = np.array([np.pi / 2, 0.0, 0.0])
 ROOT_ORIENT_FACING_X = Rotation.from_matrix(R_C.T).as_rotvec()
 
-# Zero-shape offsets from the parent joint (metres) in the robot-like frame b, REFERENCE.md section 4.
+# Zero-shape offsets from the parent joint (metres) in the robot-like frame b: SMPL's mean-shape
+# skeleton, approximately (docs/REFERENCES.md, AMASS).
 _OFFSETS_B = np.array([
     [0.0, 0.0, 0.0],            # Pelvis (root: no parent)
     [-0.0068, 0.0695, -0.0914],  # L_Hip

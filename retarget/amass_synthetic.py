@@ -1,7 +1,7 @@
 """Synthetic AMASS npz files in the real SMPL+H and SMPL-X stage-II layouts, and a procedural walk.
 
 For tests and benchmarks: no AMASS data ships with the project. The writers store exactly the keys,
-shapes and dtypes of the real files (REFERENCE.md section 4) and do not validate their input, so that
+shapes and dtypes of the real files (docs/REFERENCES.md, AMASS) and do not validate their input, so that
 tests can also write broken files. Hands, jaw, eyes and DMPLs are zero.
 """
 

@@ -4,7 +4,7 @@ The reader accepts any joint hierarchy, any per-joint channel order, End Sites, 
 and CRLF line endings. Every problem with a file raises ``MotionFileError`` naming the file,
 the line and (for MOTION data) the frame; frames are counted from 0, lines from 1.
 
-Conventions (as in LAFAN1, see REFERENCE.md section 3):
+Conventions (as in LAFAN1, see docs/REFERENCES.md):
 - a joint's local rotation is the product of its rotation channels in channel order
   (intrinsic), e.g. ``Zrotation Yrotation Xrotation`` gives R = Rz(a) Ry(b) Rx(c), degrees;
 - position channels replace the matching component of the joint's OFFSET (the root's

@@ -29,7 +29,7 @@ ROOT_CHANNELS = ("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation"
 JOINT_CHANNELS = ("Zrotation", "Yrotation", "Xrotation")
 
 # (name, parent, OFFSET in the parent's frame, cm). Hips/spine frames: X up, Y forward, Z left.
-# Bone lengths as in LAFAN1 (REFERENCE.md section 3); the Hips OFFSET is set per clip.
+# Bone lengths as in LAFAN1's files (docs/REFERENCES.md, LAFAN1); the Hips OFFSET is set per clip.
 _SKELETON = (
     ("Hips", None, (0.0, 0.0, 0.0)),
     ("LeftUpLeg", "Hips", (0.10, 1.86, 10.55)),

@@ -185,7 +185,7 @@ def test_motion_fields_name_and_skeleton(tmp_path):
     assert m.joint_names == SMPL_JOINT_NAMES and m.parents.tolist() == SMPL_PARENTS.tolist()
     assert m.meta["gender"] == "female"
     np.testing.assert_allclose(m.meta["betas"], np.arange(16) / 10)
-    np.testing.assert_allclose(m.rest_offsets[J["L_Knee"]], [-0.0045, 0.0343, -0.3752])  # REFERENCE.md table
+    np.testing.assert_allclose(m.rest_offsets[J["L_Knee"]], [-0.0045, 0.0343, -0.3752])  # SMPL mean shape
 
 
 def test_fps_from_both_spellings(tmp_path):

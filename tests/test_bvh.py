@@ -355,7 +355,7 @@ def test_walk_shape_and_skeleton(walk_fk):
     assert walk.joint_names == list(LAFAN1_JOINT_NAMES) and walk.motion.shape == (120, 69)
     assert walk.channels[0] == ("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation")
     assert all(c == ("Zrotation", "Yrotation", "Xrotation") for c in walk.channels[1:])
-    # Example LAFAN1 bone lengths, REFERENCE.md section 3.
+    # LAFAN1's bone lengths (docs/REFERENCES.md, LAFAN1).
     expected = {"LeftLeg": 43.5, "LeftFoot": 42.37, "LeftToe": 17.3, "LeftForeArm": 33.0, "LeftHand": 25.2}
     lengths = {name: np.linalg.norm(walk.offsets[_joint(walk, name)]) for name in expected}
     assert lengths == pytest.approx(expected)

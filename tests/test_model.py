@@ -44,7 +44,7 @@ def test_model_structure(model):
         assert -act.biasprm[2] == pytest.approx(cfg.kd[i])
         assert act.forcerange[1] == pytest.approx(cfg.effort_limit[i])
         assert model.dof_armature[model.joint(name).dofadr[0]] == pytest.approx(cfg.armature[i])
-    assert 33.0 < sum(model.body_mass) < 33.7  # REFERENCE.md: 33.341 kg
+    assert 33.0 < sum(model.body_mass) < 33.7  # the URDF's total: 33.341 kg
     for site in ("left_ankle_roll_link_site", "right_ankle_roll_link_site", "left_rubber_hand_site"):
         assert model.site(site).id >= 0
 

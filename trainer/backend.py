@@ -8,27 +8,27 @@ State layout (MuJoCo's, also MuJoCo Warp's), J = robot joints in ``RobotConfig.j
     qpos (N, 7 + J) = [root_pos_w (3) m, root_quat_w (4) wxyz, joint_pos (J) rad]
     qvel (N, 6 + J) = [root_lin_vel_w (3) m/s, root_ang_vel_b (3) rad/s (root body frame), joint_vel (J) rad/s]
 
-:class:`MujocoCpuBackend`, measured on this machine (see ``benchmarks/env_speed.py``):
+:class:`MujocoCpuBackend` (its throughput: ``benchmarks/env_speed.py``; figures in the README):
 
 - One ``mujoco.rollout.Rollout`` thread pool steps all envs' states for ``decimation`` substeps per
   call, with per-substep controls (position targets), so action delay is a control array, not a loop.
 - One MjModel per env carries that env's randomized parameters (rollout takes a list of models).
   The training model has no visual geoms, meshes or textures: the URDF's collision meshes are
   replaced by the capsules MuJoCo's compiler fits to them (what :func:`build_mj_spec` asks for),
-  written out as plain capsules. That takes a model copy from 52 MB (the meshes) to about 80 KB
-  with bit-identical dynamics, so thousands of per-env copies fit in memory.
+  written out as plain capsules. That shrinks a model copy from tens of MB (the meshes) to tens of
+  KB with bit-identical dynamics, so thousands of per-env copies fit in memory.
 - Floor contact forces per body come from MuJoCo ``contact`` sensors (reduce = netforce) in the
   rollout's sensordata: no Python loop over envs or contacts.
 - Body poses and velocities: MuJoCo computes sensors inside ``mj_step`` *before* integrating, so the
   rollout's sensordata lags the returned state by one substep. Instead, a second rollout of one
   step on a kinematics-only copy of the model (timestep 0, constraints, contacts, actuation and
   gravity disabled: the state is left unchanged) evaluates frame sensors at the exact new state.
-  It costs about 7% of the 4-substep physics and runs on the same threads; a torch port of the
-  tree FK measured 2.8 ms for 256 envs (about 13%) and would run on one core.
+  It costs a small fraction of the 4-substep physics and runs on the same threads; a torch port
+  of the tree FK cost about twice as much and would run on one core.
 - The first substep of every control step starts MuJoCo's solver without a warm start (rollout
   zeroes ``qacc_warmstart`` and cannot return it); the solver converges within its iterations anyway.
-- Domain randomization writes the per-env model arrays at reset and calls ``mj_setConst`` (about
-  0.1 ms per reset env): the only per-env Python work, and only on resets.
+- Domain randomization writes the per-env model arrays at reset and calls ``mj_setConst``: the
+  only per-env Python work, and only on resets.
 """
 
 from __future__ import annotations

@@ -33,7 +33,8 @@ critic (160 + 3B + 6B + 3 + C = 319), no noise: the actor terms, then
     base_lin_vel       3   root linear velocity, root frame, m/s
     contacts           C   1 where the body's floor contact force exceeds 1 N, else 0
 
-Actions: joint position targets = default pose + action_scale * action (REFERENCE.md section 2),
+Actions: joint position targets = default pose + action_scale * action (BeyondMimic's action
+model, docs/REFERENCES.md),
 held for the 4 substeps of a policy step after the randomized action delay.
 
 Domain randomization (paper Table: domain randomization), drawn per env at every reset, mapped to

@@ -464,7 +464,7 @@ class Evaluator:
 def _single_threaded_torch():
     """Torch on one thread while the physics pool has the cores: the rollout's tensors are a few
     hundred rows, too small to gain from intra-op threads, and OpenMP's barriers against busy cores
-    made a (3, 160) x (160, 32) matmul take 8 ms instead of 14 us on the 2-core machine."""
+    made such small matmuls hundreds of times slower on a 2-core machine."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:

@@ -17,8 +17,9 @@ Gaps in the table and the choices made here:
   whose five tracking terms the table lists by the same names. Read as a sum over the 29 joints,
   the table's scales would leave those terms dead: at 1 rad/s RMS joint-velocity error (good
   tracking of mocap) exp(-29/5) = 0.003, and at the 0.2 rad RMS joint error of an untrained policy
-  exp(-1.16/0.1) ~ 1e-5, so an early policy would get no tracking signal at all (measured: 0.5% of
-  the joint terms' weight in a 20-minute run). ``joint_error="sum"`` keeps that literal reading.
+  exp(-1.16/0.1) ~ 1e-5, so an early policy would get no tracking signal at all (in a 20-minute
+  run the joint terms earned almost none of their weight). ``joint_error="sum"`` keeps that
+  literal reading.
   The action rate is a sum over joints either way (IsaacLab's ``action_rate_l2``).
 - ``||.||^2`` over many bodies: the mean over bodies of the per-body squared error norm, as in
   BeyondMimic, the paper's closest baseline, whose body terms have this form. A sum over B bodies

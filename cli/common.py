@@ -73,7 +73,9 @@ def print_table(table: Table, out: Console | None = None) -> None:
     if out.is_terminal:
         out.print(table)
         return
+    # Title and caption on their own lines: rich would wrap them to the table's width.
     title, table.title = table.title, None
+    caption, table.caption = table.caption, None
     table.box = None
     table.show_edge = False
     table.pad_edge = False
@@ -87,5 +89,7 @@ def print_table(table: Table, out: Console | None = None) -> None:
     lines = [line.rstrip() for line in cap.get().splitlines()]
     if title:
         lines.insert(0, str(title))
+    if caption:
+        lines.append(str(caption))
     out.file.write("\n".join(lines) + "\n")
     out.file.flush()

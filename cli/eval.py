@@ -10,7 +10,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from stubborn.cli.common import console, user_errors
+from stubborn.cli.common import console, print_table, user_errors
 
 _CHECKPOINT = typer.Argument(..., help="Checkpoint written by `stubborn train` (model_N.pt)")
 _MOTIONS = typer.Option(None, "--motions", help="Motion library (.h5); default the one the policy was trained on")
@@ -100,7 +100,7 @@ def print_report(report) -> None:
                 rec = c.recovery_steps
                 row.append("n/a" if rec is None else "[red]no[/]" if rec[k] is None else str(rec[k]))
         table.add_row(*row)
-    console.print(table)
+    print_table(table)
     o = report.overall()
     console.print(
         f"overall ({o['clips']} {'trials' if multi else 'clips'}, mean ± std over clips): "

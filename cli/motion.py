@@ -92,7 +92,7 @@ def import_motion(
     paths: list[Path] = typer.Argument(..., help="Unitree CSV, GMR .pkl or motion .npz files"),
     output: Path = typer.Option(..., "-o", "--output", help="Library to write (.h5)"),
     fmt: Optional[str] = typer.Option(
-        None, "--format", help="unitree-csv | gmr-pkl | beyondmimic-npz (default: by extension)"),
+        None, "--format", help="unitree-csv | gmr-pkl | motion-npz (default: by extension)"),
     layout: Optional[str] = typer.Option(
         None, "--layout",
         help="Body/joint layout of .npz files without body_names: mjlab | beyondmimic | stubborn "

@@ -32,13 +32,20 @@ from stubborn.motionlib.library import LibraryError, MotionLibrary
 from stubborn.motionlib.robot import data_path, load_robot_config
 from stubborn.motionlib.trajectory import RobotTrajectory, resample
 
-FORMATS = ("unitree-csv", "gmr-pkl", "beyondmimic-npz")
+FORMATS = ("unitree-csv", "gmr-pkl", "motion-npz")  # motion-npz: mjlab or BeyondMimic layout
 EXPORT_LAYOUTS = ("mjlab", "beyondmimic")
 DEFAULT_EXPORT_LAYOUT = "mjlab"
 # Files from older Stubborn versions hold all bodies of our model, in our (MuJoCo) order.
 STUBBORN_LAYOUT = "stubborn"
-_NPZ_KEYS = ("fps", "joint_pos", "joint_vel", "body_pos_w", "body_quat_w", "body_lin_vel_w",
-             "body_ang_vel_w")
+_NPZ_KEYS = (
+    "fps",
+    "joint_pos",
+    "joint_vel",
+    "body_pos_w",
+    "body_quat_w",
+    "body_lin_vel_w",
+    "body_ang_vel_w",
+)
 # A layout guessed from the geometry must reproduce the file's body positions this closely.
 _DETECT_TOL_M = 1e-3
 
@@ -70,29 +77,46 @@ def motion_layouts() -> dict[str, MotionLayout]:
     with open(data_path("motion_formats.toml"), "rb") as f:
         raw = tomllib.load(f)
     layouts = {
-        name: MotionLayout(name, d["description"], float(d["fps"]), d["anchor_body"],
-                           tuple(d["body_names"]), tuple(d["joint_names"]),
-                           tuple(d["tracked_bodies"]))
+        name: MotionLayout(
+            name,
+            d["description"],
+            float(d["fps"]),
+            d["anchor_body"],
+            tuple(d["body_names"]),
+            tuple(d["joint_names"]),
+            tuple(d["tracked_bodies"]),
+        )
         for name, d in raw.items()
     }
     from stubborn.motionlib.model import body_names, build_mj_model
 
     cfg = load_robot_config()
     layouts[STUBBORN_LAYOUT] = MotionLayout(
-        STUBBORN_LAYOUT, "Stubborn's library order: every body of its G1 model, Unitree joint order",
-        50.0, cfg.anchor_body, tuple(body_names(build_mj_model())), tuple(cfg.joint_names),
-        layouts[DEFAULT_EXPORT_LAYOUT].tracked_bodies)
+        STUBBORN_LAYOUT,
+        "Stubborn's library order: every body of its G1 model, Unitree joint order",
+        50.0,
+        cfg.anchor_body,
+        tuple(body_names(build_mj_model())),
+        tuple(cfg.joint_names),
+        layouts[DEFAULT_EXPORT_LAYOUT].tracked_bodies,
+    )
     return layouts
 
 
 def detect_format(path: Path) -> str:
     ext = path.suffix.lower()
-    return {".csv": "unitree-csv", ".pkl": "gmr-pkl", ".pickle": "gmr-pkl",
-            ".npz": "beyondmimic-npz"}.get(ext, "")
+    return {
+        ".csv": "unitree-csv",
+        ".pkl": "gmr-pkl",
+        ".pickle": "gmr-pkl",
+        ".npz": "motion-npz",
+    }.get(ext, "")
 
 
 def read_trajectory(
-    path: str | os.PathLike, fmt: str | None = None, fps: float | None = None,
+    path: str | os.PathLike,
+    fmt: str | None = None,
+    fps: float | None = None,
     layout: str | None = None,
 ) -> RobotTrajectory:
     """Read one robot trajectory file. `fps` overrides the file's rate (CSV files have none: 30 Hz).
@@ -105,10 +129,12 @@ def read_trajectory(
     fmt = fmt or detect_format(path)
     if fmt not in FORMATS:
         raise TrajectoryFileError(
-            path, f"unknown format {fmt or path.suffix!r}; use one of {', '.join(FORMATS)}")
+            path, f"unknown format {fmt or path.suffix!r}; use one of {', '.join(FORMATS)}"
+        )
     if layout is not None and layout not in motion_layouts():
         raise TrajectoryFileError(
-            path, f"unknown layout {layout!r}; use one of {', '.join(motion_layouts())}")
+            path, f"unknown layout {layout!r}; use one of {', '.join(motion_layouts())}"
+        )
     J = load_robot_config().num_joints
     if fmt == "unitree-csv":
         traj = _read_unitree_csv(path, J, fps or 30.0)
@@ -132,10 +158,20 @@ def _read_unitree_csv(path: Path, J: int, fps: float) -> RobotTrajectory:
     if rows.size == 0:
         raise TrajectoryFileError(path, "no frames")
     if rows.shape[1] != width:
-        raise TrajectoryFileError(path, f"{rows.shape[1]} columns per row, expected {width} "
-                                  f"(root xyz, root quaternion xyzw, {J} joints)")
-    return RobotTrajectory(path.stem, fps, rows[:, :3], Q.xyzw_to_wxyz(rows[:, 3:7]), rows[:, 7:],
-                           source_file=str(path), source_format="unitree-csv")
+        raise TrajectoryFileError(
+            path,
+            f"{rows.shape[1]} columns per row, expected {width} "
+            f"(root xyz, root quaternion xyzw, {J} joints)",
+        )
+    return RobotTrajectory(
+        path.stem,
+        fps,
+        rows[:, :3],
+        Q.xyzw_to_wxyz(rows[:, 3:7]),
+        rows[:, 7:],
+        source_file=str(path),
+        source_format="unitree-csv",
+    )
 
 
 def _read_gmr(path: Path, J: int, fps: float | None) -> RobotTrajectory:
@@ -144,22 +180,30 @@ def _read_gmr(path: Path, J: int, fps: float | None) -> RobotTrajectory:
             d = pickle.load(f)
     except Exception as exc:  # pickle raises many types for a non-pickle file
         raise TrajectoryFileError(
-            path, f"not a readable pickle ({type(exc).__name__}: {exc})") from None
+            path, f"not a readable pickle ({type(exc).__name__}: {exc})"
+        ) from None
     if not isinstance(d, dict):
         raise TrajectoryFileError(path, f"expected a dict, found {type(d).__name__}")
     missing = [k for k in ("root_pos", "root_rot", "dof_pos") if k not in d]
     if missing:
         raise TrajectoryFileError(
-            path, f"missing keys {missing} (GMR output has root_pos, root_rot, dof_pos, fps)")
+            path, f"missing keys {missing} (GMR output has root_pos, root_rot, dof_pos, fps)"
+        )
     rate = fps or float(d.get("fps", 0) or 0)
     if rate <= 0:
         raise TrajectoryFileError(path, "no frame rate in the file; pass --fps")
     dof = np.asarray(d["dof_pos"], dtype=np.float64)
     if dof.ndim != 2 or dof.shape[1] != J:
         raise TrajectoryFileError(path, f"dof_pos has shape {dof.shape}, expected (T, {J})")
-    return RobotTrajectory(path.stem, rate, np.asarray(d["root_pos"], np.float64),
-                           Q.xyzw_to_wxyz(np.asarray(d["root_rot"], np.float64)), dof,
-                           source_file=str(path), source_format="gmr-pkl")
+    return RobotTrajectory(
+        path.stem,
+        rate,
+        np.asarray(d["root_pos"], np.float64),
+        Q.xyzw_to_wxyz(np.asarray(d["root_rot"], np.float64)),
+        dof,
+        source_file=str(path),
+        source_format="gmr-pkl",
+    )
 
 
 def _read_npz(path: Path, fps: float | None, layout: str | None) -> RobotTrajectory:
@@ -169,23 +213,32 @@ def _read_npz(path: Path, fps: float | None, layout: str | None) -> RobotTraject
         raise TrajectoryFileError(path, f"not an npz file ({exc})") from None
     missing = [k for k in ("fps", "joint_pos", "body_pos_w", "body_quat_w") if k not in d]
     if missing:
-        raise TrajectoryFileError(path, f"missing keys {missing} (a motion npz has "
-                                  "fps, joint_pos, body_pos_w, body_quat_w, ...)")
+        raise TrajectoryFileError(
+            path,
+            f"missing keys {missing} (a motion npz has "
+            "fps, joint_pos, body_pos_w, body_quat_w, ...)",
+        )
     joint_pos = d["joint_pos"].astype(np.float64)  # (T, J) rad, file order
     body_pos = d["body_pos_w"].astype(np.float64)  # (T, B, 3) m, file order
     body_quat = d["body_quat_w"].astype(np.float64)  # (T, B, 4) wxyz, file order
     if joint_pos.ndim != 2 or body_pos.ndim != 3 or body_quat.shape[:2] != body_pos.shape[:2]:
-        raise TrajectoryFileError(path, f"joint_pos {joint_pos.shape}, body_pos_w {body_pos.shape}"
-                                  f", body_quat_w {body_quat.shape}: expected (T, J), (T, B, 3), "
-                                  "(T, B, 4)")
+        raise TrajectoryFileError(
+            path,
+            f"joint_pos {joint_pos.shape}, body_pos_w {body_pos.shape}"
+            f", body_quat_w {body_quat.shape}: expected (T, J), (T, B, 3), "
+            "(T, B, 4)",
+        )
     if "body_names" in d and "joint_names" in d:
         bodies, joints = [str(n) for n in d["body_names"]], [str(n) for n in d["joint_names"]]
         name = "named"
         if layout is not None:
             want = motion_layouts()[layout]
             if (tuple(bodies), tuple(joints)) != (want.body_names, want.joint_names):
-                raise TrajectoryFileError(path, f"its body_names/joint_names are not the "
-                                          f"{layout!r} layout; leave out the layout to use them")
+                raise TrajectoryFileError(
+                    path,
+                    f"its body_names/joint_names are not the "
+                    f"{layout!r} layout; leave out the layout to use them",
+                )
             name = layout
         else:
             name = _layout_named(bodies, joints) or name
@@ -194,20 +247,30 @@ def _read_npz(path: Path, fps: float | None, layout: str | None) -> RobotTraject
         bodies = list(motion_layouts()[name].body_names)
         joints = list(motion_layouts()[name].joint_names)
     if body_pos.shape[1] != len(bodies) or joint_pos.shape[1] != len(joints):
-        raise TrajectoryFileError(path, f"{body_pos.shape[1]} bodies and {joint_pos.shape[1]} "
-                                  f"joints, but the {name!r} layout has {len(bodies)} and "
-                                  f"{len(joints)}")
+        raise TrajectoryFileError(
+            path,
+            f"{body_pos.shape[1]} bodies and {joint_pos.shape[1]} "
+            f"joints, but the {name!r} layout has {len(bodies)} and "
+            f"{len(joints)}",
+        )
     cfg = load_robot_config()
     lost = [n for n in cfg.joint_names if n not in joints]
     if lost or cfg.root_body not in bodies:
-        raise TrajectoryFileError(path, f"the file lacks {lost or [cfg.root_body]}, which the G1 "
-                                  "needs")
+        raise TrajectoryFileError(
+            path, f"the file lacks {lost or [cfg.root_body]}, which the G1 needs"
+        )
     cols = [joints.index(n) for n in cfg.joint_names]
     root = bodies.index(cfg.root_body)
     rate = fps or float(np.asarray(d["fps"]).reshape(-1)[0])
-    return RobotTrajectory(path.stem, rate, body_pos[:, root], body_quat[:, root],
-                           joint_pos[:, cols], source_file=str(path),
-                           source_format=f"npz ({name} layout)")
+    return RobotTrajectory(
+        path.stem,
+        rate,
+        body_pos[:, root],
+        body_quat[:, root],
+        joint_pos[:, cols],
+        source_file=str(path),
+        source_format=f"npz ({name} layout)",
+    )
 
 
 def _layout_named(bodies: list[str], joints: list[str]) -> str | None:
@@ -217,31 +280,38 @@ def _layout_named(bodies: list[str], joints: list[str]) -> str | None:
     return None
 
 
-def _detect_layout(path: Path, joint_pos: np.ndarray, body_pos: np.ndarray,
-                   body_quat: np.ndarray) -> str:
+def _detect_layout(
+    path: Path, joint_pos: np.ndarray, body_pos: np.ndarray, body_quat: np.ndarray
+) -> str:
     """The layout of an npz without names: by body count, then by which joint order's forward
     kinematics reproduces the file's body positions (mjlab's and BeyondMimic's both have 30)."""
     B, J = body_pos.shape[1], joint_pos.shape[1]
     layouts = motion_layouts()
-    candidates = [n for n, lay in layouts.items()
-                  if len(lay.body_names) == B and len(lay.joint_names) == J]
+    candidates = [
+        n for n, lay in layouts.items() if len(lay.body_names) == B and len(lay.joint_names) == J
+    ]
     if not candidates:
         known = ", ".join(f"{n} ({len(x.body_names)})" for n, x in layouts.items())
-        raise TrajectoryFileError(path, f"{B} bodies and no body_names: not a layout Stubborn "
-                                  f"knows ({known})")
+        raise TrajectoryFileError(
+            path, f"{B} bodies and no body_names: not a layout Stubborn knows ({known})"
+        )
     if len(candidates) == 1:
         return candidates[0]
     errors = {n: _fk_error(layouts[n], joint_pos, body_pos, body_quat) for n in candidates}
     best = min(errors, key=errors.get)
     if errors[best] > _DETECT_TOL_M:
         tried = ", ".join(f"{n} {e * 1000:.1f} mm" for n, e in errors.items())
-        raise TrajectoryFileError(path, f"no known layout reproduces its body positions "
-                                  f"(worst body error: {tried}); pass the layout explicitly")
+        raise TrajectoryFileError(
+            path,
+            f"no known layout reproduces its body positions "
+            f"(worst body error: {tried}); pass the layout explicitly",
+        )
     return best
 
 
-def _fk_error(layout: MotionLayout, joint_pos: np.ndarray, body_pos: np.ndarray,
-              body_quat: np.ndarray) -> float:
+def _fk_error(
+    layout: MotionLayout, joint_pos: np.ndarray, body_pos: np.ndarray, body_quat: np.ndarray
+) -> float:
     """Worst body position error (m) of our FK on a few frames, reading the file as `layout`."""
     from stubborn.motionlib.model import BatchedFK, build_mj_model
 
@@ -258,7 +328,10 @@ def _fk_error(layout: MotionLayout, joint_pos: np.ndarray, body_pos: np.ndarray,
 
 
 def export_motion(
-    lib: MotionLibrary, clip: str, out: str | os.PathLike, layout: str = DEFAULT_EXPORT_LAYOUT,
+    lib: MotionLibrary,
+    clip: str,
+    out: str | os.PathLike,
+    layout: str = DEFAULT_EXPORT_LAYOUT,
     fps: float | None = None,
 ) -> Path:
     """Write one clip of a library as a motion npz in a consumer's layout (`EXPORT_LAYOUTS`).
@@ -271,7 +344,9 @@ def export_motion(
     from stubborn.motionlib.trajectory import library_frames
 
     if layout not in EXPORT_LAYOUTS:
-        raise ValueError(f"unknown export format {layout!r}; use one of {', '.join(EXPORT_LAYOUTS)}")
+        raise ValueError(
+            f"unknown export format {layout!r}; use one of {', '.join(EXPORT_LAYOUTS)}"
+        )
     lay = motion_layouts()[layout]
     fps = fps or lay.fps
     if not fps > 0:
@@ -285,8 +360,13 @@ def export_motion(
     f = {k: v.cpu().numpy() if hasattr(v, "cpu") else np.asarray(v) for k, v in f.items()}
     names = list(lib.body_names)  # the body axis of f
     if abs(lib.fps - fps) > 1e-9:
-        traj = RobotTrajectory(info.name, lib.fps, f["root_pos"].astype(np.float64),
-                               f["root_quat"].astype(np.float64), f["joint_pos"].astype(np.float64))
+        traj = RobotTrajectory(
+            info.name,
+            lib.fps,
+            f["root_pos"].astype(np.float64),
+            f["root_quat"].astype(np.float64),
+            f["joint_pos"].astype(np.float64),
+        )
         fk = BatchedFK(build_mj_model())
         f = library_frames(resample(traj, fps), fps, fk)
         names = list(fk.body_names)
@@ -320,6 +400,15 @@ def _umask() -> int:
     return mask
 
 
-__all__ = ["DEFAULT_EXPORT_LAYOUT", "EXPORT_LAYOUTS", "FORMATS", "LibraryError", "MotionLayout",
-           "TrajectoryFileError", "detect_format", "export_motion", "motion_layouts",
-           "read_trajectory"]
+__all__ = [
+    "DEFAULT_EXPORT_LAYOUT",
+    "EXPORT_LAYOUTS",
+    "FORMATS",
+    "LibraryError",
+    "MotionLayout",
+    "TrajectoryFileError",
+    "detect_format",
+    "export_motion",
+    "motion_layouts",
+    "read_trajectory",
+]

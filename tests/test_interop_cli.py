@@ -151,8 +151,12 @@ def test_layout_orders_follow_from_the_kinematic_tree():
 
     model = build_mj_model()
     root, children = _tree(model)
-    name = lambda b: model.body(b).name  # noqa: E731
-    joint = lambda b: model.joint(model.body_jntadr[b]).name  # noqa: E731
+
+    def name(b):
+        return model.body(b).name
+
+    def joint(b):
+        return model.joint(model.body_jntadr[b]).name
 
     dfs, stack = [], [root]
     while stack:

@@ -33,14 +33,20 @@ def _mjlab_available() -> bool:
     return probe.returncode == 0
 
 
-pytestmark = pytest.mark.skipif(not _mjlab_available(),
-                                reason="set STUBBORN_MJLAB_PYTHON to a Python with mjlab installed")
+pytestmark = pytest.mark.skipif(
+    not _mjlab_available(), reason="set STUBBORN_MJLAB_PYTHON to a Python with mjlab installed"
+)
 
 
 def _read_with_mjlab(motion: Path, out: Path) -> dict:
     script = Path(__file__).with_name("mjlab_side.py")
-    run = subprocess.run([MJLAB_PYTHON, str(script), str(motion), str(out)], capture_output=True,
-                         text=True, cwd=out.parent, timeout=600)
+    run = subprocess.run(
+        [MJLAB_PYTHON, str(script), str(motion), str(out)],
+        capture_output=True,
+        text=True,
+        cwd=out.parent,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stderr[-3000:]
     with np.load(out) as d:
         return {k: d[k] for k in d.files}
@@ -61,16 +67,20 @@ def test_mjlab_motion_loader_reads_every_tracked_body(tmp_path):
     for lib_path, clip in _libraries(tmp_path):
         lib = MotionLibrary.open(lib_path)
         ours = lib.clip_fields(clip)
-        got = _read_with_mjlab(export_motion(lib, clip, tmp_path / f"{clip}.npz", "mjlab"),
-                               tmp_path / f"{clip}_mjlab.npz")
+        got = _read_with_mjlab(
+            export_motion(lib, clip, tmp_path / f"{clip}.npz", "mjlab"),
+            tmp_path / f"{clip}_mjlab.npz",
+        )
         names = [str(n) for n in got["body_names"]]
         assert names == list(motion_layouts()["mjlab"].tracked_bodies)
         cols = [lib.body_names.index(n) for n in names]
         pos_err = np.abs(got["body_pos_w"] - ours["body_pos_w"][:, cols]).max(axis=(0, 2))
         quat_err = np.abs(got["body_quat_w"] - ours["body_quat_w"][:, cols]).max(axis=(0, 2))
         fk_err = np.linalg.norm(got["fk_pos_w"] - got["body_pos_w"], axis=-1).max(axis=0)
-        print(f"\n{lib_path.name}:{clip}, {len(ours['joint_pos'])} frames: max |error| per tracked "
-              "body, mjlab's MotionLoader vs the library (m), and mjlab's own G1 FK vs the file (m)")
+        print(
+            f"\n{lib_path.name}:{clip}, {len(ours['joint_pos'])} frames: max |error| per tracked "
+            "body, mjlab's MotionLoader vs the library (m), and mjlab's own G1 FK vs the file (m)"
+        )
         for n, e, q, k in zip(names, pos_err, quat_err, fk_err):
             print(f"  {n:26s} pos {e:.2e}  quat {q:.2e}  mjlab-fk {k:.2e}")
         assert (pos_err < TOL_M).all() and (quat_err < TOL_M).all()
@@ -86,8 +96,9 @@ def test_beyondmimic_layout_is_not_what_mjlab_reads(tmp_path):
     """Negative control: the same check fails for the other consumer's layout."""
     lib_path, clip = _libraries(tmp_path)[0]
     lib = MotionLibrary.open(lib_path)
-    got = _read_with_mjlab(export_motion(lib, clip, tmp_path / "bm.npz", "beyondmimic"),
-                           tmp_path / "bm_mjlab.npz")
+    got = _read_with_mjlab(
+        export_motion(lib, clip, tmp_path / "bm.npz", "beyondmimic"), tmp_path / "bm_mjlab.npz"
+    )
     cols = [lib.body_names.index(str(n)) for n in got["body_names"]]
     err = np.abs(got["body_pos_w"] - lib.clip_fields(clip)["body_pos_w"][:, cols]).max()
     assert err > 0.05

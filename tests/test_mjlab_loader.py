@@ -8,7 +8,9 @@ STUBBORN_MJLAB_PYTHON, and is skipped without it. Set-up (any folder outside the
         && mjlab-venv/bin/pip install mjlab==1.6.0 -c <(echo torch==2.13.0)
     STUBBORN_MJLAB_PYTHON=$PWD/mjlab-venv/bin/python python -m pytest tests/test_mjlab_loader.py -s
 
-STUBBORN_MJLAB_LIBRARY=LIB.h5 (optional) checks the first clip of that library as well.
+(The constraint keeps the CPU torch: without it pip resolves one of mjlab's dependencies to a newer
+torch and downloads a CUDA build.) STUBBORN_MJLAB_LIBRARY=LIB.h5 (optional) checks the first clip
+of that library as well.
 """
 
 import os

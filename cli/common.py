@@ -19,6 +19,7 @@ import sys
 import typer
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
 console = Console(soft_wrap=True)
 err_console = Console(stderr=True, soft_wrap=True)
@@ -88,8 +89,13 @@ def print_table(table: Table, out: Console | None = None) -> None:
         wide.print(table)
     lines = [line.rstrip() for line in cap.get().splitlines()]
     if title:
-        lines.insert(0, str(title))
+        lines.insert(0, _plain(title))
     if caption:
-        lines.append(str(caption))
+        lines.append(_plain(caption))
     out.file.write("\n".join(lines) + "\n")
     out.file.flush()
+
+
+def _plain(text) -> str:
+    """A title or caption (markup string or rich Text) without its styles."""
+    return text.plain if isinstance(text, Text) else Text.from_markup(str(text)).plain

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import json
 import tomllib
 from dataclasses import dataclass
 from importlib import metadata, resources
@@ -87,10 +88,15 @@ class RobotConfig:
 
     @functools.cached_property
     def fingerprint(self) -> str:
-        """sha256 over the URDF bytes and this configuration: identifies the robot in every library."""
+        """sha256 over the URDF bytes and this configuration: identifies the robot in every library.
+
+        The configuration is hashed as parsed values (canonical JSON), so editing a comment in the
+        TOML file does not orphan the libraries and checkpoints made with it.
+        """
         h = hashlib.sha256()
         h.update(self.urdf_path.read_bytes())
-        h.update(self.config_bytes)
+        parsed = tomllib.loads(self.config_bytes.decode())
+        h.update(json.dumps(parsed, sort_keys=True, separators=(",", ":")).encode())
         return h.hexdigest()[:16]
 
 

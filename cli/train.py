@@ -33,9 +33,13 @@ def train(
     no_domain_rand: bool = typer.Option(False, "--no-domain-rand", help="Nominal physics, no action delay"),
     no_push: bool = typer.Option(False, "--no-push", help="No random pushes"),
     seed: Optional[int] = typer.Option(None, "--seed", help="Random seed (default 1)"),
-    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (policy and env tensors; "
-                                         "physics runs on the CPU) (default cpu)"),
-    threads: Optional[int] = typer.Option(None, "--threads", help="Physics threads (default 2)"),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:K: policy, env "
+                                         "tensors and, with the warp backend, physics (default cpu)"),
+    backend: Optional[str] = typer.Option(None, "--backend", help="Physics: cpu (MuJoCo), warp "
+                                          "(MuJoCo Warp, needs the gpu extra) or auto (warp on a CUDA "
+                                          "device, cpu otherwise) (default auto)"),
+    threads: Optional[int] = typer.Option(None, "--threads", help="Physics threads of the cpu backend "
+                                          "(default: the cores this process may use)"),
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop (with a checkpoint) "
                                                 "after this many minutes of this invocation"),
     save_interval: Optional[int] = typer.Option(None, "--save-interval", help="Iterations between "
@@ -44,6 +48,7 @@ def train(
                                         "--set env.termination.p_term=0.01 (repeatable; see config.yaml)"),
 ) -> None:
     """Train a tracking policy with probabilistic termination and adaptive sampling (rsl-rl PPO)."""
+    from stubborn.trainer.backend import resolve_backend
     from stubborn.trainer.config import TrainCfg, apply_overrides
     from stubborn.trainer.train import config_from_checkpoint, train as run_training
 
@@ -54,6 +59,8 @@ def train(
         cfg.run_dir = str(resume.parent)
     if device not in (None, "cpu") and not device.startswith("cuda"):
         raise ValueError(f"--device must be cpu or cuda, got {device!r}")
+    if backend not in (None, "auto", "cpu", "warp"):
+        raise ValueError(f"--backend must be auto, cpu or warp, got {backend!r}")
     if device is not None and device.startswith("cuda"):
         import torch
 
@@ -64,6 +71,7 @@ def train(
         "run_dir": None if run_dir is None else str(run_dir),
         "env.num_envs": num_envs,
         "env.nthread": threads,
+        "env.backend": backend,
         "runner.max_iterations": max_iterations,
         "runner.seed": seed,
         "runner.device": device,
@@ -80,7 +88,8 @@ def train(
     term = cfg.env.termination
     pt = "off (hard termination)" if not term.probabilistic else (
         f"on after {term.hard_warmup_iterations} iterations of hard termination" if term.hard_warmup_iterations else "on")
-    console.print(f"training on {cfg.motions}: {cfg.env.num_envs} envs, PT {pt}, AdpS "
+    physics = resolve_backend(cfg.env.backend, cfg.runner.device)
+    console.print(f"training on {cfg.motions}: {cfg.env.num_envs} envs ({physics} physics), PT {pt}, AdpS "
                   f"{'on' if cfg.env.sampling.enabled else 'off'}, outputs in {cfg.run_dir}")
     run_training(cfg, resume=resume)
 

@@ -34,6 +34,8 @@ State layout (MuJoCo's, also MuJoCo Warp's), J = robot joints in ``RobotConfig.j
 from __future__ import annotations
 
 import copy
+import os
+import warnings
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, fields
 
@@ -207,6 +209,14 @@ def collision_bodies(model: mujoco.MjModel) -> tuple[str, ...]:
     return tuple(model.body(int(b)).name for b in ids if b != 0)
 
 
+def add_contact_sensors(spec: mujoco.MjSpec, bodies: tuple[str, ...]) -> None:
+    """One MuJoCo ``contact`` sensor per body: net floor contact force (3,) N, world frame."""
+    for body in bodies:
+        # data = force (bit 1 of "found force torque ..."), reduce = netforce (3), num = 1.
+        spec.add_sensor(type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=mujoco.mjtObj.mjOBJ_BODY,
+                        objname=body, reftype=mujoco.mjtObj.mjOBJ_GEOM, refname="floor", intprm=[2, 3, 1])
+
+
 _FRAME_SENSORS = (
     (mujoco.mjtSensor.mjSENS_FRAMEPOS, 3),
     (mujoco.mjtSensor.mjSENS_FRAMEQUAT, 4),
@@ -226,7 +236,7 @@ class MujocoCpuBackend(PhysicsBackend):
         contact_body_names: bodies to read floor contact forces of (C); default every body with
             collision geometry.
         base_body: body that ``base_mass_add`` / ``base_com_add`` act on.
-        nthread: rollout threads (1: the calling thread).
+        nthread: rollout threads (1: the calling thread; 0: the cores this process may use).
         max_qvel: |qvel| above this (rad/s or m/s) counts as exploded physics.
         device: where the returned tensors live.
     """
@@ -261,10 +271,7 @@ class MujocoCpuBackend(PhysicsBackend):
         for body in self.body_names:
             for kind, _ in _FRAME_SENSORS:
                 kin_spec.add_sensor(type=kind, objtype=mujoco.mjtObj.mjOBJ_XBODY, objname=body)
-        for body in self.contact_body_names:
-            # data = force (bit 1 of "found force torque ..."), reduce = netforce (3), num = 1.
-            spec.add_sensor(type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=mujoco.mjtObj.mjOBJ_BODY,
-                            objname=body, reftype=mujoco.mjtObj.mjOBJ_GEOM, refname="floor", intprm=[2, 3, 1])
+        add_contact_sensors(spec, self.contact_body_names)
         self.model = spec.compile()
         self.kin_model = kin_spec.compile()
         # Kinematics-only pass: dt = 0 leaves the state as it is; disabling the costly stages keeps
@@ -290,6 +297,7 @@ class MujocoCpuBackend(PhysicsBackend):
         self._base = self.model.body(base_body).id
         self._base_ipos = self.model.body_ipos[self._base].copy()
 
+        nthread = nthread or available_cores()
         self._pool = rollout.Rollout(nthread=nthread if nthread > 1 else 0)
         self._datas = [mujoco.MjData(self.model) for _ in range(max(nthread, 1))]
         self._kin_datas = [mujoco.MjData(self.kin_model) for _ in range(max(nthread, 1))]
@@ -457,3 +465,47 @@ class MujocoCpuBackend(PhysicsBackend):
             m.body_ipos[self._base] = self._base_ipos + p["base_com_add"][row]
             # Mass and armature enter constants MuJoCo derives at compile time (invweight0, acc0, ...).
             mujoco.mj_setConst(m, self._datas[0])
+
+
+BACKENDS = ("auto", "cpu", "warp")
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on (its affinity mask, e.g. a container's or taskset's)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def resolve_backend(name: str, device: torch.device | str) -> str:
+    """``cpu`` or ``warp`` for a backend setting; ``auto`` is MuJoCo Warp on a CUDA device (when the
+    ``gpu`` extra is installed) and MuJoCo on the CPU otherwise."""
+    if name not in BACKENDS:
+        raise ValueError(f"physics backend must be one of {', '.join(BACKENDS)}, got {name!r}")
+    if name != "auto":
+        return name
+    if torch.device(device).type != "cuda":
+        return "cpu"
+    try:
+        import mujoco_warp  # noqa: F401
+    except ImportError:
+        warnings.warn("CUDA device but no MuJoCo Warp: physics runs on the CPU "
+                      "(pip install -e \".[gpu]\" for the GPU backend)", stacklevel=2)
+        return "cpu"
+    return "warp"
+
+
+def make_backend(name: str, robot: RobotConfig, num_envs: int, body_names: tuple[str, ...],
+                 device: torch.device | str, base_body: str = "torso_link", max_qvel: float = 1000.0,
+                 nthread: int = 0, nconmax: int = 48, njmax: int = 256) -> PhysicsBackend:
+    """The physics backend ``name`` (see :func:`resolve_backend`) for ``num_envs`` envs.
+
+    ``nthread`` only applies to the CPU backend, ``nconmax`` / ``njmax`` only to MuJoCo Warp."""
+    if resolve_backend(name, device) == "cpu":
+        return MujocoCpuBackend(robot, num_envs, body_names, base_body=base_body, nthread=nthread,
+                                max_qvel=max_qvel, device=device)
+    from .backend_warp import MujocoWarpBackend
+
+    return MujocoWarpBackend(robot, num_envs, body_names, base_body=base_body, max_qvel=max_qvel,
+                             device=device, nconmax=nconmax, njmax=njmax)

@@ -120,8 +120,15 @@ class EnvCfg:
     """BeyondMimic's count; CPU runs use a few hundred (``--num-envs``)."""
     episode_length: int = 1000
     """T_max, control steps (paper: 1000 = 20 s at 50 Hz)."""
-    nthread: int = 2
-    """Physics threads of the CPU backend."""
+    backend: str = "auto"
+    """Physics: "cpu" (MuJoCo, CPU threads), "warp" (MuJoCo Warp on the run's device), or "auto"
+    (warp on a CUDA device, cpu otherwise)."""
+    nthread: int = 0
+    """Physics threads of the CPU backend; 0 = the cores this process may use."""
+    nconmax: int = 48
+    """MuJoCo Warp: contacts allocated per env (pooled over envs; the G1 lying flat makes ~30)."""
+    njmax: int = 256
+    """MuJoCo Warp: constraint rows allocated per env (4 per pyramidal contact + joint limits)."""
     max_qvel: float = 1000.0
     """|qvel| (rad/s or m/s) above which an env's physics counts as exploded and is reset."""
     termination: TerminationCfg = field(default_factory=TerminationCfg)
@@ -201,6 +208,10 @@ class TrainCfg:
             lo, hi = getattr(env.domain_rand, name)
             if not lo <= hi:
                 raise ValueError(f"env.domain_rand.{name}: low {lo} > high {hi}")
+        if env.backend not in ("auto", "cpu", "warp"):
+            raise ValueError(f"env.backend must be auto, cpu or warp, got {env.backend!r}")
+        if env.nthread < 0 or env.nconmax < 1 or env.njmax < 1:
+            raise ValueError("env.nthread must be >= 0, env.nconmax and env.njmax >= 1")
         if env.termination.hard_warmup_iterations < 0:
             raise ValueError("env.termination.hard_warmup_iterations must be >= 0")
         if env.rewards.joint_error not in ("mean", "sum"):

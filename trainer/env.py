@@ -64,7 +64,7 @@ from stubborn.motionlib.library import MotionLibrary
 from stubborn.motionlib.robot import RobotConfig, load_robot_config
 from stubborn.motionlib.trajectory import FRAME_FIELDS
 
-from .backend import MujocoCpuBackend, PhysicsBackend, PhysicsParams
+from .backend import PhysicsBackend, PhysicsParams, make_backend
 from .config import EnvCfg
 from .rewards import TrackingState, compute_rewards
 from .sampling import AdaptiveSampler, EpisodeErrorTracker, keypoint_error
@@ -110,7 +110,8 @@ class TrackingEnv(VecEnv):
         device: torch device of every tensor the env returns.
         seed: seeds the env's random streams (resets, noise, PT, DR, pushes).
         robot: robot configuration (default the bundled G1).
-        backend: physics; default a :class:`MujocoCpuBackend` for ``cfg.num_envs`` envs.
+        backend: physics; default ``cfg.backend`` (:func:`~stubborn.trainer.backend.make_backend`)
+            for ``cfg.num_envs`` envs.
     """
 
     def __init__(
@@ -153,9 +154,9 @@ class TrackingEnv(VecEnv):
         self.frames_left = lib.frames_left.to(self.device)
         self._build_reference_table(lib)
 
-        self.backend = backend or MujocoCpuBackend(
-            robot, N, robot.tracked_bodies, base_body=cfg.domain_rand.base_body, nthread=cfg.nthread,
-            max_qvel=cfg.max_qvel, device=self.device)
+        self.backend = backend or make_backend(
+            cfg.backend, robot, N, robot.tracked_bodies, self.device, base_body=cfg.domain_rand.base_body,
+            max_qvel=cfg.max_qvel, nthread=cfg.nthread, nconmax=cfg.nconmax, njmax=cfg.njmax)
         self.body_names = self.backend.body_names
         self.anchor = self.body_names.index(robot.anchor_body)
         undesired = [i for i, b in enumerate(self.backend.contact_body_names) if b not in robot.allowed_contacts]

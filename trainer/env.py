@@ -338,6 +338,7 @@ class TrackingEnv(VecEnv):
             robot, ref = self.robot_tracking_state(), self.reference(self.frame)
             self.e_kp = keypoint_error(robot.body_pos, ref.tracking.body_pos)
         log["/physics/diverged_resets_total"] = float(self.num_diverged)
+        self.sampler.synchronize()  # multi-process runs: every rank's AdpS increments (no-op otherwise)
         self._obs = self.compute_observations(robot, ref)
         return self._obs, reward, dones, {"time_outs": time_outs, "log": log}
 

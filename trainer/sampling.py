@@ -23,11 +23,17 @@ Decisions where the paper leaves a gap:
   push weight onto the frames before an early termination, and a clip end is no such event.
 - With several clips in one frame index, frames that cannot start an episode (e.g. the last frame
   of each clip) are excluded from p_t by ``valid_start_mask``; the paper has one trajectory.
+- Several processes (multi-GPU, :mod:`stubborn.trainer.distributed`): with :attr:`AdaptiveSampler.reduce`
+  set, :meth:`~AdaptiveSampler.update` only accumulates its increments; :meth:`~AdaptiveSampler.synchronize`,
+  called once per env step by every process, sums them over processes and then clips, so every process
+  holds the weights of one sampler that saw all episodes. Starts drawn within that step use the weights
+  from before it (a one-step delay that a single process does not have).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -121,6 +127,9 @@ class AdaptiveSampler:
         self.valid_start_mask = valid_start_mask.to(self.device, torch.bool)
         if self.valid_start_mask.shape != (num_frames,) or not bool(self.valid_start_mask.any()):
             raise ValueError("valid_start_mask must be (num_frames,) bool with at least one True")
+        self.reduce: Callable[[torch.Tensor], torch.Tensor] | None = None
+        """Sums a tensor over processes in place (multi-process runs); None: one process."""
+        self._pending: torch.Tensor | None = None  # (N,) increments not yet reduced and clipped
 
     def probabilities(self) -> torch.Tensor:
         """p_t (N,) summing to 1; zero on invalid starts; uniform over valid starts when disabled."""
@@ -197,9 +206,30 @@ class AdaptiveSampler:
         # Overlapping episodes: increments summed, then clipped once (module docstring). Entries
         # past an episode's end add 0 at index 0, so the whole (E, K) block is one index_add_.
         frames = torch.where(inside, t0.unsqueeze(1) + k, 0)
+        if self.reduce is not None:
+            if self._pending is None:
+                self._pending = torch.zeros_like(self.weights)
+            self._pending.index_add_(0, frames.reshape(-1), delta.reshape(-1).to(self.weights.dtype))
+            return
         self.weights.index_add_(0, frames.reshape(-1), delta.reshape(-1).to(self.weights.dtype))
         # Algorithm 1: w_t <- max(min(w_t + dw_t, w_max), w_min).
         self.weights.clamp_(cfg.w_min, cfg.w_max)
+        self._cdf = None
+
+    def synchronize(self) -> None:
+        """Multi-process runs: sum every process's pending increments, add them and clip (all
+        processes must call this at the same points). A no-op without :attr:`reduce`."""
+        if self.reduce is None or not self.cfg.enabled:
+            return
+        if self._pending is None:
+            self._pending = torch.zeros_like(self.weights)
+        self.reduce(self._pending)
+        self.weights.add_(self._pending).clamp_(self.cfg.w_min, self.cfg.w_max)
+        self._pending.zero_()
+        self._cdf = None
+
+    def invalidate(self) -> None:
+        """Forget cached sampling tables after :attr:`weights` was written from outside."""
         self._cdf = None
 
     def entropy(self) -> float:

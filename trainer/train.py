@@ -33,6 +33,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 from stubborn.cli.common import console
 
+from . import distributed
 from .config import TrainCfg, dump_yaml, from_dict, to_dict
 from .env import TrackingEnv
 from .termination import termination_at
@@ -101,6 +102,9 @@ class StubbornRunner(OnPolicyRunner):
 
         optimizer.step = step_and_record
 
+    def _configure_multi_gpu(self) -> None:
+        distributed.configure_runner(self)  # the process group is made by distributed.init
+
     # ------------------------------------------------------------------------------- training
     def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
         """Run ``num_learning_iterations`` more PPO iterations, or fewer if ``runner.max_minutes`` runs
@@ -159,7 +163,7 @@ class StubbornRunner(OnPolicyRunner):
                 self._log(it, total_it, logs, loss, t_collect - t_start, env_time, t_end - t_collect)
                 if self.run_dir is not None and (it + 1) % self.cfg["save_interval"] == 0:
                     self.save(self.run_dir / f"model_{it + 1}.pt")
-                if time.monotonic() >= deadline:
+                if distributed.agree(time.monotonic() >= deadline):  # all ranks stop together
                     console.print(f"time budget of {budget:g} min spent after {it + 1} iterations")
                     break
         except KeyboardInterrupt:
@@ -305,15 +309,22 @@ def train(cfg: TrainCfg, resume: str | os.PathLike | None = None) -> StubbornRun
     cfg.validate()
     if cfg.runner.torch_threads > 0:
         torch.set_num_threads(cfg.runner.torch_threads)
-    torch.manual_seed(cfg.runner.seed)
-    env = TrackingEnv(cfg.env, cfg.motions, device=cfg.runner.device, seed=cfg.runner.seed)
-    run_dir = Path(cfg.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.yaml").write_text(dump_yaml(cfg))
+    # torchrun: one process per device, own envs and seed; rank 0 alone writes (distributed.py).
+    rank = distributed.current_rank()
+    cfg.runner.device = distributed.rank_device(cfg.runner.device, rank)
+    distributed.init(cfg.runner.device, rank)
+    seed = cfg.runner.seed + rank.rank
+    torch.manual_seed(seed)
+    env = TrackingEnv(cfg.env, cfg.motions, device=cfg.runner.device, seed=seed)
+    run_dir = Path(cfg.run_dir) if rank.is_main else None
+    if run_dir is not None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.yaml").write_text(dump_yaml(cfg))
     runner = StubbornRunner(env, cfg, run_dir)
     if resume is not None:
         runner.load(resume)
         console.print(f"resumed {resume} at iteration {runner.current_learning_iteration}")
+    distributed.sync_start(runner, seed, rank)
     remaining = cfg.runner.max_iterations - runner.current_learning_iteration
     if remaining > 0:
         runner.learn(remaining)

@@ -27,6 +27,7 @@ CURVES = [
     ("tracking/keypoint_error", "mean keypoint error e_kp (m)"),
     ("train/mean_reward", "mean episode reward"),
     ("reward/total", "reward per step"),
+    ("termination/pt_per_1000_steps", "PT terminations per 1000 steps"),
 ]
 
 
@@ -49,7 +50,7 @@ def main() -> None:
     runner = train(apply_overrides(cfg, args.overrides))
 
     plot_curves(args.run_dir, f"{args.motions.name}: {args.num_envs} envs, "
-                f"{runner.current_learning_iteration} iterations, {args.minutes:g} min on CPU")
+                f"{runner.current_learning_iteration} iterations, {args.minutes:g} min on {runner.train_cfg.runner.device}")
 
 
 def plot_curves(run_dir: Path, title: str) -> None:

@@ -63,3 +63,29 @@ def test_rank_device_maps_cuda_to_the_local_rank():
     assert rank_device("cuda", Rank(4, 1, 1)) == "cuda:1"
     assert rank_device("cuda", Rank()) == "cuda"
     assert rank_device("cpu", Rank(2, 1, 1)) == "cpu"
+
+
+def test_deferred_adps_increments_equal_the_direct_update_once_reduced():
+    """With ``reduce`` set, update() only accumulates; synchronize() then gives the weights a direct
+    update would (one rank), and the increments of two ranks add up before the clip."""
+    from stubborn.trainer.sampling import AdaptiveSampler
+
+    t0 = torch.tensor([0, 5, 20])
+    length = torch.tensor([30, 12, 9])
+    err = torch.tensor([0.10, 0.02, 0.03])
+    tmax = torch.tensor([False, False, True])
+    direct, deferred, two = (AdaptiveSampler(64) for _ in range(3))
+    direct.update(t0, length, err, tmax)
+    deferred.reduce = lambda x: x  # one rank
+    deferred.update(t0, length, err, tmax)
+    assert torch.equal(deferred.weights, torch.ones(64))  # nothing applied before synchronize
+    deferred.synchronize()
+    assert torch.equal(deferred.weights, direct.weights)
+    two.reduce = lambda x: x.mul_(2)  # two ranks that saw the same episodes
+    two.update(t0, length, err, tmax)
+    two.synchronize()
+    both = AdaptiveSampler(64)
+    both.update(torch.cat([t0, t0]), torch.cat([length, length]), torch.cat([err, err]), torch.cat([tmax, tmax]))
+    assert torch.allclose(two.weights, both.weights)
+    two.synchronize()  # no new episodes: nothing changes
+    assert torch.allclose(two.weights, both.weights)

@@ -498,7 +498,7 @@ def resolve_backend(name: str, device: torch.device | str) -> str:
 
 def make_backend(name: str, robot: RobotConfig, num_envs: int, body_names: tuple[str, ...],
                  device: torch.device | str, base_body: str = "torso_link", max_qvel: float = 1000.0,
-                 nthread: int = 0, nconmax: int = 48, njmax: int = 256) -> PhysicsBackend:
+                 nthread: int = 0, nconmax: int = 48, njmax: int = 320) -> PhysicsBackend:
     """The physics backend ``name`` (see :func:`resolve_backend`) for ``num_envs`` envs.
 
     ``nthread`` only applies to the CPU backend, ``nconmax`` / ``njmax`` only to MuJoCo Warp."""

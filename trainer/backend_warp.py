@@ -21,8 +21,10 @@ Design (same model and interface as :class:`~stubborn.trainer.backend.MujocoCpuB
   the CPU backend's (net force during the last substep).
 - Unlike ``mujoco.rollout`` (which zeroes the warm start at every call), the solver's warm start
   carries over between policy steps; the two agree within the solver's tolerance.
-- Diverged worlds (non-finite state or |qvel| > ``max_qvel``) are rolled back to the step's start
-  state with a cold warm start and reported in :attr:`diverged`; the env resets and counts them.
+- Diverged worlds (non-finite state, |qvel| > ``max_qvel``, or more contacts / constraint rows than
+  ``nconmax`` / ``njmax`` allow, which MuJoCo Warp signals per world and would solve without the
+  excess) are rolled back to the step's start state with a cold warm start and reported in
+  :attr:`diverged`; the env resets and counts them (its ``/physics/diverged_resets_total`` log).
 - Domain randomization writes the batched model fields of the reset worlds in torch, then
   ``mujoco_warp.set_const`` recomputes the mass-dependent constants (all worlds at once, the
   analogue of ``mj_setConst``).
@@ -99,7 +101,7 @@ class MujocoWarpBackend(PhysicsBackend):
         max_qvel: float = 1000.0,
         device: torch.device | str = "cuda",
         nconmax: int = 48,
-        njmax: int = 256,
+        njmax: int = 320,
         graph: bool = True,
     ):
         self.robot = robot
@@ -140,9 +142,11 @@ class MujocoWarpBackend(PhysicsBackend):
         self._compiled = False
 
         m, d = self.model, self.data
+        m.opt.warn_overflow = 0  # overflowing worlds are flagged as diverged instead of printed
         t = wp.to_torch
         self._qpos, self._qvel = t(d.qpos), t(d.qvel)  # (N, 7 + J), (N, 6 + J) views
         self._warmstart = t(d.qacc_warmstart)
+        self._overflow = t(d.overflow)  # (N,) int bitmask of the allocations a world overflowed
         self._xpos, self._xquat = t(d.xpos), t(d.xquat)  # (N, nbody, 3), (N, nbody, 4) wxyz
         self._cvel, self._subtree_com = t(d.cvel), t(d.subtree_com)  # (N, nbody, 6) [ang, lin]
         C = len(self.contact_body_names)
@@ -246,8 +250,10 @@ class MujocoWarpBackend(PhysicsBackend):
         self._targets.copy_(joint_targets.detach().transpose(0, 1))
         self._start_qpos.copy_(self._qpos)
         self._start_qvel.copy_(self._qvel)
+        self._overflow.zero_()
         self._run(self._launch_step, S)
         bad = ~(torch.isfinite(self._qpos).all(dim=1) & torch.isfinite(self._qvel).all(dim=1))
+        bad |= self._overflow != 0
         bad |= self._qvel.abs().amax(dim=1).nan_to_num(float("inf")) > self.max_qvel
         self._diverged = bad
         if bool(bad.any()):

@@ -12,8 +12,8 @@ For each env count N, with the paper's defaults (domain randomization, pushes, P
 Warm-up steps are not timed (Warp compiles its kernels on the first step of a cold cache; the
 CUDA graph is captured on the second). Labels say which backend and device produced each figure.
 
-Usage: python benchmarks/backend_speed.py [--backend warp] [--device cuda] [--num-envs 1024 4096 8192]
-       [--motions LIB.h5] [--steps 50] [--iterations 3] [--no-train]
+Usage: python benchmarks/backend_speed.py [--backend warp] [--device cuda]
+       [--num-envs 1024 4096 8192] [--motions LIB.h5] [--steps 50] [--iterations 3] [--no-train]
 """
 
 from __future__ import annotations
@@ -26,13 +26,11 @@ import time
 from pathlib import Path
 
 import torch
-
+from env_speed import synthetic_library
 from stubborn.trainer.backend import resolve_backend
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
 from stubborn.trainer.train import StubbornRunner
-
-from env_speed import synthetic_library
 
 
 def sync(device: torch.device) -> None:
@@ -77,14 +75,20 @@ def measure(cfg: TrainCfg, num_envs: int, steps: int, iterations: int, train: bo
     for _ in range(3):  # compile (cold cache) and capture the CUDA graph
         be.step(targets)
     sync(device)
-    print(f"  warm-up (3 steps, kernel compilation on a cold cache) {time.perf_counter() - t0:.1f} s", flush=True)
+    print(
+        f"  warm-up (3 steps, kernel compilation on a cold cache) {time.perf_counter() - t0:.1f} s",
+        flush=True,
+    )
     dt = timed(lambda: be.step(targets), steps, device)
-    print(f"  physics: {num_envs * env.decimation * steps / dt:,.0f} physics steps/s "
-          f"({num_envs * steps / dt:,.0f} env-steps/s of physics){memory(device)}", flush=True)
+    print(
+        f"  physics: {num_envs * env.decimation * steps / dt:,.0f} physics steps/s "
+        f"({num_envs * steps / dt:,.0f} env-steps/s of physics){memory(device)}",
+        flush=True,
+    )
 
     env.reset(torch.arange(num_envs, device=device))
     gen = torch.Generator(device=device).manual_seed(0)
-    actions = lambda: torch.randn(num_envs, env.num_actions, generator=gen, device=device)  # noqa: E731
+    actions = lambda: torch.randn(num_envs, env.num_actions, generator=gen, device=device)
     for _ in range(3):
         env.step(actions())
     with torch.inference_mode():
@@ -101,29 +105,40 @@ def measure(cfg: TrainCfg, num_envs: int, steps: int, iterations: int, train: bo
         med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
         samples = num_envs * cfg.runner.num_steps_per_env
         total = med["collect"] + med["update"]
-        print(f"  end to end (PPO, {samples:,} samples/iteration, median of {len(rows)}): "
-              f"{samples / total:,.0f} env-steps/s; collection {med['collect']:.2f} s "
-              f"(env.step {med['env']:.2f} s), update {med['update']:.2f} s{memory(device)}", flush=True)
-        del runner
-    del env, be
-    gc.collect()
-    if device.type == "cuda":
-        torch.cuda.empty_cache()
+        print(
+            f"  end to end (PPO, {samples:,} samples/iteration, median of {len(rows)}): "
+            f"{samples / total:,.0f} env-steps/s; collection {med['collect']:.2f} s "
+            f"(env.step {med['env']:.2f} s), update {med['update']:.2f} s{memory(device)}",
+            flush=True,
+        )
+
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--backend", default="auto", choices=("auto", "cpu", "warp"))
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096, 8192])
     parser.add_argument("--motions", type=Path)
     parser.add_argument("--steps", type=int, default=50, help="timed steps per measurement")
-    parser.add_argument("--iterations", type=int, default=3, help="PPO iterations (the first is not timed)")
-    parser.add_argument("--threads", type=int, default=0, help="cpu backend threads (0: all usable cores)")
+    parser.add_argument(
+        "--iterations", type=int, default=3, help="PPO iterations (the first is not timed)"
+    )
+    parser.add_argument(
+        "--threads", type=int, default=0, help="cpu backend threads (0: all usable cores)"
+    )
     parser.add_argument("--no-train", action="store_true", help="physics and env.step only")
     args = parser.parse_args()
-    print(f"backend {resolve_backend(args.backend, args.device)} on {args.device}"
-          + (f" ({torch.cuda.get_device_name(args.device)})" if args.device.startswith("cuda") else " (CPU figures)"))
+    print(
+        f"backend {resolve_backend(args.backend, args.device)} on {args.device}"
+        + (
+            f" ({torch.cuda.get_device_name(args.device)})"
+            if args.device.startswith("cuda")
+            else " (CPU figures)"
+        )
+    )
     with tempfile.TemporaryDirectory() as tmp:
         motions = args.motions or Path(tmp) / "synthetic.h5"
         if args.motions is None:
@@ -135,7 +150,13 @@ def main() -> None:
         for n in args.num_envs:
             try:
                 measure(cfg, n, args.steps, args.iterations, not args.no_train)
-            except (torch.cuda.OutOfMemoryError, RuntimeError) as exc:  # Warp reports OOM as RuntimeError
+                gc.collect()
+                if args.device.startswith("cuda"):
+                    torch.cuda.empty_cache()
+            except (
+                torch.cuda.OutOfMemoryError,
+                RuntimeError,
+            ) as exc:  # Warp reports OOM as RuntimeError
                 print(f"  {n} envs: failed: {exc}", flush=True)
 
 

@@ -33,13 +33,14 @@ def train(
     no_domain_rand: bool = typer.Option(False, "--no-domain-rand", help="Nominal physics, no action delay"),
     no_push: bool = typer.Option(False, "--no-push", help="No random pushes"),
     seed: Optional[int] = typer.Option(None, "--seed", help="Random seed (default 1)"),
-    device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:K: policy, env "
-                                         "tensors and, with the warp backend, physics (default cpu)"),
-    backend: Optional[str] = typer.Option(None, "--backend", help="Physics: cpu (MuJoCo), warp "
-                                          "(MuJoCo Warp, needs the gpu extra) or auto (warp on a CUDA "
-                                          "device, cpu otherwise) (default auto)"),
-    threads: Optional[int] = typer.Option(None, "--threads", help="Physics threads of the cpu backend "
-                                          "(default: the cores this process may use)"),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:K: policy, "
+                                         "env tensors and, with the warp backend, physics "
+                                         "(default cpu)"),
+    backend: Optional[str] = typer.Option(None, "--backend", help="Physics: cpu (MuJoCo), "
+                                          "warp (MuJoCo Warp, needs the gpu extra) or auto "
+                                          "(warp on a CUDA device, cpu otherwise) (default auto)"),
+    threads: Optional[int] = typer.Option(None, "--threads", help="Physics threads of the cpu "
+                                          "backend (default: the cores this process may use)"),
     max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop (with a checkpoint) "
                                                 "after this many minutes of this invocation"),
     save_interval: Optional[int] = typer.Option(None, "--save-interval", help="Iterations between "
@@ -89,7 +90,8 @@ def train(
     pt = "off (hard termination)" if not term.probabilistic else (
         f"on after {term.hard_warmup_iterations} iterations of hard termination" if term.hard_warmup_iterations else "on")
     physics = resolve_backend(cfg.env.backend, cfg.runner.device)
-    console.print(f"training on {cfg.motions}: {cfg.env.num_envs} envs ({physics} physics), PT {pt}, AdpS "
+    console.print(f"training on {cfg.motions}: {cfg.env.num_envs} envs ({physics} physics), "
+                  f"PT {pt}, AdpS "
                   f"{'on' if cfg.env.sampling.enabled else 'off'}, outputs in {cfg.run_dir}")
     run_training(cfg, resume=resume)
 

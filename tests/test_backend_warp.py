@@ -16,24 +16,38 @@ from typer.testing import CliRunner
 
 pytest.importorskip("mujoco_warp", reason="MuJoCo Warp is the optional gpu extra")
 
-from stubborn.cli.main import app  # noqa: E402
-from stubborn.motionlib.robot import load_robot_config  # noqa: E402
-from stubborn.trainer.backend import MujocoCpuBackend, PhysicsParams  # noqa: E402
-from stubborn.trainer.backend_warp import MujocoWarpBackend  # noqa: E402
-
-from test_env import write_library  # noqa: E402
+from stubborn.cli.main import app
+from stubborn.motionlib.robot import load_robot_config
+from stubborn.trainer.backend import MujocoCpuBackend, PhysicsParams
+from stubborn.trainer.backend_warp import MujocoWarpBackend
+from test_env import write_library
 
 ROBOT = load_robot_config()
 DEVICE = os.environ.get("STUBBORN_WARP_DEVICE", "cpu")
 N = 4
 STEPS = 50
-FIELDS = ("qpos", "qvel", "body_pos_w", "body_quat_w", "body_lin_vel_w", "body_ang_vel_w", "contact_forces")
+FIELDS = (
+    "qpos",
+    "qvel",
+    "body_pos_w",
+    "body_quat_w",
+    "body_lin_vel_w",
+    "body_ang_vel_w",
+    "contact_forces",
+)
 # Largest error of one policy step (4 substeps) from the same state, nominal model; measured on
 # Warp's CPU device (float32) vs MuJoCo C (float64), in parentheses, over 50 steps in which three
 # of the four robots fall and one stays up: qpos (4.6e-4), qvel (9.4e-3), body pos (2.8e-5 m),
 # quat (2.4e-4), lin vel (7.1e-4 m/s), ang vel (9.6e-3 rad/s), contact force (1.4 N of ~300 N).
-TOLERANCE = {"qpos": 5e-3, "qvel": 0.1, "body_pos_w": 1e-3, "body_quat_w": 3e-3, "body_lin_vel_w": 1e-2,
-             "body_ang_vel_w": 0.1, "contact_forces": 10.0}
+TOLERANCE = {
+    "qpos": 5e-3,
+    "qvel": 0.1,
+    "body_pos_w": 1e-3,
+    "body_quat_w": 3e-3,
+    "body_lin_vel_w": 1e-2,
+    "body_ang_vel_w": 0.1,
+    "contact_forces": 10.0,
+}
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +76,11 @@ def targets(k: int) -> torch.Tensor:
     J = ROBOT.num_joints
     t = k * ROBOT.policy_dt + torch.arange(4) * ROBOT.sim_dt
     swing = 0.3 * torch.sin(2 * math.pi * t)[:, None] * torch.linspace(-1.0, 1.0, J)
-    return (torch.as_tensor(ROBOT.default_joint_pos, dtype=torch.float32) + swing).expand(N, 4, J).contiguous()
+    return (
+        (torch.as_tensor(ROBOT.default_joint_pos, dtype=torch.float32) + swing)
+        .expand(N, 4, J)
+        .contiguous()
+    )
 
 
 def step_errors(cpu, warp, steps: int) -> dict[str, torch.Tensor]:
@@ -104,18 +122,36 @@ def test_randomized_params_match_mj_setconst_and_divergence_rolls_back(backends)
     cpu, warp = backends
     J, L = ROBOT.num_joints, len(cpu.link_names)
     g = torch.Generator().manual_seed(0)
-    u = lambda lo, hi, *s: lo + (hi - lo) * torch.rand(*s, generator=g)  # noqa: E731
-    params = PhysicsParams(friction=u(0.6, 1.0, N), kp_scale=u(0.8, 1.2, N, J), kd_scale=u(0.8, 1.2, N, J),
-                           armature_scale=u(0.8, 1.2, N, J), link_mass_scale=u(0.8, 1.2, N, L),
-                           base_mass_add=u(-5.0, 5.0, N), base_com_add=u(-0.05, 0.05, N, 3))
+    u = lambda lo, hi, *s: lo + (hi - lo) * torch.rand(*s, generator=g)
+    params = PhysicsParams(
+        friction=u(0.6, 1.0, N),
+        kp_scale=u(0.8, 1.2, N, J),
+        kd_scale=u(0.8, 1.2, N, J),
+        armature_scale=u(0.8, 1.2, N, J),
+        link_mass_scale=u(0.8, 1.2, N, L),
+        base_mass_add=u(-5.0, 5.0, N),
+        base_com_add=u(-0.05, 0.05, N, 3),
+    )
     ids = torch.arange(N)
     try:
         cpu.set_params(ids, params)
         warp.set_params(ids, params)
-        for name in ("geom_friction", "actuator_gainprm", "actuator_biasprm", "dof_armature", "body_mass",
-                     "body_inertia", "body_ipos", "body_subtreemass", "body_invweight0", "dof_invweight0",
-                     "actuator_acc0"):
-            expected = torch.stack([torch.as_tensor(getattr(m, name), dtype=torch.float32) for m in cpu.models])
+        for name in (
+            "geom_friction",
+            "actuator_gainprm",
+            "actuator_biasprm",
+            "dof_armature",
+            "body_mass",
+            "body_inertia",
+            "body_ipos",
+            "body_subtreemass",
+            "body_invweight0",
+            "dof_invweight0",
+            "actuator_acc0",
+        ):
+            expected = torch.stack(
+                [torch.as_tensor(getattr(m, name), dtype=torch.float32) for m in cpu.models]
+            )
             got = warp._fields[name].cpu().reshape(expected.shape)
             assert torch.allclose(got, expected, rtol=1e-4, atol=1e-6), name
 
@@ -154,9 +190,27 @@ def test_push_adds_world_frame_velocity(backends):
 def test_cli_trains_two_iterations_with_the_warp_backend(tmp_path):
     lib = write_library(tmp_path / "tiny.h5", [("walk", 30, 0.4), ("sway", 20, 0.0)])
     run = tmp_path / "run"
-    args = ["train", "--motions", lib, "--backend", "warp", "--device", DEVICE, "--num-envs", "4",
-            "--max-iterations", "2", "--run-dir", str(run), "--set", "runner.num_steps_per_env=12",
-            "--set", "policy.actor_hidden_dims=[32, 32]", "--set", "policy.critic_hidden_dims=[32, 32]"]
+    args = [
+        "train",
+        "--motions",
+        lib,
+        "--backend",
+        "warp",
+        "--device",
+        DEVICE,
+        "--num-envs",
+        "4",
+        "--max-iterations",
+        "2",
+        "--run-dir",
+        str(run),
+        "--set",
+        "runner.num_steps_per_env=12",
+        "--set",
+        "policy.actor_hidden_dims=[32, 32]",
+        "--set",
+        "policy.critic_hidden_dims=[32, 32]",
+    ]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "(warp physics)" in result.output and "it 2/2" in result.output

@@ -1,4 +1,5 @@
-"""Multi-process training (trainer/distributed.py) on the CPU: two gloo ranks, as torchrun starts them."""
+"""Multi-process training (trainer/distributed.py) on the CPU: two gloo ranks, as torchrun
+starts them, and the deferred AdpS reduction."""
 
 from __future__ import annotations
 
@@ -6,9 +7,7 @@ import socket
 
 import torch
 import torch.multiprocessing as mp
-
 from stubborn.trainer.distributed import Rank, rank_device
-
 from test_env import write_library
 from test_train import tiny_cfg
 
@@ -22,8 +21,13 @@ def _free_port() -> int:
 def _rank_main(rank: int, world: int, port: int, lib: str, run_dir: str, out: str) -> None:
     import os
 
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world),
-                      RANK=str(rank), LOCAL_RANK=str(rank))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+        WORLD_SIZE=str(world),
+        RANK=str(rank),
+        LOCAL_RANK=str(rank),
+    )
     torch.set_num_threads(1)
     from stubborn.trainer import distributed
     from stubborn.trainer.train import train
@@ -32,13 +36,16 @@ def _rank_main(rank: int, world: int, port: int, lib: str, run_dir: str, out: st
     cfg.env.nthread = 1
     runner = train(cfg)
     env = runner.env
-    torch.save({
-        "actor": runner.alg.actor.state_dict(),
-        "critic": runner.alg.critic.state_dict(),
-        "weights": env.sampler.weights.clone(),
-        "start_frames": env.start_frame.clone(),
-        "qpos": env.backend.qpos.clone(),
-    }, f"{out}/rank{rank}.pt")
+    torch.save(
+        {
+            "actor": runner.alg.actor.state_dict(),
+            "critic": runner.alg.critic.state_dict(),
+            "weights": env.sampler.weights.clone(),
+            "start_frames": env.start_frame.clone(),
+            "qpos": env.backend.qpos.clone(),
+        },
+        f"{out}/rank{rank}.pt",
+    )
     distributed.shutdown()
 
 
@@ -85,7 +92,12 @@ def test_deferred_adps_increments_equal_the_direct_update_once_reduced():
     two.update(t0, length, err, tmax)
     two.synchronize()
     both = AdaptiveSampler(64)
-    both.update(torch.cat([t0, t0]), torch.cat([length, length]), torch.cat([err, err]), torch.cat([tmax, tmax]))
+    both.update(
+        torch.cat([t0, t0]),
+        torch.cat([length, length]),
+        torch.cat([err, err]),
+        torch.cat([tmax, tmax]),
+    )
     assert torch.allclose(two.weights, both.weights)
     two.synchronize()  # no new episodes: nothing changes
     assert torch.allclose(two.weights, both.weights)

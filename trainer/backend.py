@@ -214,7 +214,8 @@ def add_contact_sensors(spec: mujoco.MjSpec, bodies: tuple[str, ...]) -> None:
     for body in bodies:
         # data = force (bit 1 of "found force torque ..."), reduce = netforce (3), num = 1.
         spec.add_sensor(type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=mujoco.mjtObj.mjOBJ_BODY,
-                        objname=body, reftype=mujoco.mjtObj.mjOBJ_GEOM, refname="floor", intprm=[2, 3, 1])
+                        objname=body, reftype=mujoco.mjtObj.mjOBJ_GEOM, refname="floor",
+                        intprm=[2, 3, 1])
 
 
 _FRAME_SENSORS = (
@@ -497,8 +498,9 @@ def resolve_backend(name: str, device: torch.device | str) -> str:
 
 
 def make_backend(name: str, robot: RobotConfig, num_envs: int, body_names: tuple[str, ...],
-                 device: torch.device | str, base_body: str = "torso_link", max_qvel: float = 1000.0,
-                 nthread: int = 0, nconmax: int = 48, njmax: int = 320) -> PhysicsBackend:
+                 device: torch.device | str, base_body: str = "torso_link",
+                 max_qvel: float = 1000.0, nthread: int = 0, nconmax: int = 48,
+                 njmax: int = 320) -> PhysicsBackend:
     """The physics backend ``name`` (see :func:`resolve_backend`) for ``num_envs`` envs.
 
     ``nthread`` only applies to the CPU backend, ``nconmax`` / ``njmax`` only to MuJoCo Warp."""

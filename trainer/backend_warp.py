@@ -33,7 +33,6 @@ Design (same model and interface as :class:`~stubborn.trainer.backend.MujocoCpuB
 
 from __future__ import annotations
 
-import mujoco
 import torch
 
 try:
@@ -41,8 +40,9 @@ try:
     import warp as wp
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError(
-        "the warp physics backend needs MuJoCo Warp: pip install -e \".[gpu]\" "
-        "(mujoco-warp, warp-lang), or train with --backend cpu") from exc
+        'the warp physics backend needs MuJoCo Warp: pip install -e ".[gpu]" '
+        "(mujoco-warp, warp-lang), or train with --backend cpu"
+    ) from exc
 
 from stubborn.motionlib.robot import RobotConfig
 
@@ -57,9 +57,17 @@ from .torch_math import quat_rotate_inverse
 
 # Model fields randomized per world, and the set_const outputs that depend on them.
 _BATCHED_FIELDS = (
-    "geom_friction", "actuator_gainprm", "actuator_biasprm", "dof_armature",
-    "body_mass", "body_inertia", "body_ipos",
-    "body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0",
+    "geom_friction",
+    "actuator_gainprm",
+    "actuator_biasprm",
+    "dof_armature",
+    "body_mass",
+    "body_inertia",
+    "body_ipos",
+    "body_subtreemass",
+    "body_invweight0",
+    "dof_invweight0",
+    "actuator_acc0",
 )
 
 
@@ -124,10 +132,15 @@ class MujocoWarpBackend(PhysicsBackend):
         add_contact_sensors(spec, self.contact_body_names)
         self.mj_model = mjm = spec.compile()
         names = robot.joint_names
-        if [mjm.joint(n).qposadr[0] for n in names] != list(range(7, 7 + len(names))) or \
-                [mjm.actuator(i).trnid[0] for i in range(mjm.nu)] != [mjm.joint(n).id for n in names]:
-            raise ValueError("the MuJoCo model's joint/actuator order differs from the robot configuration")
-        self.joint_limits = torch.as_tensor(mjm.jnt_range[1:], dtype=torch.float32, device=self.device)
+        if [mjm.joint(n).qposadr[0] for n in names] != list(range(7, 7 + len(names))) or [
+            mjm.actuator(i).trnid[0] for i in range(mjm.nu)
+        ] != [mjm.joint(n).id for n in names]:
+            raise ValueError(
+                "the MuJoCo model's joint/actuator order differs from the robot configuration"
+            )
+        self.joint_limits = torch.as_tensor(
+            mjm.jnt_range[1:], dtype=torch.float32, device=self.device
+        )
         self._body_ids = torch.tensor([mjm.body(b).id for b in self.body_names], device=self.device)
         self._root_ids = torch.as_tensor(mjm.body_rootid, device=self.device)[self._body_ids]
         self._floor = mjm.geom("floor").id
@@ -207,7 +220,12 @@ class MujocoWarpBackend(PhysicsBackend):
         # cvel is the spatial velocity at the subtree CoM of the body's root (MuJoCo's
         # convention); move its linear part to the body frame origin: v + w x (p - c).
         lever = pos - self._subtree_com.index_select(1, self._root_ids)
-        self._bodies = (pos, self._xquat.index_select(1, ids), lin + torch.cross(ang, lever, dim=-1), ang)
+        self._bodies = (
+            pos,
+            self._xquat.index_select(1, ids),
+            lin + torch.cross(ang, lever, dim=-1),
+            ang,
+        )
 
     @property
     def qpos(self) -> torch.Tensor:
@@ -283,7 +301,9 @@ class MujocoWarpBackend(PhysicsBackend):
             return
         env_ids = env_ids.to(self.device)
         # MuJoCo's free joint keeps the angular velocity in the root body frame.
-        ang_b = quat_rotate_inverse(self._qpos[env_ids, 3:7], ang_vel_w.to(self.device, torch.float32))
+        ang_b = quat_rotate_inverse(
+            self._qpos[env_ids, 3:7], ang_vel_w.to(self.device, torch.float32)
+        )
         self._qvel[env_ids, :3] += lin_vel_w.to(self.device, torch.float32)
         self._qvel[env_ids, 3:6] += ang_b
 

@@ -128,8 +128,8 @@ class EnvCfg:
     nconmax: int = 48
     """MuJoCo Warp: contacts allocated per env (pooled over envs)."""
     njmax: int = 320
-    """MuJoCo Warp: constraint rows allocated per env (4 per pyramidal contact + joint limits); an env
-    that needs more (or more contacts than ``nconmax``) counts as diverged and is reset."""
+    """MuJoCo Warp: constraint rows allocated per env (4 per pyramidal contact + joint limits);
+    an env that needs more (or more contacts than ``nconmax``) counts as diverged and is reset."""
     max_qvel: float = 1000.0
     """|qvel| (rad/s or m/s) above which an env's physics counts as exploded and is reset."""
     termination: TerminationCfg = field(default_factory=TerminationCfg)

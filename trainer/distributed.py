@@ -46,7 +46,9 @@ def current_rank() -> Rank:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = Rank(world, int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")))
     if world < 1 or not 0 <= rank.rank < world or not 0 <= rank.local_rank < world:
-        raise ValueError(f"inconsistent WORLD_SIZE={world}, RANK={rank.rank}, LOCAL_RANK={rank.local_rank}")
+        raise ValueError(
+            f"inconsistent WORLD_SIZE={world}, RANK={rank.rank}, LOCAL_RANK={rank.local_rank}"
+        )
     return rank
 
 
@@ -55,14 +57,16 @@ def rank_device(device: str, rank: Rank) -> str:
     if rank.is_distributed and device == "cuda":
         return f"cuda:{rank.local_rank}"
     if rank.is_distributed and device.startswith("cuda:") and device != f"cuda:{rank.local_rank}":
-        raise ValueError(f"device {device} on local rank {rank.local_rank}: pass --device cuda, each rank "
-                         "then uses cuda:LOCAL_RANK")
+        raise ValueError(
+            f"device {device} on local rank {rank.local_rank}: pass --device cuda, each rank "
+            "then uses cuda:LOCAL_RANK"
+        )
     return device
 
 
 def init(device: str, rank: Rank | None = None) -> Rank:
-    """Join the run's process group (NCCL on CUDA, gloo on the CPU) unless there is only one process;
-    silence the console of every rank but 0. Idempotent."""
+    """Join the run's process group (NCCL on CUDA, gloo on the CPU) unless there is only one
+    process; silence the console of every rank but 0. Idempotent."""
     rank = rank or current_rank()
     if not rank.is_distributed:
         return rank
@@ -85,8 +89,15 @@ def configure_runner(runner, rank: Rank | None = None) -> None:
     runner.is_distributed = rank.is_distributed
     runner.gpu_local_rank = rank.local_rank
     runner.gpu_global_rank = rank.rank
-    runner.cfg["multi_gpu"] = None if not rank.is_distributed else {
-        "global_rank": rank.rank, "local_rank": rank.local_rank, "world_size": rank.world_size}
+    runner.cfg["multi_gpu"] = (
+        None
+        if not rank.is_distributed
+        else {
+            "global_rank": rank.rank,
+            "local_rank": rank.local_rank,
+            "world_size": rank.world_size,
+        }
+    )
 
 
 def sync_start(runner, seed: int, rank: Rank | None = None) -> None:

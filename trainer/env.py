@@ -155,8 +155,9 @@ class TrackingEnv(VecEnv):
         self._build_reference_table(lib)
 
         self.backend = backend or make_backend(
-            cfg.backend, robot, N, robot.tracked_bodies, self.device, base_body=cfg.domain_rand.base_body,
-            max_qvel=cfg.max_qvel, nthread=cfg.nthread, nconmax=cfg.nconmax, njmax=cfg.njmax)
+            cfg.backend, robot, N, robot.tracked_bodies, self.device,
+            base_body=cfg.domain_rand.base_body, max_qvel=cfg.max_qvel, nthread=cfg.nthread,
+            nconmax=cfg.nconmax, njmax=cfg.njmax)
         self.body_names = self.backend.body_names
         self.anchor = self.body_names.index(robot.anchor_body)
         undesired = [i for i, b in enumerate(self.backend.contact_body_names) if b not in robot.allowed_contacts]
@@ -338,7 +339,7 @@ class TrackingEnv(VecEnv):
             robot, ref = self.robot_tracking_state(), self.reference(self.frame)
             self.e_kp = keypoint_error(robot.body_pos, ref.tracking.body_pos)
         log["/physics/diverged_resets_total"] = float(self.num_diverged)
-        self.sampler.synchronize()  # multi-process runs: every rank's AdpS increments (no-op otherwise)
+        self.sampler.synchronize()  # multi-process runs: all ranks' AdpS increments (else no-op)
         self._obs = self.compute_observations(robot, ref)
         return self._obs, reward, dones, {"time_outs": time_outs, "log": log}
 

@@ -23,11 +23,12 @@ Decisions where the paper leaves a gap:
   push weight onto the frames before an early termination, and a clip end is no such event.
 - With several clips in one frame index, frames that cannot start an episode (e.g. the last frame
   of each clip) are excluded from p_t by ``valid_start_mask``; the paper has one trajectory.
-- Several processes (multi-GPU, :mod:`stubborn.trainer.distributed`): with :attr:`AdaptiveSampler.reduce`
-  set, :meth:`~AdaptiveSampler.update` only accumulates its increments; :meth:`~AdaptiveSampler.synchronize`,
-  called once per env step by every process, sums them over processes and then clips, so every process
-  holds the weights of one sampler that saw all episodes. Starts drawn within that step use the weights
-  from before it (a one-step delay that a single process does not have).
+- Several processes (multi-GPU, :mod:`stubborn.trainer.distributed`): with
+  :attr:`AdaptiveSampler.reduce` set, :meth:`~AdaptiveSampler.update` only accumulates its
+  increments; :meth:`~AdaptiveSampler.synchronize`, called once per env step by every process,
+  sums them over processes and then clips, so every process holds the weights of one sampler that
+  saw all episodes. Starts drawn within that step use the weights from before it (a one-step
+  delay that a single process does not have).
 """
 
 from __future__ import annotations
@@ -209,7 +210,8 @@ class AdaptiveSampler:
         if self.reduce is not None:
             if self._pending is None:
                 self._pending = torch.zeros_like(self.weights)
-            self._pending.index_add_(0, frames.reshape(-1), delta.reshape(-1).to(self.weights.dtype))
+            self._pending.index_add_(0, frames.reshape(-1),
+                                     delta.reshape(-1).to(self.weights.dtype))
             return
         self.weights.index_add_(0, frames.reshape(-1), delta.reshape(-1).to(self.weights.dtype))
         # Algorithm 1: w_t <- max(min(w_t + dw_t, w_max), w_min).

@@ -123,37 +123,40 @@ def test_randomized_params_match_mj_setconst_and_divergence_rolls_back(backends)
     J, L = ROBOT.num_joints, len(cpu.link_names)
     g = torch.Generator().manual_seed(0)
     u = lambda lo, hi, *s: lo + (hi - lo) * torch.rand(*s, generator=g)
-    params = PhysicsParams(
-        friction=u(0.6, 1.0, N),
-        kp_scale=u(0.8, 1.2, N, J),
-        kd_scale=u(0.8, 1.2, N, J),
-        armature_scale=u(0.8, 1.2, N, J),
-        link_mass_scale=u(0.8, 1.2, N, L),
-        base_mass_add=u(-5.0, 5.0, N),
-        base_com_add=u(-0.05, 0.05, N, 3),
+    draw = lambda n: PhysicsParams(
+        friction=u(0.6, 1.0, n),
+        kp_scale=u(0.8, 1.2, n, J),
+        kd_scale=u(0.8, 1.2, n, J),
+        armature_scale=u(0.8, 1.2, n, J),
+        link_mass_scale=u(0.8, 1.2, n, L),
+        base_mass_add=u(-5.0, 5.0, n),
+        base_com_add=u(-0.05, 0.05, n, 3),
     )
     ids = torch.arange(N)
     try:
-        cpu.set_params(ids, params)
-        warp.set_params(ids, params)
-        for name in (
-            "geom_friction",
-            "actuator_gainprm",
-            "actuator_biasprm",
-            "dof_armature",
-            "body_mass",
-            "body_inertia",
-            "body_ipos",
-            "body_subtreemass",
-            "body_invweight0",
-            "dof_invweight0",
-            "actuator_acc0",
-        ):
-            expected = torch.stack(
-                [torch.as_tensor(getattr(m, name), dtype=torch.float32) for m in cpu.models]
-            )
-            got = warp._fields[name].cpu().reshape(expected.shape)
-            assert torch.allclose(got, expected, rtol=1e-4, atol=1e-6), name
+        # set_const runs eagerly, is captured, then replayed from its graph: all three must match.
+        for env_ids in (ids, ids, torch.tensor([1, 3])):
+            params = draw(len(env_ids))
+            cpu.set_params(env_ids, params)
+            warp.set_params(env_ids, params)
+            for name in (
+                "geom_friction",
+                "actuator_gainprm",
+                "actuator_biasprm",
+                "dof_armature",
+                "body_mass",
+                "body_inertia",
+                "body_ipos",
+                "body_subtreemass",
+                "body_invweight0",
+                "dof_invweight0",
+                "actuator_acc0",
+            ):
+                expected = torch.stack(
+                    [torch.as_tensor(getattr(m, name), dtype=torch.float32) for m in cpu.models]
+                )
+                got = warp._fields[name].cpu().reshape(expected.shape)
+                assert torch.allclose(got, expected, rtol=1e-4, atol=1e-6), name
 
         qpos, qvel = start_state()
         qvel[1, 6:] = 1e5  # beyond max_qvel after any step: diverged

@@ -13,8 +13,9 @@ Design (same model and interface as :class:`~stubborn.trainer.backend.MujocoCpuB
   randomized fields are torch views.
 - One policy step = ``decimation`` substeps, each copying its row of the (S, N, J) target buffer
   into ``ctrl`` and calling ``mujoco_warp.step``, then the kinematics of the new state (body
-  poses, ``cvel``). On CUDA this sequence is captured once in a CUDA graph and replayed; on the
-  CPU it is launched kernel by kernel.
+  poses, ``cvel``). This sequence is captured once in a graph and replayed (a CUDA graph on a
+  GPU; Warp replays graphs on its CPU device too, where this is ~10x faster than launching the
+  kernels one by one).
 - Body poses/velocities come from ``xpos``/``xquat``/``cvel`` recomputed at the state the step
   ends in (``kinematics``, ``com_pos``, ``com_vel``); MuJoCo's sensors, computed before
   integration, would lag by one substep. Floor contact forces are the same ``contact`` sensors as
@@ -27,11 +28,15 @@ Design (same model and interface as :class:`~stubborn.trainer.backend.MujocoCpuB
   :attr:`diverged`; the env resets and counts them (its ``/physics/diverged_resets_total`` log).
 - Domain randomization writes the batched model fields of the reset worlds in torch, then
   ``mujoco_warp.set_const`` recomputes the mass-dependent constants (all worlds at once, the
-  analogue of ``mj_setConst``).
+  analogue of ``mj_setConst``), also replayed from a graph: it is about a thousand small kernel
+  launches (one solve per dof and per body Jacobian row), whose launch cost would otherwise
+  exceed a policy step's physics at thousands of envs.
 - Precision: float32 (Warp), where the CPU backend steps in float64.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import torch
 
@@ -96,7 +101,8 @@ class MujocoWarpBackend(PhysicsBackend):
         nconmax: contacts allocated per world (MuJoCo Warp pools them over all worlds).
         njmax: constraint rows allocated per world (contacts x 4 for pyramidal friction cones,
             plus joint limits).
-        graph: capture the substeps in a CUDA graph (CUDA only).
+        graph: replay the substeps and ``set_const`` from captured graphs (False: launch every
+            kernel from Python each time; same results).
     """
 
     def __init__(
@@ -150,9 +156,9 @@ class MujocoWarpBackend(PhysicsBackend):
             self.model = mjw.put_model(mjm, batch_sizes={f: N for f in _BATCHED_FIELDS})
             self.data = mjw.make_data(mjm, nworld=N, nconmax=nconmax, njmax=njmax)
         self._stream = self.wp_device.stream if self.wp_device.is_cuda else None
-        self._use_graph = graph and self.wp_device.is_cuda
-        self._graph = None  # the captured substeps, for the current target buffer
-        self._compiled = False
+        self._use_graph = graph
+        self._graphs: dict[str, object] = {}  # captured work, by name
+        self._compiled: set[str] = set()  # work that ran once (its kernels are loaded)
 
         m, d = self.model, self.data
         m.opt.warn_overflow = 0  # overflowing worlds are flagged as diverged instead of printed
@@ -200,16 +206,29 @@ class MujocoWarpBackend(PhysicsBackend):
             mjw.step(self.model, d)
         self._kinematics()
 
-    def _launch_step(self, nsub: int) -> None:
-        if not self._use_graph or not self._compiled:
-            self._substeps(nsub)  # the first call compiles the kernels (no capture then)
-            self._compiled = True
+    def _replay(self, name: str, fn, *args) -> None:
+        """Run ``fn(*args)``: eagerly the first time (kernels compile and load; no capture then),
+        captured on the second call and replayed from then on. ``fn`` must always launch the
+        same work on the same arrays."""
+        if not self._use_graph or name not in self._compiled:
+            fn(*args)
+            self._compiled.add(name)
             return
-        if self._graph is None:
-            with wp.ScopedCapture(device=self.wp_device, stream=self._stream) as capture:
-                self._substeps(nsub)
-            self._graph = capture.graph
-        wp.capture_launch(self._graph, stream=self._stream)
+        if name not in self._graphs:
+            try:
+                with wp.ScopedCapture(device=self.wp_device, stream=self._stream) as capture:
+                    fn(*args)
+            except RuntimeError as exc:  # e.g. a device without graph-capturable allocation
+                warnings.warn(f"MuJoCo Warp backend: {name} cannot be captured in a graph ({exc}); "
+                              "launching its kernels one by one", stacklevel=2)
+                self._graphs[name] = None
+                fn(*args)
+                return
+            self._graphs[name] = capture.graph
+        if self._graphs[name] is None:
+            fn(*args)
+            return
+        wp.capture_launch(self._graphs[name], stream=self._stream)
 
     # -- reading ---------------------------------------------------------------------------------
     def _read_bodies(self) -> None:
@@ -264,12 +283,12 @@ class MujocoWarpBackend(PhysicsBackend):
         N, S, J = joint_targets.shape
         if self._targets is None or self._targets.shape[0] != S:
             self._targets = torch.empty(S, N, J, device=self.device)
-            self._graph = None
+            self._graphs.pop("step", None)
         self._targets.copy_(joint_targets.detach().transpose(0, 1))
         self._start_qpos.copy_(self._qpos)
         self._start_qvel.copy_(self._qvel)
         self._overflow.zero_()
-        self._run(self._launch_step, S)
+        self._run(self._replay, "step", self._substeps, S)
         bad = ~(torch.isfinite(self._qpos).all(dim=1) & torch.isfinite(self._qvel).all(dim=1))
         bad |= self._overflow != 0
         bad |= self._qvel.abs().amax(dim=1).nan_to_num(float("inf")) > self.max_qvel
@@ -281,7 +300,7 @@ class MujocoWarpBackend(PhysicsBackend):
             self._qvel.copy_(torch.where(rows, self._start_qvel, self._qvel))
             self._warmstart.masked_fill_(rows, 0.0)
             self._contact.masked_fill_(rows.unsqueeze(-1), 0.0)
-            self._run(self._kinematics)
+            self._run(self._replay, "kinematics", self._kinematics)
         self._read_bodies()
 
     def set_state(self, env_ids: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor) -> None:
@@ -293,7 +312,7 @@ class MujocoWarpBackend(PhysicsBackend):
         self._warmstart[env_ids] = 0.0
         self._contact[env_ids] = 0.0
         self._diverged[env_ids] = False
-        self._run(self._kinematics)
+        self._run(self._replay, "kinematics", self._kinematics)
         self._read_bodies()
 
     def push(self, env_ids: torch.Tensor, lin_vel_w: torch.Tensor, ang_vel_w: torch.Tensor) -> None:
@@ -331,4 +350,4 @@ class MujocoWarpBackend(PhysicsBackend):
         f["body_inertia"][ids, 1:] = inertia
         f["body_ipos"][ids, self._base] = nom["body_ipos"][self._base] + p["base_com_add"]
         # Mass and armature enter constants MuJoCo derives at compile time (invweight0, acc0, ...).
-        self._run(mjw.set_const, self.model, self.data)
+        self._run(self._replay, "set_const", mjw.set_const, self.model, self.data)

@@ -1,8 +1,8 @@
 """The MuJoCo Warp backend against the MuJoCo CPU backend, and `stubborn train --backend warp`.
 
 Runs on Warp's CPU device unless STUBBORN_WARP_DEVICE names another (``cuda:0`` in
-benchmarks/gpu_check.sh). Warp compiles its kernels on the first step (about a minute on a cold
-cache, on 2 cores; cached in ~/.cache/warp after), so the backends are built once per module.
+benchmarks/gpu_check.sh). Warp compiles its kernels on the first step of a cold cache (cached
+in ~/.cache/warp or $WARP_CACHE_PATH after), so the backends are built once per module.
 """
 
 from __future__ import annotations

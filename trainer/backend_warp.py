@@ -14,8 +14,8 @@ Design (same model and interface as :class:`~stubborn.trainer.backend.MujocoCpuB
 - One policy step = ``decimation`` substeps, each copying its row of the (S, N, J) target buffer
   into ``ctrl`` and calling ``mujoco_warp.step``, then the kinematics of the new state (body
   poses, ``cvel``). This sequence is captured once in a graph and replayed (a CUDA graph on a
-  GPU; Warp replays graphs on its CPU device too, where this is ~10x faster than launching the
-  kernels one by one).
+  GPU; Warp replays graphs on its CPU device too): a step is hundreds of small kernels, whose
+  launch from Python would cost more than their work.
 - Body poses/velocities come from ``xpos``/``xquat``/``cvel`` recomputed at the state the step
   ends in (``kinematics``, ``com_pos``, ``com_vel``); MuJoCo's sensors, computed before
   integration, would lag by one substep. Floor contact forces are the same ``contact`` sensors as
@@ -29,8 +29,7 @@ Design (same model and interface as :class:`~stubborn.trainer.backend.MujocoCpuB
 - Domain randomization writes the batched model fields of the reset worlds in torch, then
   ``mujoco_warp.set_const`` recomputes the mass-dependent constants (all worlds at once, the
   analogue of ``mj_setConst``), also replayed from a graph: it is about a thousand small kernel
-  launches (one solve per dof and per body Jacobian row), whose launch cost would otherwise
-  exceed a policy step's physics at thousands of envs.
+  launches (one solve per dof and per body Jacobian row).
 - Precision: float32 (Warp), where the CPU backend steps in float64.
 """
 

@@ -48,7 +48,7 @@ STUBBORN_WARP_DEVICE=$WARP_DEVICE timeout 110 $PY -m pytest -q -x -p no:cachepro
 
 part "3. throughput on $DEVICE"
 (cd benchmarks && timeout 95 $PY backend_speed.py --backend warp --device "$DEVICE" --num-envs $SIZES \
-    --steps 40 --iterations 2 2>&1 | grep -v "^Module \|^\s*(\|^Actor\|^Critic\|MLP\|ELU\|Linear\|Normaliz\|Distribution\|^-\+$\|observation sets\|actor :\|critic :\|^)" ) || true
+    --steps 40 --iterations 2 2>&1 | grep -v "^Module \|^\s*(\|^Actor\|^Critic\|MLP\|ELU\|Linear\|Normaliz\|Distribution\|^-\+$\|observation sets\|actor :\|critic :\|^\s*)$" ) || true
 
 part "4. training $TRAIN_MIN min at $TRAIN_ENVS envs, paper defaults, bundled sample"
 [ -f "$OUT/sample.h5" ] || timeout 20 "$PY" -c "from stubborn.cli.main import app; app()" retarget \

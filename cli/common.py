@@ -34,5 +34,26 @@ def fail(message: str, code: int = EXIT_BAD_INPUT):
     raise typer.Exit(code)
 
 
+def require_library(library) -> None:
+    """Refuse now, before any set-up or output, a path that is no readable motion library (reads
+    its header and clip table only); the LibraryError becomes one message and exit code 2 under
+    :func:`user_errors`. None (the command's default library) is checked where it is resolved."""
+    if library is not None:
+        from stubborn.motionlib.library import MotionLibrary
+
+        MotionLibrary.open(library, fields=())
+
+
+def verify_or_fail(library) -> None:
+    """`--verify`: read every chunk of a motion library, print OK or what is damaged; exit 2 if damaged."""
+    from stubborn.motionlib.library import verify_library
+
+    report = verify_library(library)
+    for line in report.lines():
+        (console if report.ok else err_console).print(line, highlight=False, soft_wrap=True)
+    if not report.ok:
+        raise typer.Exit(EXIT_BAD_INPUT)
+
+
 def is_tty() -> bool:
     return sys.stderr.isatty()

@@ -10,7 +10,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from stubborn.cli.common import console, user_errors
+from stubborn.cli.common import console, require_library, user_errors
 
 _CHECKPOINT = typer.Argument(..., help="Checkpoint written by `stubborn train` (model_N.pt)")
 _MOTIONS = typer.Option(None, "--motions", help="Motion library (.h5); default the one the policy was trained on")
@@ -56,6 +56,7 @@ def evaluate(
     """
     from stubborn.trainer.evaluate import evaluate_checkpoint
 
+    require_library(motions)
     if num_envs < 1:
         raise ValueError("--num-envs must be at least 1")
     test = _push_test(push, push_time, push_window, push_hold, thresholds, trials, seed)
@@ -170,6 +171,7 @@ def play(
     from stubborn.motionlib.robot import load_robot_config
     from stubborn.trainer.evaluate import PushTest, evaluate_checkpoint, ghost_qpos
 
+    require_library(motions)
     if out.suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"{out}: output must end in .mp4 or .gif")
     test = None if push is None else PushTest(push, time_s=push_time, seed=seed)

@@ -10,7 +10,7 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from stubborn.cli.common import console, fail, user_errors
+from stubborn.cli.common import console, err_console, fail, user_errors, verify_or_fail
 from stubborn.motionlib.library import LibraryWriter, MotionLibrary
 from stubborn.motionlib.stats import clip_summary
 
@@ -23,14 +23,25 @@ def inspect_motion(
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write joint trajectories and root path of a clip (PNG)"),
     render: Optional[Path] = typer.Option(None, "--render", help="Render a clip headless to .mp4 or .gif"),
     seconds: Optional[float] = typer.Option(None, "--seconds", help="Render at most this many seconds"),
+    verify: bool = typer.Option(False, "--verify", help="Read every chunk of every dataset and report OK "
+                                "or what is damaged (exit code 2 if anything is)"),
+    no_verify: bool = typer.Option(False, "--no-verify", help="Skip the value checks on open (joint limits, "
+                                   "unit quaternions, velocities); checksums are always verified"),
 ) -> None:
     """Summarise a motion library: clips, frames, robot, per-clip statistics and quality metrics."""
-    lib = MotionLibrary.open(library)
+    if verify:
+        verify_or_fail(library)
+    lib = MotionLibrary.open(library, verify=not no_verify)
+    if not lib.checksummed:
+        err_console.print(f"note: {library} was written without checksums (by {lib.writer or 'an older Stubborn'}): "
+                          "damage in it cannot be detected; the next `retarget --resume` or "
+                          "`import-motion --append` on it rewrites it with them", highlight=False, soft_wrap=True)
     clips = [lib.clip(clip)] if clip else lib.clips
     rows = [clip_summary(lib, c) for c in clips]
     summary = {
         "path": str(library), "schema_version": lib.schema_version, "fps": lib.fps,
         "robot": lib.robot_name, "robot_fingerprint": lib.fingerprint, "writer": lib.writer,
+        "checksums": lib.checksummed,
         "num_clips": len(lib.clips), "num_frames": lib.num_frames, "duration_s": lib.duration,
         "num_joints": len(lib.joint_names), "num_bodies": len(lib.body_names), "runs": lib.runs, "clips": rows,
     }
@@ -103,9 +114,10 @@ def export_motion(
     clip: str = typer.Option(..., "--clip", help="Clip to export"),
     output: Path = typer.Option(..., "-o", "--output", help="BeyondMimic motion .npz"),
     fps: float = typer.Option(50.0, "--fps", help="Output rate (BeyondMimic uses 50 Hz)"),
+    no_verify: bool = typer.Option(False, "--no-verify", help="Skip the value checks on open"),
 ) -> None:
     """Export one clip to a BeyondMimic motion npz (their trainer can read it)."""
     from stubborn.motionlib.interop import export_beyondmimic
 
-    lib = MotionLibrary.open(library)
+    lib = MotionLibrary.open(library, verify=not no_verify)
     console.print(f"wrote {export_beyondmimic(lib, clip, output, fps)}")

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from stubborn.cli.common import console, user_errors
+from stubborn.cli.common import console, require_library, user_errors
 
 
 @user_errors
@@ -77,6 +77,7 @@ def train(
     }
     sets = [f"{k}={_yaml(v)}" for k, v in given.items() if v is not None]
     cfg = apply_overrides(cfg, sets + list(overrides or []))
+    require_library(cfg.motions)
     term = cfg.env.termination
     pt = "off (hard termination)" if not term.probabilistic else (
         f"on after {term.hard_warmup_iterations} iterations of hard termination" if term.hard_warmup_iterations else "on")

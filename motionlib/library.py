@@ -492,6 +492,54 @@ def find_damage(path: str | os.PathLike, clips: list[ClipInfo]) -> list[Damage]:
     return found
 
 
+@dataclass
+class VerifyReport:
+    """What :func:`verify_library` found: damaged chunks, and the first value-check failure."""
+
+    path: Path
+    clips: list[ClipInfo]
+    checksummed: bool
+    damage: list[Damage]
+    values: str | None  # the first ValueChecks failure, None if the values pass
+
+    @property
+    def ok(self) -> bool:
+        return not self.damage and self.values is None
+
+    def lines(self) -> list[str]:
+        out = [d.describe(self.clips) for d in self.damage]
+        if self.damage:
+            out.append("to repair: " + _DAMAGE_HELP)
+        if self.values:
+            out.append(self.values)
+        if not self.checksummed:
+            out.append("no checksums in this library (written before they were added): damaged chunks "
+                       "cannot be detected, only the value checks were done")
+        size = self.path.stat().st_size / 2**20
+        verdict = "OK" if self.ok else "DAMAGED" if self.damage else "values FAILED"
+        what = "every chunk read and verified" if self.checksummed else "every chunk read"
+        out.append(f"{self.path}: {verdict} ({len(self.clips)} clips, {size:,.1f} MiB; {what}, values checked)")
+        return out
+
+
+def verify_library(path: str | os.PathLike, checks: ValueChecks | None = None) -> VerifyReport:
+    """Read every chunk of a library (checksums) and check its values; raises LibraryError only
+    when the file cannot be opened at all."""
+    path = Path(path)
+    header = MotionLibrary.open(path, fields=())
+    damage = find_damage(path, header.clips)
+    damaged = {d.dataset for d in damage}
+    if "clips" in damaged or any(d.startswith("clips/") for d in damaged):
+        return VerifyReport(path, header.clips, header.checksummed, damage, None)
+    fields = [f for f in FRAME_FIELDS if f"frames/{f}" not in damaged]
+    try:
+        MotionLibrary.open(path, fields=fields, checks=checks)
+        values = None
+    except LibraryError as exc:
+        values = str(exc)
+    return VerifyReport(path, header.clips, header.checksummed, damage, values)
+
+
 # -- opening ----------------------------------------------------------------------------------------
 def _check_path(path: Path) -> None:
     """Refuse, with one clear message, a path that cannot hold a library."""
@@ -794,14 +842,14 @@ def check_values(
         prev, nxt = np.maximum(t - 1, starts[lo:hi]), np.minimum(t + 1, stops[lo:hi] - 1)
         span = (nxt - prev) * dt
         span = np.where(span > 0, span, np.inf)  # a one-frame clip: derivative 0, as the writer's
-        bad: list[tuple[int, str]] = []  # (global frame, message) of the first failure of each check
+        bad: list[tuple[int, int, str]] = []  # (rank, global frame, message) of each check's first failure
         if "joint_pos" in fields and joint_limits is not None:
             q = fields["joint_pos"][lo:hi]
             out = np.maximum(joint_limits[:, 0] - q, q - joint_limits[:, 1])  # (T, J) rad outside
             over = out > checks.joint_limit_tol
             if over.any():
                 f, j = np.argwhere(over)[0]
-                bad.append((lo + f, f"joint_pos of {joint_names[j]} is {q[f, j]:.4g} rad at frame {{}}, "
+                bad.append((0, lo + f, f"joint_pos of {joint_names[j]} is {q[f, j]:.4g} rad at frame {{}}, "
                             f"outside its range [{joint_limits[j, 0]:.3f}, {joint_limits[j, 1]:.3f}] rad by "
                             f"more than {checks.joint_limit_tol:g} rad"))
         for key in ("root_quat", "body_quat_w"):
@@ -813,7 +861,7 @@ def check_values(
             if off.any():
                 idx = np.argwhere(off)[0]
                 body = f" (body {body_names[idx[1]]})" if key == "body_quat_w" else ""
-                bad.append((lo + idx[0], f"{key}{body} has norm {norm[tuple(idx)]:.4g} at frame {{}}; "
+                bad.append((0, lo + idx[0], f"{key}{body} has norm {norm[tuple(idx)]:.4g} at frame {{}}; "
                             "quaternions must be of unit length"))
         pairs = [("joint_pos", "joint_vel", None, checks.joint_vel_tol, "rad/s")]
         if root is not None:
@@ -828,13 +876,15 @@ def check_values(
             if err.any():
                 f, j = np.argwhere(err)[0]
                 what = f"joint_vel of {joint_names[j]}" if body is None else f"body_lin_vel_w of {root_body}"
-                bad.append((lo + f, f"{what} is {vel[f, j]:.4g} {unit} at frame {{}}, but the positions at the "
+                bad.append((1, lo + f, f"{what} is {vel[f, j]:.4g} {unit} at frame {{}}, but the positions at the "
                             f"library's rate ({fps} Hz) give {fd[f, j]:.4g} {unit}"))
         if bad:
-            frame, message = min(bad, key=lambda b: b[0])
+            # Values out of range before inconsistent velocities: a wrong position also makes the
+            # velocities of its neighbours disagree, but the position is the one to name.
+            _, frame, message = min(bad)
             clip = next(c for c in clips if c.start <= frame < c.stop)
             local = frame - clip.start
-            return clip.name, message.format(f"{local} (global frame {frame})")
+            return clip.name, message.format(f"{local}" + (f" (global frame {frame})" if local != frame else ""))
     return None
 
 

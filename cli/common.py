@@ -45,7 +45,7 @@ def require_library(library) -> None:
 
 
 def verify_or_fail(library) -> None:
-    """`--verify`: read every chunk of a motion library, print OK or what is damaged; exit 2 if damaged."""
+    """`--verify`: read every chunk of a motion library; print OK or what is damaged (exit 2)."""
     from stubborn.motionlib.library import verify_library
 
     report = verify_library(library)

@@ -95,6 +95,8 @@ def import_motion(
     if dup:
         fail(f"duplicate clip names {sorted(dup)}: rename the files")
     writer = LibraryWriter(output, fps=library_fps, append=append, overwrite=overwrite)
+    for note in writer.notes():
+        console.print(note, highlight=False, soft_wrap=True)
     writer.record_run("import-motion", {"paths": [str(p) for p in paths], "format": fmt, "fps": fps,
                                         "library_fps": library_fps})
     try:

@@ -94,6 +94,8 @@ def retarget(
     try:
         # A KeyboardInterrupt leaving this block commits the clips written so far.
         with LibraryWriter(output, fps=fps, append=resume and output.exists(), overwrite=overwrite) as writer:
+            for note in writer.notes():
+                console.print(note, highlight=False, soft_wrap=True)
             all_jobs = [ClipJob(f, clip_name(f, root), fmt, body_model) for f, root in files]
             todo = [j for j in all_jobs if not writer.has_clip(j.name)]
             if len(todo) < len(all_jobs):

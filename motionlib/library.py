@@ -19,9 +19,10 @@ Layout of a library file (schema version 1)::
 
 Integrity: every numeric dataset carries HDF5's per-chunk Fletcher-32 checksum, verified by HDF5
 on every read, so a damaged chunk is an error, never wrong numbers. HDF5 cannot filter
-variable-length strings, so the clip table is covered by the `digest` attribute instead. Libraries written before checksums existed (no filter, no digest)
-still open. What a checksum cannot vouch for (values written wrong in the first place) is checked
-on open: see :class:`ValueChecks`.
+variable-length strings, so the clip table is covered by the `digest` attribute instead.
+Libraries written before checksums existed (no filter, no digest) still open. What a checksum
+cannot vouch for (values written wrong in the first place) is checked on open: see
+:class:`ValueChecks`.
 
 Writes are atomic: the writer works on a temporary file next to the target and renames it over
 the target when it is committed, so a crash or an interrupted run never leaves a half-written
@@ -64,9 +65,11 @@ _CLIP_COLUMNS = {
     "length": np.int64,
     "quality": _STR,
 }
-_DAMAGE_HELP = ("copy the library again from a good copy, or re-run the command that wrote these "
-                "clips with --resume (retarget) or --append (import-motion): it drops the damaged "
-                "clips and writes them again")
+_DAMAGE_HELP = (
+    "copy the library again from a good copy, or re-run the command that wrote these "
+    "clips with --resume (retarget) or --append (import-motion): it drops the damaged "
+    "clips and writes them again"
+)
 
 
 class LibraryError(ValueError):
@@ -119,17 +122,31 @@ class ClipInfo:
 def _frame_shapes(num_joints: int, num_bodies: int) -> dict[str, tuple[int, ...]]:
     J, B = num_joints, num_bodies
     return {
-        "root_pos": (3,), "root_quat": (4,), "joint_pos": (J,), "joint_vel": (J,),
-        "body_pos_w": (B, 3), "body_quat_w": (B, 4), "body_lin_vel_w": (B, 3), "body_ang_vel_w": (B, 3),
+        "root_pos": (3,),
+        "root_quat": (4,),
+        "joint_pos": (J,),
+        "joint_vel": (J,),
+        "body_pos_w": (B, 3),
+        "body_quat_w": (B, 4),
+        "body_lin_vel_w": (B, 3),
+        "body_ang_vel_w": (B, 3),
     }
 
 
-def _create_dataset(group: h5py.Group, name: str, row_shape: tuple[int, ...], dtype, rows_per_chunk: int):
+def _create_dataset(
+    group: h5py.Group, name: str, row_shape: tuple[int, ...], dtype, rows_per_chunk: int
+):
     """An empty, growable dataset; every one the writer creates goes through here so that all get
     the per-chunk checksum (variable-length strings cannot: the digest covers them)."""
     checksum = h5py.check_string_dtype(np.dtype(dtype)) is None
-    return group.create_dataset(name, shape=(0, *row_shape), maxshape=(None, *row_shape), dtype=dtype,
-                                chunks=(rows_per_chunk, *row_shape), fletcher32=checksum)
+    return group.create_dataset(
+        name,
+        shape=(0, *row_shape),
+        maxshape=(None, *row_shape),
+        dtype=dtype,
+        chunks=(rows_per_chunk, *row_shape),
+        fletcher32=checksum,
+    )
 
 
 def _model_joint_limits(model, robot: RobotConfig) -> np.ndarray:
@@ -154,7 +171,10 @@ def _plain(v):
 
 def _read_columns(h: h5py.File) -> dict[str, list]:
     g = h["clips"]
-    return {k: (g[k].asstr()[...] if _CLIP_COLUMNS[k] is _STR else g[k][...]).tolist() for k in _CLIP_COLUMNS}
+    return {
+        k: (g[k].asstr()[...] if _CLIP_COLUMNS[k] is _STR else g[k][...]).tolist()
+        for k in _CLIP_COLUMNS
+    }
 
 
 class LibraryWriter:
@@ -197,15 +217,20 @@ class LibraryWriter:
         self._runs: list[dict] = []
         self.clips_added = 0
         if self.path.is_dir():
-            raise LibraryError(self.path, "is a directory; give the library's file name, e.g. "
-                               f"{self.path / 'motions.h5'}")
+            raise LibraryError(
+                self.path,
+                f"is a directory; give the library's file name, e.g. {self.path / 'motions.h5'}",
+            )
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = WriterLock(self.path)
         try:
             self._lock.acquire()
         except LockHeld as exc:
-            raise LibraryError(self.path, f"is being written by {exc.holder.describe()}; wait for it to "
-                               f"finish (if no such process is running, delete {exc.lock_path})") from None
+            raise LibraryError(
+                self.path,
+                f"is being written by {exc.holder.describe()}; wait for it to "
+                f"finish (if no such process is running, delete {exc.lock_path})",
+            ) from None
         try:
             self._setup(append, overwrite, robot)
         except BaseException:
@@ -226,7 +251,10 @@ class LibraryWriter:
         self.joint_limits = _model_joint_limits(self.model, self.robot)  # (J, 2) rad
         exists = self.path.exists()
         if exists and not (append or overwrite):
-            raise LibraryError(self.path, "exists; pass --append/--resume to add clips or --overwrite to replace it")
+            raise LibraryError(
+                self.path,
+                "exists; pass --append/--resume to add clips or --overwrite to replace it",
+            )
         self._mode = os.stat(self.path).st_mode & 0o7777 if exists else 0o666 & ~_umask()
         self._existing: MotionLibrary | None = None
         self._rebuild = False
@@ -237,21 +265,49 @@ class LibraryWriter:
             if existing.fingerprint != self.robot.fingerprint:
                 raise LibraryError(
                     self.path,
-                    f"was written for robot {existing.fingerprint}, this robot is {self.robot.fingerprint}; "
+                    f"was written for robot {existing.fingerprint}, "
+                    f"this robot is {self.robot.fingerprint}; "
                     "libraries of different robots cannot be mixed",
                 )
             if abs(existing.fps - self.fps) > 1e-9:
-                raise LibraryError(self.path, f"is at {existing.fps} Hz, cannot append clips at {self.fps} Hz")
+                raise LibraryError(
+                    self.path, f"is at {existing.fps} Hz, cannot append clips at {self.fps} Hz"
+                )
             damage = find_damage(self.path, existing.clips)
             self.dropped = sorted({c for d in damage for c in d.clips})
             self._existing = existing
             self._rebuild = bool(damage) or not existing.checksummed
             self._names = {c.name for c in existing.clips} - set(self.dropped)
 
+    def notes(self) -> list[str]:
+        """What the writer found and did before writing, for the user (one line each)."""
+        out = []
+        if self.stale_lock is not None:
+            out.append(
+                f"{self.path}: took over the lock of a writer that died: "
+                f"{self.stale_lock.describe()}"
+            )
+        if self.removed_temp_files:
+            out.append(
+                f"{self.path}: removed {len(self.removed_temp_files)} temporary file(s) "
+                "a killed run left: "
+                + ", ".join(p.name for p in self.removed_temp_files)
+            )
+        if self.dropped:
+            out.append(
+                f"{self.path}: damaged clip(s) dropped, to be written again: "
+                + ", ".join(self.dropped)
+            )
+        elif self._rebuild:
+            out.append(f"{self.path}: written without checksums; rewriting it with them")
+        return out
+
     # -- file layout -------------------------------------------------------------------------
     def _open_temp(self) -> None:
         """Create the temporary file: a copy of the library being appended to, or a new one."""
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent
+        )
         os.close(fd)
         self._tmp = Path(tmp)
         os.chmod(self._tmp, self._mode)
@@ -279,7 +335,9 @@ class LibraryWriter:
         )
         frames = h.create_group("frames")
         for key, shape in _frame_shapes(self.robot.num_joints, len(self.body_names)).items():
-            _create_dataset(frames, key, shape, np.float32, max(1, _CHUNK_VALUES // int(np.prod(shape))))
+            _create_dataset(
+                frames, key, shape, np.float32, max(1, _CHUNK_VALUES // int(np.prod(shape)))
+            )
         clips = h.create_group("clips")
         for key, dtype in _CLIP_COLUMNS.items():
             _create_dataset(clips, key, (), dtype, 256)
@@ -291,7 +349,7 @@ class LibraryWriter:
             for c in existing.clips:
                 if c.name in self.dropped:
                     continue
-                frames = {k: src[f"frames/{k}"][c.start:c.stop] for k in FRAME_FIELDS}
+                frames = {k: src[f"frames/{k}"][c.start : c.stop] for k in FRAME_FIELDS}
                 self._append(c, frames)
 
     # -- adding clips --------------------------------------------------------------------------
@@ -301,8 +359,12 @@ class LibraryWriter:
     def add(self, traj: RobotTrajectory) -> ClipInfo:
         """Resample `traj` to the library rate, derive all fields and append them as a new clip."""
         if traj.name in self._names:
-            raise LibraryError(self.path, "a clip of this name is already in the library "
-                               "(use --resume to skip it or --overwrite to rebuild)", clip=traj.name)
+            raise LibraryError(
+                self.path,
+                "a clip of this name is already in the library "
+                "(use --resume to skip it or --overwrite to rebuild)",
+                clip=traj.name,
+            )
         try:
             traj.validate(self.robot.num_joints)
         except ValueError as exc:
@@ -313,12 +375,28 @@ class LibraryWriter:
     def add_frames(self, traj: RobotTrajectory, frames: dict[str, np.ndarray]) -> ClipInfo:
         """Append precomputed library fields (e.g. from another process) as a new clip."""
         if traj.name in self._names:
-            raise LibraryError(self.path, "a clip of this name is already in the library", clip=traj.name)
+            raise LibraryError(
+                self.path, "a clip of this name is already in the library", clip=traj.name
+            )
         n = frames["root_pos"].shape[0]
-        info = ClipInfo(traj.name, str(traj.source_file), traj.source_format, float(traj.fps), 0, n,
-                        {k: float(v) for k, v in traj.quality.items()})
-        problem = check_values(frames, [info], self.fps, self.joint_limits, list(self.robot.joint_names),
-                               self.body_names, self.checks)
+        info = ClipInfo(
+            traj.name,
+            str(traj.source_file),
+            traj.source_format,
+            float(traj.fps),
+            0,
+            n,
+            {k: float(v) for k, v in traj.quality.items()},
+        )
+        problem = check_values(
+            frames,
+            [info],
+            self.fps,
+            self.joint_limits,
+            list(self.robot.joint_names),
+            self.body_names,
+            self.checks,
+        )
         if problem:
             raise LibraryError(traj.source_file or self.path, problem[1], clip=traj.name)
         if self._h5 is None:
@@ -334,7 +412,9 @@ class LibraryWriter:
             ds = self._h5["frames"][key]
             ds.resize(start + n, axis=0)
             ds[start:] = frames[key]
-        info = ClipInfo(info.name, info.source_file, info.source_format, info.source_fps, start, n, info.quality)
+        info = ClipInfo(
+            info.name, info.source_file, info.source_format, info.source_fps, start, n, info.quality
+        )
         clips = self._h5["clips"]
         c = clips["name"].shape[0]
         for key in _CLIP_COLUMNS:
@@ -350,8 +430,14 @@ class LibraryWriter:
         """Append this run's resolved configuration to the library's `runs` attribute (a JSON list
         of {command, config, writer, time}) when it commits, so every library says how each of
         its clips was made."""
-        self._runs.append({"command": command, "config": config, "writer": f"stubborn {__version__}",
-                           "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+        self._runs.append(
+            {
+                "command": command,
+                "config": config,
+                "writer": f"stubborn {__version__}",
+                "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            }
+        )
 
     # -- commit / abort ------------------------------------------------------------------------
     def commit(self) -> None:
@@ -403,7 +489,7 @@ def _umask() -> int:
     return mask
 
 
-# -- damage -----------------------------------------------------------------------------------------
+# -- damage ----------------------------------------------------------------------------------------
 @dataclass
 class Damage:
     """Chunks of one dataset whose checksum (or read) failed."""
@@ -415,7 +501,9 @@ class Damage:
 
     def describe(self, clips: list[ClipInfo] | None = None) -> str:
         what = "rows" if self.dataset.startswith("clips/") else "frames"
-        ranges = ", ".join(f"{a}-{b}" for a, b in self.frames[:6]) + (" ..." if len(self.frames) > 6 else "")
+        ranges = ", ".join(f"{a}-{b}" for a, b in self.frames[:6]) + (
+            " ..." if len(self.frames) > 6 else ""
+        )
         text = f"{self.dataset} is damaged (checksum mismatch) in {what} {ranges}"
         if self.clips and clips is not None:
             by_name = {c.name: c for c in clips}
@@ -439,7 +527,7 @@ class _Damaged(Exception):
 def _read_rows(ds: h5py.Dataset, lo: int, m: int, buf: np.ndarray) -> None:
     """ds[lo:lo + m] -> buf[:m]; on a read error, find the chunks that fail and raise _Damaged."""
     try:
-        ds.read_direct(buf, source_sel=np.s_[lo:lo + m], dest_sel=np.s_[:m])
+        ds.read_direct(buf, source_sel=np.s_[lo : lo + m], dest_sel=np.s_[:m])
         return
     except OSError as exc:
         detail = str(exc)
@@ -448,7 +536,7 @@ def _read_rows(ds: h5py.Dataset, lo: int, m: int, buf: np.ndarray) -> None:
     for a in range(lo - lo % step, lo + m, step):
         a0, b0 = max(a, lo), min(a + step, lo + m)
         try:
-            ds.read_direct(buf, source_sel=np.s_[a0:b0], dest_sel=np.s_[a0 - lo:b0 - lo])
+            ds.read_direct(buf, source_sel=np.s_[a0:b0], dest_sel=np.s_[a0 - lo : b0 - lo])
         except OSError:
             bad.append((a, min(a + step, ds.shape[0]) - 1))
     raise _Damaged(bad or [(lo, lo + m - 1)], detail)
@@ -465,7 +553,11 @@ def find_damage(path: str | os.PathLike, clips: list[ClipInfo]) -> list[Damage]:
     found: list[Damage] = []
     with _open_h5(path) as h:
         datasets: list[tuple[str, h5py.Dataset]] = []
-        h.visititems(lambda name, obj: datasets.append((name, obj)) if isinstance(obj, h5py.Dataset) else None)
+        h.visititems(
+            lambda name, obj: (
+                datasets.append((name, obj)) if isinstance(obj, h5py.Dataset) else None
+            )
+        )
         for name, ds in datasets:
             if ds.dtype.kind == "O" or ds.shape[0] == 0:
                 continue  # strings: covered by the digest
@@ -480,8 +572,14 @@ def find_damage(path: str | os.PathLike, clips: list[ClipInfo]) -> list[Damage]:
                     rows += d.rows
                     detail = d.detail
             if rows:
-                found.append(Damage(name, rows, _clips_of(rows, clips) if name.startswith("frames/") else [],
-                                    detail))
+                found.append(
+                    Damage(
+                        name,
+                        rows,
+                        _clips_of(rows, clips) if name.startswith("frames/") else [],
+                        detail,
+                    )
+                )
         if "digest" in h.attrs:
             try:
                 columns = _read_columns(h)
@@ -513,12 +611,17 @@ class VerifyReport:
         if self.values:
             out.append(self.values)
         if not self.checksummed:
-            out.append("no checksums in this library (written before they were added): damaged chunks "
-                       "cannot be detected, only the value checks were done")
+            out.append(
+                "no checksums in this library (written before they were added): damaged chunks "
+                "cannot be detected, only the value checks were done"
+            )
         size = self.path.stat().st_size / 2**20
         verdict = "OK" if self.ok else "DAMAGED" if self.damage else "values FAILED"
         what = "every chunk read and verified" if self.checksummed else "every chunk read"
-        out.append(f"{self.path}: {verdict} ({len(self.clips)} clips, {size:,.1f} MiB; {what}, values checked)")
+        out.append(
+            f"{self.path}: {verdict} ({len(self.clips)} clips, {size:,.1f} MiB; {what}, "
+            "values checked)"
+        )
         return out
 
 
@@ -540,23 +643,31 @@ def verify_library(path: str | os.PathLike, checks: ValueChecks | None = None) -
     return VerifyReport(path, header.clips, header.checksummed, damage, values)
 
 
-# -- opening ----------------------------------------------------------------------------------------
+# -- opening ---------------------------------------------------------------------------------------
 def _check_path(path: Path) -> None:
     """Refuse, with one clear message, a path that cannot hold a library."""
     if path.is_dir():
         inside = sorted(p.name for p in path.glob("*.h5"))[:5]
-        raise LibraryError(path, "is a directory, not a motion library file"
-                           + (f"; it holds {', '.join(inside)}" if inside else ""))
+        raise LibraryError(
+            path,
+            "is a directory, not a motion library file"
+            + (f"; it holds {', '.join(inside)}" if inside else ""),
+        )
     if not path.exists():
         raise LibraryError(path, "no such file")
     if not os.access(path, os.R_OK):
         raise LibraryError(path, "cannot be read (permission denied); check its owner and mode")
     size = path.stat().st_size
     if size == 0:
-        raise LibraryError(path, "is empty (0 bytes): an interrupted copy or write? Copy it again or rebuild it")
+        raise LibraryError(
+            path, "is empty (0 bytes): an interrupted copy or write? Copy it again or rebuild it"
+        )
     if not h5py.is_hdf5(path):
-        raise LibraryError(path, "is not an HDF5 file (a Stubborn motion library is written by `stubborn retarget` "
-                           "or `stubborn import-motion`)")
+        raise LibraryError(
+            path,
+            "is not an HDF5 file (a Stubborn motion library is written by `stubborn retarget` "
+            "or `stubborn import-motion`)",
+        )
 
 
 def _open_h5(path: Path) -> h5py.File:
@@ -573,11 +684,17 @@ def _explain_open_error(path: Path, exc: OSError) -> str:
     m = re.search(r"truncated file: eof = (\d+).*stored_eof = (\d+)", msg)
     if m:
         have, want = int(m.group(1)), int(m.group(2))
-        return (f"is truncated: {have:,} of its {want:,} bytes are there (an interrupted copy or write?); "
-                "copy it again")
+        return (
+            f"is truncated: {have:,} of its {want:,} bytes are there "
+            "(an interrupted copy or write?); "
+            "copy it again"
+        )
     if "unable to lock file" in msg:
-        return ("is open for writing in another program (HDF5 file lock); wait for it to finish or close it "
-                "(on a filesystem without working locks, set HDF5_USE_FILE_LOCKING=FALSE)")
+        return (
+            "is open for writing in another program (HDF5 file lock); "
+            "wait for it to finish or close it "
+            "(on a filesystem without working locks, set HDF5_USE_FILE_LOCKING=FALSE)"
+        )
     return f"cannot be read by HDF5 ({msg}); the file is damaged: copy it again or rebuild it"
 
 
@@ -625,8 +742,12 @@ class MotionLibrary:
         for c in self.clips:
             if c.name == name:
                 return c
-        raise LibraryError(self.path, f"no clip named {name!r}; the library has: "
-                           + ", ".join(c.name for c in self.clips[:20]) + (" ..." if len(self.clips) > 20 else ""))
+        raise LibraryError(
+            self.path,
+            f"no clip named {name!r}; the library has: "
+            + ", ".join(c.name for c in self.clips[:20])
+            + (" ..." if len(self.clips) > 20 else ""),
+        )
 
     def _as_backend(self, x: np.ndarray):
         if self.device is None:
@@ -665,31 +786,61 @@ class MotionLibrary:
         fields = FRAME_FIELDS if fields is None else tuple(fields)
         for f in fields:
             if f not in FRAME_FIELDS:
-                raise LibraryError(path, f"unknown field {f!r}; fields are {', '.join(FRAME_FIELDS)}")
+                raise LibraryError(
+                    path, f"unknown field {f!r}; fields are {', '.join(FRAME_FIELDS)}"
+                )
         with _open_h5(path) as h:
             try:
-                return cls._read(h, path, fields, bodies, device, expected_fingerprint, check_finite,
-                                 (checks or ValueChecks()) if verify else None)
+                return cls._read(
+                    h,
+                    path,
+                    fields,
+                    bodies,
+                    device,
+                    expected_fingerprint,
+                    check_finite,
+                    (checks or ValueChecks()) if verify else None,
+                )
             except _Damaged as d:  # only from the clip table: frame damage is reported in _read
-                raise LibraryError(path, Damage("clips", d.rows, [], d.detail).describe()
-                                   + "; copy the library again from a good copy") from None
+                raise LibraryError(
+                    path,
+                    Damage("clips", d.rows, [], d.detail).describe()
+                    + "; copy the library again from a good copy",
+                ) from None
             except (OSError, RuntimeError) as exc:  # damaged metadata
-                raise LibraryError(path, f"is damaged ({exc}); copy it again or rebuild it") from None
+                raise LibraryError(
+                    path, f"is damaged ({exc}); copy it again or rebuild it"
+                ) from None
 
     @classmethod
     def _read(cls, h, path, fields, bodies, device, expected_fingerprint, check_finite, checks):
         attrs = dict(h.attrs)
-        for key in ("schema_version", "fps", "joint_names", "body_names", "robot_fingerprint", "num_frames"):
+        for key in (
+            "schema_version",
+            "fps",
+            "joint_names",
+            "body_names",
+            "robot_fingerprint",
+            "num_frames",
+        ):
             if key not in attrs:
-                raise LibraryError(path, f"missing attribute {key!r}: not a Stubborn motion library")
+                raise LibraryError(
+                    path, f"missing attribute {key!r}: not a Stubborn motion library"
+                )
         attrs.setdefault("robot_name", "")
         attrs.setdefault("writer", "")
         if int(attrs["schema_version"]) != SCHEMA_VERSION:
-            raise LibraryError(path, f"schema version {attrs['schema_version']}, this Stubborn reads "
-                               f"version {SCHEMA_VERSION}; rebuild the library with this version")
+            raise LibraryError(
+                path,
+                f"schema version {attrs['schema_version']}, this Stubborn reads "
+                f"version {SCHEMA_VERSION}; rebuild the library with this version",
+            )
         if expected_fingerprint and attrs["robot_fingerprint"] != expected_fingerprint:
-            raise LibraryError(path, f"was written for robot {attrs['robot_fingerprint']}, expected "
-                               f"{expected_fingerprint}")
+            raise LibraryError(
+                path,
+                f"was written for robot {attrs['robot_fingerprint']}, expected "
+                f"{expected_fingerprint}",
+            )
         n = int(attrs["num_frames"])
         joint_names = json.loads(attrs["joint_names"])
         all_bodies = json.loads(attrs["body_names"])
@@ -699,15 +850,20 @@ class MotionLibrary:
                 raise LibraryError(path, f"missing dataset frames/{key}")
             ds = h[f"frames/{key}"]
             if ds.shape != (n, *shapes[key]):
-                raise LibraryError(path, f"dataset frames/{key} has shape {ds.shape}, expected {(n, *shapes[key])}")
+                raise LibraryError(
+                    path, f"dataset frames/{key} has shape {ds.shape}, expected {(n, *shapes[key])}"
+                )
         for key in _CLIP_COLUMNS:
             if f"clips/{key}" not in h:
                 raise LibraryError(path, f"missing dataset clips/{key}")
         columns = _read_columns(h)
         clips = _clip_table(columns, path, n)
         if "digest" in attrs and _digest(columns) != _plain(attrs["digest"]):
-            raise LibraryError(path, "the clip table is damaged (digest mismatch); copy the library again "
-                               "from a good copy")
+            raise LibraryError(
+                path,
+                "the clip table is damaged (digest mismatch); copy the library again "
+                "from a good copy",
+            )
 
         body_idx = list(range(len(all_bodies)))
         if bodies is not None:
@@ -736,26 +892,41 @@ class MotionLibrary:
                 try:
                     _read_rows(ds, lo, m, buf)
                 except _Damaged as d:
-                    raise LibraryError(path, Damage(f"frames/{key}", d.rows, _clips_of(d.rows, clips)).describe(clips)
-                                       + "; " + _DAMAGE_HELP) from None
+                    raise LibraryError(
+                        path,
+                        Damage(f"frames/{key}", d.rows, _clips_of(d.rows, clips)).describe(clips)
+                        + "; "
+                        + _DAMAGE_HELP,
+                    ) from None
                 data = buf[:m]
                 if key.startswith("body_") and bodies is not None:
                     data = data[:, body_idx]
                 data = data.reshape(data.shape[0], -1)
                 if check_finite and not np.isfinite(data.sum(axis=1, dtype=np.float64)).all():
                     _raise_not_finite(path, key, data, lo, clips)
-                packed[lo:lo + data.shape[0], cols] = data
+                packed[lo : lo + data.shape[0], cols] = data
         checksummed = all(h[f"frames/{k}"].fletcher32 for k in FRAME_FIELDS)
         verified = False
         if checks is not None and fields:
             views = {k: packed[:, c].reshape(n, *s) for k, (c, s) in layout.items()}
             limits = _library_joint_limits(attrs, len(joint_names))
-            problem = check_values(views, clips, float(attrs["fps"]), limits, joint_names,
-                                   [all_bodies[i] for i in body_idx], checks, root_body=all_bodies[0])
+            problem = check_values(
+                views,
+                clips,
+                float(attrs["fps"]),
+                limits,
+                joint_names,
+                [all_bodies[i] for i in body_idx],
+                checks,
+                root_body=all_bodies[0],
+            )
             if problem:
-                raise LibraryError(path, problem[1] + "; the clip was written wrong or the file was changed: "
-                                   "re-create this clip (or pass --no-verify to skip value checks)",
-                                   clip=problem[0])
+                raise LibraryError(
+                    path,
+                    problem[1] + "; the clip was written wrong or the file was changed: "
+                    "re-create this clip (or pass --no-verify to skip value checks)",
+                    clip=problem[0],
+                )
             verified = True
         if device is not None:
             import torch
@@ -793,11 +964,14 @@ class MotionLibrary:
 
     def clip_fields(self, name: str) -> dict:
         c = self.clip(name)
-        return self.gather(np.arange(c.start, c.stop) if self.device is None else
-                           self._as_backend(np.arange(c.start, c.stop)))
+        return self.gather(
+            np.arange(c.start, c.stop)
+            if self.device is None
+            else self._as_backend(np.arange(c.start, c.stop))
+        )
 
 
-# -- value checks -----------------------------------------------------------------------------------
+# -- value checks ----------------------------------------------------------------------------------
 def _library_joint_limits(attrs: dict, num_joints: int) -> np.ndarray | None:
     """(J, 2) rad: the ranges stored with the library, or for one written before they were stored,
     the bundled robot's if it is the library's robot; None (no limit check) otherwise."""
@@ -836,33 +1010,56 @@ def check_values(
     stops = np.repeat([c.stop for c in clips], [c.length for c in clips])
     root_body = body_names[0] if root_body is None and body_names else root_body
     root = body_names.index(root_body) if root_body in body_names else None
+    if joint_limits is not None:
+        low = (joint_limits[:, 0] - checks.joint_limit_tol).astype(np.float32)
+        high = (joint_limits[:, 1] + checks.joint_limit_tol).astype(np.float32)
+    lo_n2, hi_n2 = (1 - checks.quat_norm_tol) ** 2, (1 + checks.quat_norm_tol) ** 2
     for lo in range(0, n, _READ_BLOCK):
         hi = min(n, lo + _READ_BLOCK)
         t = np.arange(lo, hi)
         prev, nxt = np.maximum(t - 1, starts[lo:hi]), np.minimum(t + 1, stops[lo:hi] - 1)
-        span = (nxt - prev) * dt
-        span = np.where(span > 0, span, np.inf)  # a one-frame clip: derivative 0, as the writer's
-        bad: list[tuple[int, int, str]] = []  # (rank, global frame, message) of each check's first failure
+        span = ((nxt - prev) * dt).astype(np.float32)
+        span = np.where(
+            span > 0, span, np.float32(np.inf)
+        )  # a one-frame clip: derivative 0, as the writer's
+        bad: list[
+            tuple[int, int, str]
+        ] = []  # (rank, global frame, message) of each check's first failure
         if "joint_pos" in fields and joint_limits is not None:
             q = fields["joint_pos"][lo:hi]
-            out = np.maximum(joint_limits[:, 0] - q, q - joint_limits[:, 1])  # (T, J) rad outside
-            over = out > checks.joint_limit_tol
+            over = (q < low) | (q > high)  # (T, J)
             if over.any():
                 f, j = np.argwhere(over)[0]
-                bad.append((0, lo + f, f"joint_pos of {joint_names[j]} is {q[f, j]:.4g} rad at frame {{}}, "
-                            f"outside its range [{joint_limits[j, 0]:.3f}, {joint_limits[j, 1]:.3f}] rad by "
-                            f"more than {checks.joint_limit_tol:g} rad"))
+                bad.append(
+                    (
+                        0,
+                        lo + f,
+                        f"joint_pos of {joint_names[j]} is {q[f, j]:.4g} rad at frame {{}}, "
+                        f"outside its range [{joint_limits[j, 0]:.3f}, "
+                        f"{joint_limits[j, 1]:.3f}] rad by "
+                        f"more than {checks.joint_limit_tol:g} rad",
+                    )
+                )
         for key in ("root_quat", "body_quat_w"):
             if key not in fields:
                 continue
             x = fields[key][lo:hi]
-            norm = np.sqrt(np.einsum("...i,...i->...", x, x, dtype=np.float64))
-            off = np.abs(norm - 1.0) > checks.quat_norm_tol
+            norm2 = np.einsum(
+                "...i,...i->...", x, x
+            )  # |q|^2, float32 (exact enough for the tolerance)
+            off = (norm2 < lo_n2) | (norm2 > hi_n2)
             if off.any():
                 idx = np.argwhere(off)[0]
+                norm = np.sqrt(norm2)
                 body = f" (body {body_names[idx[1]]})" if key == "body_quat_w" else ""
-                bad.append((0, lo + idx[0], f"{key}{body} has norm {norm[tuple(idx)]:.4g} at frame {{}}; "
-                            "quaternions must be of unit length"))
+                bad.append(
+                    (
+                        0,
+                        lo + idx[0],
+                        f"{key}{body} has norm {norm[tuple(idx)]:.4g} at frame {{}}; "
+                        "quaternions must be of unit length",
+                    )
+                )
         pairs = [("joint_pos", "joint_vel", None, checks.joint_vel_tol, "rad/s")]
         if root is not None:
             pairs.append(("root_pos", "body_lin_vel_w", root, checks.root_vel_tol, "m/s"))
@@ -870,32 +1067,51 @@ def check_values(
             if pos_key not in fields or vel_key not in fields:
                 continue
             pos = fields[pos_key]
-            fd = (pos[nxt].astype(np.float64) - pos[prev]) / span[:, None]
+            fd = (pos[nxt] - pos[prev]) / span[
+                :, None
+            ]  # float32: ~1e-4 m/s at 100 m from the origin
             vel = fields[vel_key][lo:hi] if body is None else fields[vel_key][lo:hi, body]
             err = np.abs(vel - fd) > tol
             if err.any():
                 f, j = np.argwhere(err)[0]
-                what = f"joint_vel of {joint_names[j]}" if body is None else f"body_lin_vel_w of {root_body}"
-                bad.append((1, lo + f, f"{what} is {vel[f, j]:.4g} {unit} at frame {{}}, but the positions at the "
-                            f"library's rate ({fps} Hz) give {fd[f, j]:.4g} {unit}"))
+                what = (
+                    f"joint_vel of {joint_names[j]}"
+                    if body is None
+                    else f"body_lin_vel_w of {root_body}"
+                )
+                bad.append(
+                    (
+                        1,
+                        lo + f,
+                        f"{what} is {vel[f, j]:.4g} {unit} at frame {{}}, but the positions at the "
+                        f"library's rate ({fps} Hz) give {fd[f, j]:.4g} {unit}",
+                    )
+                )
         if bad:
             # Values out of range before inconsistent velocities: a wrong position also makes the
             # velocities of its neighbours disagree, but the position is the one to name.
             _, frame, message = min(bad)
             clip = next(c for c in clips if c.start <= frame < c.stop)
             local = frame - clip.start
-            return clip.name, message.format(f"{local}" + (f" (global frame {frame})" if local != frame else ""))
+            return clip.name, message.format(
+                f"{local}" + (f" (global frame {frame})" if local != frame else "")
+            )
     return None
 
 
-def _raise_not_finite(path: Path, key: str, data: np.ndarray, first: int, clips: list[ClipInfo]) -> None:
+def _raise_not_finite(
+    path: Path, key: str, data: np.ndarray, first: int, clips: list[ClipInfo]
+) -> None:
     # A row sum is non-finite iff a value in it is NaN/Inf (finite float32 sums cannot overflow
     # float64), so the cheap check above only falls through to this exact search on failure.
     frame = first + int(np.argmax(~np.isfinite(data).all(axis=1)))
     clip = next((c for c in clips if c.start <= frame < c.stop), None)
     local = frame - clip.start if clip else frame
-    raise LibraryError(path, f"{key} is NaN or Inf at frame {local} (global frame {frame}); "
-                       "re-create this clip", clip=clip.name if clip else None)
+    raise LibraryError(
+        path,
+        f"{key} is NaN or Inf at frame {local} (global frame {frame}); re-create this clip",
+        clip=clip.name if clip else None,
+    )
 
 
 def _clip_table(cols: dict[str, list], path: Path, num_frames: int) -> list[ClipInfo]:
@@ -909,14 +1125,29 @@ def _clip_table(cols: dict[str, list], path: Path, num_frames: int) -> list[Clip
         if length <= 0:
             raise LibraryError(path, "clip is empty (0 frames)", clip=name)
         if start != expect:
-            raise LibraryError(path, f"clip starts at frame {start}, expected {expect}: clip table corrupt", clip=name)
+            raise LibraryError(
+                path,
+                f"clip starts at frame {start}, expected {expect}: clip table corrupt",
+                clip=name,
+            )
         expect = start + length
         try:
             quality = json.loads(cols["quality"][i] or "{}")
         except ValueError:
-            raise LibraryError(path, "quality column is not JSON: clip table corrupt", clip=name) from None
-        clips.append(ClipInfo(name, str(cols["source_file"][i]), str(cols["source_format"][i]),
-                              float(cols["source_fps"][i]), start, length, quality))
+            raise LibraryError(
+                path, "quality column is not JSON: clip table corrupt", clip=name
+            ) from None
+        clips.append(
+            ClipInfo(
+                name,
+                str(cols["source_file"][i]),
+                str(cols["source_format"][i]),
+                float(cols["source_fps"][i]),
+                start,
+                length,
+                quality,
+            )
+        )
     if expect != num_frames:
         raise LibraryError(path, f"clip table covers {expect} frames, the file has {num_frames}")
     return clips

@@ -20,8 +20,27 @@ import os
 import socket
 import sys
 import time
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
+
+
+_HELD: "weakref.WeakSet[WriterLock]" = weakref.WeakSet()  # the locks this process holds
+
+
+def _close_in_child() -> None:
+    # A forked child (e.g. a worker pool) shares the parent's lock; if it kept the descriptor, the
+    # lock would outlive a killed parent in its orphaned workers. Children never write the library.
+    for lock in list(_HELD):
+        try:
+            os.close(lock._fd)
+        except (OSError, TypeError):
+            pass
+        lock._fd = None
+    _HELD.clear()
+
+
+os.register_at_fork(after_in_child=_close_in_child)
 
 
 class LockHeld(RuntimeError):
@@ -29,8 +48,10 @@ class LockHeld(RuntimeError):
 
     def __init__(self, target: Path, lock_path: Path, holder: "Holder"):
         self.target, self.lock_path, self.holder = target, lock_path, holder
-        super().__init__(f"{target}: is being written by {holder.describe()}; wait for it to finish "
-                         f"(if no such process is running, delete {lock_path})")
+        super().__init__(
+            f"{target}: is being written by {holder.describe()}; wait for it to finish "
+            f"(if no such process is running, delete {lock_path})"
+        )
 
 
 @dataclass(frozen=True)
@@ -44,8 +65,12 @@ class Holder:
 
     @classmethod
     def me(cls) -> "Holder":
-        return cls(os.getpid(), socket.gethostname(), " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-                   time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+        return cls(
+            os.getpid(),
+            socket.gethostname(),
+            " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+            time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        )
 
     @classmethod
     def parse(cls, text: str) -> "Holder | None":
@@ -98,7 +123,9 @@ class WriterLock:
             except BlockingIOError:
                 holder = _read_holder(fd)
                 os.close(fd)
-                raise LockHeld(self.target, self.path, holder or Holder(0, "?", "unknown", "?")) from None
+                raise LockHeld(
+                    self.target, self.path, holder or Holder(0, "?", "unknown", "?")
+                ) from None
             except OSError as exc:
                 if exc.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
                     os.close(fd)
@@ -114,7 +141,12 @@ class WriterLock:
                 break
             os.close(fd)
         previous = _read_holder(fd)
-        if previous is not None and not flocked and previous.alive() and previous.pid != os.getpid():
+        if (
+            previous is not None
+            and not flocked
+            and previous.alive()
+            and previous.pid != os.getpid()
+        ):
             os.close(fd)
             raise LockHeld(self.target, self.path, previous)
         self.stale = previous
@@ -122,6 +154,7 @@ class WriterLock:
         os.pwrite(fd, json.dumps(Holder.me().__dict__).encode(), 0)
         os.fsync(fd)
         self._fd = fd
+        _HELD.add(self)
         return self
 
     def release(self) -> None:
@@ -132,6 +165,7 @@ class WriterLock:
                 self.path.unlink()
         except FileNotFoundError:
             pass
+        _HELD.discard(self)
         os.close(self._fd)
         self._fd = None
 

@@ -66,7 +66,9 @@ def without_checksums(src, dst):
         for group in ("frames", "clips"):
             g = b.create_group(group)
             for name, ds in a[group].items():
-                g.create_dataset(name, data=ds[...], maxshape=(None, *ds.shape[1:]), chunks=ds.chunks)
+                g.create_dataset(
+                    name, data=ds[...], maxshape=(None, *ds.shape[1:]), chunks=ds.chunks
+                )
     return dst
 
 
@@ -74,7 +76,9 @@ def without_checksums(src, dst):
 def long_lib(tmp_path_factory):
     """Clip 'a' covers body_pos_w chunks 0 and 1 entirely (560 frames each), 'b' comes after."""
     path = tmp_path_factory.mktemp("long") / "lib.h5"
-    return write_lib(path, walk_trajectory("a", seconds=24.0), walk_trajectory("b", seconds=2.0, seed=1))
+    return write_lib(
+        path, walk_trajectory("a", seconds=24.0), walk_trajectory("b", seconds=2.0, seed=1)
+    )
 
 
 def test_every_dataset_is_checksummed_and_the_clip_table_digested(long_lib):
@@ -94,7 +98,10 @@ def test_damaged_chunk_names_file_dataset_frames_and_what_to_do(long_lib, tmp_pa
     with pytest.raises(LibraryError) as err:
         MotionLibrary.open(path)
     msg = str(err.value)
-    assert str(path) in msg and "frames/body_pos_w is damaged (checksum mismatch) in frames 560-1119" in msg
+    assert (
+        str(path) in msg
+        and "frames/body_pos_w is damaged (checksum mismatch) in frames 560-1119" in msg
+    )
     assert "clip 'a' frames 560-1119" in msg and "--resume" in msg and "'b'" not in msg
     MotionLibrary.open(path, fields=["joint_pos"])  # the other datasets are intact
 
@@ -135,8 +142,11 @@ def test_library_without_checksums_opens_and_value_checks_catch_a_wild_joint(lon
     assert result.exit_code == 0 and result.output.count("without checksums") == 1
     # The issue's case: 120 bytes of joint_pos overwritten with 1e6 rad. No checksum to catch it.
     damage_chunk(old, "frames/joint_pos", 1250)
-    with pytest.raises(LibraryError, match=r"clip 'b'.*joint_pos of \w+ is 1e\+06 rad at frame 51 \(global "
-                       r"frame 1250\), outside its range"):
+    with pytest.raises(
+        LibraryError,
+        match=r"clip 'b'.*joint_pos of \w+ is 1e\+06 rad at frame 51 \(global "
+        r"frame 1250\), outside its range",
+    ):
         MotionLibrary.open(old)
     assert MotionLibrary.open(old, verify=False).field("joint_pos").max() == 1e6
     assert cli.invoke(app, ["inspect-motion", str(old), "--no-verify"]).exit_code == 0
@@ -151,12 +161,15 @@ def test_appending_rewrites_an_old_library_with_checksums(long_lib, tmp_path):
     assert lib.checksummed and [c.name for c in lib.clips] == ["a", "b", "c"]
 
 
-@pytest.mark.parametrize("damage, message", [
-    ("quat", r"clip 'a'.*root_quat has norm 2 at frame 7"),
-    ("body_quat", r"clip 'a'.*body_quat_w \(body \w+\) has norm 0 at frame 3"),
-    ("joint_vel", r"clip 'b'.*joint_vel of \w+ is 5 rad/s at frame 9"),
-    ("root_vel", r"clip 'b'.*body_lin_vel_w of pelvis is 3 m/s at frame 0"),
-])
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        ("quat", r"clip 'a'.*root_quat has norm 2 at frame 7"),
+        ("body_quat", r"clip 'a'.*body_quat_w \(body \w+\) has norm 0 at frame 3"),
+        ("joint_vel", r"clip 'b'.*joint_vel of \w+ is 5 rad/s at frame 9"),
+        ("root_vel", r"clip 'b'.*body_lin_vel_w of pelvis is 3 m/s at frame 0"),
+    ],
+)
 def test_value_checks_name_clip_and_frame(tmp_path, damage, message):
     path = write_lib(tmp_path / "lib.h5", walk_trajectory("a"), walk_trajectory("b", seed=1))
     with h5py.File(path, "r+") as h:  # written through HDF5: checksums are fine, values are not
@@ -178,7 +191,9 @@ def test_writer_refuses_what_the_reader_would(tmp_path):
     bad = walk_trajectory("wild", fps=50.0)
     bad.joint_pos[20, 3] = 7.0
     with LibraryWriter(tmp_path / "lib.h5") as w:
-        with pytest.raises(LibraryError, match=r"clip 'wild'.*joint_pos of \w+ is 7 rad at frame 20"):
+        with pytest.raises(
+            LibraryError, match=r"clip 'wild'.*joint_pos of \w+ is 7 rad at frame 20"
+        ):
             w.add(bad)
 
 
@@ -236,8 +251,17 @@ def commands(lib, ckpt, tmp):
     return {
         "inspect-motion": ["inspect-motion", lib],
         "export-motion": ["export-motion", lib, "--clip", "walk", "-o", str(tmp / "x.npz")],
-        "train": ["train", "--motions", lib, "--num-envs", "1", "--max-iterations", "1",
-                  "--run-dir", str(tmp / "run")],
+        "train": [
+            "train",
+            "--motions",
+            lib,
+            "--num-envs",
+            "1",
+            "--max-iterations",
+            "1",
+            "--run-dir",
+            str(tmp / "run"),
+        ],
         "eval": ["eval", str(ckpt), "--motions", lib],
         "play": ["play", str(ckpt), "--motions", lib, "--clip", "walk", "-o", str(tmp / "x.mp4")],
         "retarget --resume": ["retarget", "-o", lib, "--resume", "--jobs", "1"],
@@ -253,8 +277,13 @@ def test_unreadable_library_gives_one_message_and_exit_2_everywhere(kind, good, 
                 continue  # resuming is the repair: it drops the damaged clips (tested above)
             result = cli.invoke(app, args)
             assert result.exit_code == 2, (name, result.output)
-            assert MESSAGES[kind] in result.output and str(path) in result.output, (name, result.output)
-            assert "Traceback" not in result.output and result.output.count("error:") == 1, result.output
+            assert MESSAGES[kind] in result.output and str(path) in result.output, (
+                name,
+                result.output,
+            )
+            assert "Traceback" not in result.output and result.output.count("error:") == 1, (
+                result.output
+            )
             assert not (tmp_path / "run").exists() and not (tmp_path / "x.npz").exists()
     finally:
         cleanup()
@@ -262,12 +291,16 @@ def test_unreadable_library_gives_one_message_and_exit_2_everywhere(kind, good, 
 
 # -- one writer at a time ----------------------------------------------------------------------
 HOLDER = textwrap.dedent("""
-    import sys, time
+    import os, sys, time
     from stubborn.motionlib.library import LibraryWriter
     from tests.motion_fixtures import walk_trajectory
     w = LibraryWriter(sys.argv[1], append=True)
     w.add(walk_trajectory("theirs"))
-    print("ready", flush=True)
+    worker = os.fork()  # like retarget's worker pool: must not keep the lock if the parent dies
+    if worker == 0:
+        time.sleep(120)
+        os._exit(0)
+    print("ready", worker, flush=True)
     time.sleep(120)
 """)
 
@@ -275,25 +308,39 @@ HOLDER = textwrap.dedent("""
 def test_second_writer_refuses_naming_the_first_and_a_killed_ones_lock_is_taken_over(tmp_path):
     path = write_lib(tmp_path / "lib.h5", walk_trajectory("first"))
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    proc = subprocess.Popen([sys.executable, "-c", HOLDER, str(path)], stdout=subprocess.PIPE, cwd=repo,
-                            env={**os.environ, "PYTHONPATH": repo})
+    proc = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(path)],
+        stdout=subprocess.PIPE,
+        cwd=repo,
+        env={**os.environ, "PYTHONPATH": repo},
+    )
+    worker = None
     try:
-        assert proc.stdout.readline().strip() == b"ready"
+        ready, worker = proc.stdout.readline().split()
+        assert ready == b"ready"
         assert len(list(tmp_path.glob(".lib.h5.*.tmp"))) == 1
         with pytest.raises(LibraryError, match=rf"is being written by pid {proc.pid} on "):
             LibraryWriter(path, append=True)
         csv = tmp_path / "mine.csv"
-        np.savetxt(csv, np.zeros((10, 36)) + np.r_[0, 0, 0.76, 0, 0, 0, 1, np.zeros(29)], delimiter=",")
+        np.savetxt(
+            csv, np.zeros((10, 36)) + np.r_[0, 0, 0.76, 0, 0, 0, 1, np.zeros(29)], delimiter=","
+        )
         result = cli.invoke(app, ["import-motion", str(csv), "-o", str(path), "--append"])
         assert result.exit_code == 2 and f"pid {proc.pid}" in result.output, result.output
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    # The killed writer's lock is stale: the next writer takes it over and removes its temp file.
-    with LibraryWriter(path, append=True) as w:
-        assert w.stale_lock is not None and w.stale_lock.pid == proc.pid
-        assert [p.name for p in w.removed_temp_files][0].startswith(".lib.h5.")
-        w.add(walk_trajectory("mine"))
+    try:
+        # The killed writer's lock is stale (its forked worker still runs): the next writer takes
+        # it over and removes the temp file it left.
+        with LibraryWriter(path, append=True) as w:
+            assert w.stale_lock is not None and w.stale_lock.pid == proc.pid
+            assert [p.name for p in w.removed_temp_files][0].startswith(".lib.h5.")
+            assert "took over the lock" in w.notes()[0]
+            w.add(walk_trajectory("mine"))
+    finally:
+        if worker is not None:
+            os.kill(int(worker), signal.SIGKILL)
     assert [c.name for c in MotionLibrary.open(path).clips] == ["first", "mine"]
     assert sorted(os.listdir(tmp_path)) == ["lib.h5", "mine.csv"]  # no lock, no temp file left
 
@@ -345,5 +392,7 @@ def test_library_mode_follows_the_umask_and_a_rewrite_keeps_it(tmp_path):
 
 
 def test_torch_open_after_verification(long_lib):
-    lib = MotionLibrary.open(long_lib, device="cpu", bodies=["pelvis"], fields=["root_pos", "body_lin_vel_w"])
+    lib = MotionLibrary.open(
+        long_lib, device="cpu", bodies=["pelvis"], fields=["root_pos", "body_lin_vel_w"]
+    )
     assert lib.verified and isinstance(lib.packed, torch.Tensor)

@@ -171,10 +171,13 @@ def _plain(v):
 
 def _read_columns(h: h5py.File) -> dict[str, list]:
     g = h["clips"]
-    return {
-        k: (g[k].asstr()[...] if _CLIP_COLUMNS[k] is _STR else g[k][...]).tolist()
-        for k in _CLIP_COLUMNS
-    }
+    out = {}
+    for k in _CLIP_COLUMNS:
+        try:
+            out[k] = (g[k].asstr()[...] if _CLIP_COLUMNS[k] is _STR else g[k][...]).tolist()
+        except OSError as exc:
+            raise _Damaged([(0, g[k].shape[0] - 1)], str(exc), f"clips/{k}") from None
+    return out
 
 
 class LibraryWriter:
@@ -290,8 +293,7 @@ class LibraryWriter:
         if self.removed_temp_files:
             out.append(
                 f"{self.path}: removed {len(self.removed_temp_files)} temporary file(s) "
-                "a killed run left: "
-                + ", ".join(p.name for p in self.removed_temp_files)
+                "a killed run left: " + ", ".join(p.name for p in self.removed_temp_files)
             )
         if self.dropped:
             out.append(
@@ -500,6 +502,8 @@ class Damage:
     detail: str = ""
 
     def describe(self, clips: list[ClipInfo] | None = None) -> str:
+        if not self.frames:
+            return f"{self.dataset} is damaged ({self.detail})"
         what = "rows" if self.dataset.startswith("clips/") else "frames"
         ranges = ", ".join(f"{a}-{b}" for a, b in self.frames[:6]) + (
             " ..." if len(self.frames) > 6 else ""
@@ -516,12 +520,12 @@ class Damage:
             text += "; clip " + ", ".join(parts) + (" ..." if len(self.clips) > 6 else "")
         elif self.dataset.startswith("clips/"):
             text += " (the clip table)"
-        return text + (f" [{self.detail}]" if self.detail else "")
+        return text
 
 
 class _Damaged(Exception):
-    def __init__(self, rows: list[tuple[int, int]], detail: str):
-        self.rows, self.detail = rows, detail
+    def __init__(self, rows: list[tuple[int, int]], detail: str, dataset: str = ""):
+        self.rows, self.detail, self.dataset = rows, detail, dataset
 
 
 def _read_rows(ds: h5py.Dataset, lo: int, m: int, buf: np.ndarray) -> None:
@@ -583,7 +587,7 @@ def find_damage(path: str | os.PathLike, clips: list[ClipInfo]) -> list[Damage]:
         if "digest" in h.attrs:
             try:
                 columns = _read_columns(h)
-            except OSError:
+            except _Damaged:
                 columns = None  # a damaged clip table chunk is reported above
             if columns is not None and _digest(columns) != _plain(h.attrs["digest"]):
                 found.append(Damage("clips", [], [], "digest mismatch"))
@@ -804,7 +808,7 @@ class MotionLibrary:
             except _Damaged as d:  # only from the clip table: frame damage is reported in _read
                 raise LibraryError(
                     path,
-                    Damage("clips", d.rows, [], d.detail).describe()
+                    Damage(d.dataset, d.rows, [], d.detail).describe()
                     + "; copy the library again from a good copy",
                 ) from None
             except (OSError, RuntimeError) as exc:  # damaged metadata

@@ -124,8 +124,12 @@ def test_damaged_clip_table_is_reported(long_lib, tmp_path):
     path = tmp_path / "lib.h5"
     path.write_bytes(open(long_lib, "rb").read())
     damage_chunk(path, "clips/start", 0, payload=b"\x07" * 8)
-    with pytest.raises(LibraryError, match="damaged"):
+    with pytest.raises(
+        LibraryError,
+        match=r"clips/start is damaged \(checksum mismatch\) in rows 0-1 \(the clip table\); copy",
+    ):
         MotionLibrary.open(path, fields=())
+    assert cli.invoke(app, ["inspect-motion", str(path), "--verify"]).exit_code == 2
     # A changed name: strings carry no checksum, the digest sees it.
     fresh = write_lib(tmp_path / "fresh.h5", walk_trajectory("a"))
     with h5py.File(fresh, "r+") as h:

@@ -47,8 +47,7 @@ import numpy as np
 
 from .. import __version__
 from .lock import LockHeld, WriterLock
-from .model import BatchedFK, body_names, build_mj_model
-from .robot import RobotConfig, load_robot_config
+from .robot import BatchedFK, RobotConfig, body_names, build_mj_model, load_robot_config
 from .trajectory import FRAME_FIELDS, RobotTrajectory, library_frames
 
 SCHEMA_VERSION = 1

@@ -42,9 +42,10 @@ def inspect_motion(
         verify_or_fail(library, human_console(as_json))
     lib = MotionLibrary.open(library, verify=not no_verify)
     if not lib.checksummed:
-        err_console.print(f"note: {library} was written without checksums (by {lib.writer or 'an older '
-                          'Stubborn'}): damage in it cannot be detected; the next `retarget --resume` or "
-                          "`import-motion --append` on it rewrites it with them", highlight=False)
+        by = lib.writer or "an older Stubborn"
+        err_console.print(f"note: {library} was written without checksums (by {by}): damage in it cannot "
+                          "be detected; the next `retarget --resume` or `import-motion --append` on it "
+                          "rewrites it with them", highlight=False)
     clips = [lib.clip(clip)] if clip else lib.clips
     rows = [clip_summary(lib, c) for c in clips]
     summary = {

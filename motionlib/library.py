@@ -32,6 +32,7 @@ library's lock (:mod:`.lock`); a writer that adds nothing creates nothing.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -343,7 +344,7 @@ class LibraryWriter:
         for key, dtype in _CLIP_COLUMNS.items():
             _create_dataset(clips, key, (), dtype, 256)
 
-    def _copy_good_clips(self, existing: "MotionLibrary") -> None:
+    def _copy_good_clips(self, existing: MotionLibrary) -> None:
         """Rewrite the existing library's undamaged clips (and its run log) into the new file."""
         with h5py.File(existing.path, "r") as src:
             self._h5.attrs["runs"] = src.attrs.get("runs", "[]")
@@ -468,7 +469,7 @@ class LibraryWriter:
         if lock is not None:
             lock.release()
 
-    def __enter__(self) -> "LibraryWriter":
+    def __enter__(self) -> LibraryWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -478,10 +479,8 @@ class LibraryWriter:
             self.abort()
 
     def __del__(self) -> None:  # an abandoned writer never leaves its temp file or lock behind
-        try:
+        with contextlib.suppress(Exception):
             self.abort()
-        except Exception:
-            pass
 
 
 def _umask() -> int:
@@ -771,7 +770,7 @@ class MotionLibrary:
         check_finite: bool = True,
         verify: bool = True,
         checks: ValueChecks | None = None,
-    ) -> "MotionLibrary":
+    ) -> MotionLibrary:
         """Open and validate a library.
 
         fields: which FRAME_FIELDS to load (default all; () loads only the clip table).

@@ -13,6 +13,7 @@ on this host whose process is gone is stale; a holder on another host is trusted
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import json
@@ -24,18 +25,15 @@ import weakref
 from dataclasses import dataclass
 from pathlib import Path
 
-
-_HELD: "weakref.WeakSet[WriterLock]" = weakref.WeakSet()  # the locks this process holds
+_HELD: weakref.WeakSet[WriterLock] = weakref.WeakSet()  # the locks this process holds
 
 
 def _close_in_child() -> None:
     # A forked child (e.g. a worker pool) shares the parent's lock; if it kept the descriptor, the
     # lock would outlive a killed parent in its orphaned workers. Children never write the library.
     for lock in list(_HELD):
-        try:
+        with contextlib.suppress(OSError, TypeError):
             os.close(lock._fd)
-        except (OSError, TypeError):
-            pass
         lock._fd = None
     _HELD.clear()
 
@@ -46,7 +44,7 @@ os.register_at_fork(after_in_child=_close_in_child)
 class LockHeld(RuntimeError):
     """Another live process holds the lock; ``holder`` says who."""
 
-    def __init__(self, target: Path, lock_path: Path, holder: "Holder"):
+    def __init__(self, target: Path, lock_path: Path, holder: Holder):
         self.target, self.lock_path, self.holder = target, lock_path, holder
         super().__init__(
             f"{target}: is being written by {holder.describe()}; wait for it to finish "
@@ -64,7 +62,7 @@ class Holder:
     started: str
 
     @classmethod
-    def me(cls) -> "Holder":
+    def me(cls) -> Holder:
         return cls(
             os.getpid(),
             socket.gethostname(),
@@ -73,7 +71,7 @@ class Holder:
         )
 
     @classmethod
-    def parse(cls, text: str) -> "Holder | None":
+    def parse(cls, text: str) -> Holder | None:
         try:
             d = json.loads(text)
             return cls(int(d["pid"]), str(d["host"]), str(d["command"]), str(d["started"]))
@@ -114,7 +112,7 @@ class WriterLock:
         self.stale: Holder | None = None
         self._fd: int | None = None
 
-    def acquire(self) -> "WriterLock":
+    def acquire(self) -> WriterLock:
         while True:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
             try:
@@ -173,7 +171,7 @@ class WriterLock:
     def held(self) -> bool:
         return self._fd is not None
 
-    def __enter__(self) -> "WriterLock":
+    def __enter__(self) -> WriterLock:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:

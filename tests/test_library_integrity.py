@@ -10,11 +10,13 @@ import signal
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 import torch
+from test_env import write_library
 from typer.testing import CliRunner
 
 from stubborn.cli.main import app
@@ -30,8 +32,6 @@ from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
 from stubborn.trainer.train import StubbornRunner
 from tests.motion_fixtures import walk_trajectory
-
-from test_env import write_library
 
 cli = CliRunner()
 
@@ -93,7 +93,7 @@ def test_every_dataset_is_checksummed_and_the_clip_table_digested(long_lib):
 
 def test_damaged_chunk_names_file_dataset_frames_and_what_to_do(long_lib, tmp_path):
     path = tmp_path / "lib.h5"
-    path.write_bytes(open(long_lib, "rb").read())
+    path.write_bytes(long_lib.read_bytes())
     damage_chunk(path, "frames/body_pos_w", 600)  # chunk 1: frames 560-1119, all in clip 'a'
     with pytest.raises(LibraryError) as err:
         MotionLibrary.open(path)
@@ -122,7 +122,7 @@ def test_damaged_chunk_names_file_dataset_frames_and_what_to_do(long_lib, tmp_pa
 
 def test_damaged_clip_table_is_reported(long_lib, tmp_path):
     path = tmp_path / "lib.h5"
-    path.write_bytes(open(long_lib, "rb").read())
+    path.write_bytes(long_lib.read_bytes())
     damage_chunk(path, "clips/start", 0, payload=b"\x07" * 8)
     with pytest.raises(
         LibraryError,
@@ -194,11 +194,11 @@ def test_value_checks_name_clip_and_frame(tmp_path, damage, message):
 def test_writer_refuses_what_the_reader_would(tmp_path):
     bad = walk_trajectory("wild", fps=50.0)
     bad.joint_pos[20, 3] = 7.0
-    with LibraryWriter(tmp_path / "lib.h5") as w:
-        with pytest.raises(
-            LibraryError, match=r"clip 'wild'.*joint_pos of \w+ is 7 rad at frame 20"
-        ):
-            w.add(bad)
+    with (
+        LibraryWriter(tmp_path / "lib.h5") as w,
+        pytest.raises(LibraryError, match=r"clip 'wild'.*joint_pos of \w+ is 7 rad at frame 20"),
+    ):
+        w.add(bad)
 
 
 # -- unreadable files: one message, exit code 2, from every command that reads libraries -------
@@ -221,7 +221,7 @@ def ckpt(good, tmp_path_factory):
 def broken(kind, good, d):
     """A path of the given kind of unreadable library, and a cleanup function."""
     p = d / f"{kind}.h5"
-    data = open(good, "rb").read()
+    data = Path(good).read_bytes()
     if kind == "truncated":
         p.write_bytes(data[: len(data) // 3])
     elif kind == "empty":

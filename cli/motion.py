@@ -9,7 +9,17 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from stubborn.cli.common import JSON_HELP, console, fail, human_console, print_json, print_table, user_errors
+from stubborn.cli.common import (
+    JSON_HELP,
+    console,
+    err_console,
+    fail,
+    human_console,
+    print_json,
+    print_table,
+    user_errors,
+    verify_or_fail,
+)
 from stubborn.motionlib.library import LibraryWriter, MotionLibrary
 from stubborn.motionlib.stats import clip_summary
 
@@ -22,14 +32,26 @@ def inspect_motion(
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write joint trajectories and root path of a clip (PNG)"),
     render: Optional[Path] = typer.Option(None, "--render", help="Render a clip headless to .mp4 or .gif"),
     seconds: Optional[float] = typer.Option(None, "--seconds", help="Render at most this many seconds"),
+    verify: bool = typer.Option(False, "--verify", help="Read every chunk of every dataset and report OK "
+                                "or what is damaged (exit code 2 if anything is)"),
+    no_verify: bool = typer.Option(False, "--no-verify", help="Skip the value checks on open (joint limits, "
+                                   "unit quaternions, velocities); checksums are always verified"),
 ) -> None:
     """Summarise a motion library: clips, frames, robot, per-clip statistics and quality metrics."""
-    lib = MotionLibrary.open(library)
+    if verify:
+        verify_or_fail(library, human_console(as_json))
+    lib = MotionLibrary.open(library, verify=not no_verify)
+    if not lib.checksummed:
+        by = lib.writer or "an older Stubborn"
+        err_console.print(f"note: {library} was written without checksums (by {by}): damage in it cannot "
+                          "be detected; the next `retarget --resume` or `import-motion --append` on it "
+                          "rewrites it with them", highlight=False)
     clips = [lib.clip(clip)] if clip else lib.clips
     rows = [clip_summary(lib, c) for c in clips]
     summary = {
         "path": str(library), "schema_version": lib.schema_version, "fps": lib.fps,
         "robot": lib.robot_name, "robot_fingerprint": lib.fingerprint, "writer": lib.writer,
+        "checksums": lib.checksummed,
         "num_clips": len(lib.clips), "num_frames": lib.num_frames, "duration_s": lib.duration,
         "num_joints": len(lib.joint_names), "num_bodies": len(lib.body_names), "runs": lib.runs, "clips": rows,
     }
@@ -118,6 +140,8 @@ def import_motion(
     if dup:
         fail(f"duplicate clip names {sorted(dup)}: rename the files")
     writer = LibraryWriter(output, fps=library_fps, append=append, overwrite=overwrite)
+    for note in writer.notes():
+        err_console.print(note, highlight=False, soft_wrap=True)
     writer.record_run("import-motion", {"paths": [str(p) for p in paths], "format": fmt,
                                         "layout": layout, "fps": fps, "library_fps": library_fps})
     done = []
@@ -149,6 +173,7 @@ def export_motion(
              "breadth-first). Default: mjlab"),
     fps: Optional[float] = typer.Option(None, "--fps", help="Output rate (default: the format's, 50 Hz)"),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
+    no_verify: bool = typer.Option(False, "--no-verify", help="Skip the value checks on open"),
 ) -> None:
     """Export one clip as a motion npz that mjlab's or BeyondMimic's tracking task reads.
 
@@ -160,7 +185,7 @@ def export_motion(
 
     if layout not in EXPORT_LAYOUTS:
         fail(f"--format must be one of {', '.join(EXPORT_LAYOUTS)}, got {layout!r}")
-    lib = MotionLibrary.open(library)
+    lib = MotionLibrary.open(library, verify=not no_verify)
     path = write_npz(lib, clip, output, layout, fps)
     lay = motion_layouts()[layout]
     with np.load(path) as d:

@@ -6,7 +6,6 @@ import dataclasses
 import json
 import math
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
@@ -20,10 +19,10 @@ def sim2sim(
     motions: Path = typer.Option(
         ..., "--motions", help="Motion library (.h5) at the policy's rate"
     ),
-    clips: Optional[list[str]] = typer.Option(
+    clips: list[str] | None = typer.Option(
         None, "--clip", help="Play only this clip (repeatable; default every clip)"
     ),
-    out: Optional[Path] = typer.Option(
+    out: Path | None = typer.Option(
         None,
         "-o",
         "--output",

@@ -11,7 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from stubborn.motionlib import quat as Q
-from stubborn.retarget.bvh import (
+from stubborn.retarget.io import MotionFileError
+from stubborn.retarget.io.bvh import (
     LAFAN1_JOINT_NAMES,
     POSITION_CHANNELS,
     ROTATION_CHANNELS,
@@ -25,8 +26,7 @@ from stubborn.retarget.bvh import (
     write_bvh,
     write_clip,
 )
-from stubborn.retarget.human import MotionFileError
-from stubborn.retarget.synthetic import ANKLE_HEIGHT, TOE_HEIGHT, make_lafan1_walk
+from tests.fixtures.synthetic import ANKLE_HEIGHT, TOE_HEIGHT, make_lafan1_walk
 
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample_walk.bvh"
 ALL_CHANNELS = POSITION_CHANNELS + ROTATION_CHANNELS
@@ -355,7 +355,7 @@ def test_walk_shape_and_skeleton(walk_fk):
     assert walk.joint_names == list(LAFAN1_JOINT_NAMES) and walk.motion.shape == (120, 69)
     assert walk.channels[0] == ("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation")
     assert all(c == ("Zrotation", "Yrotation", "Xrotation") for c in walk.channels[1:])
-    # Example LAFAN1 bone lengths, REFERENCE.md section 3.
+    # LAFAN1's bone lengths (docs/REFERENCES.md, LAFAN1).
     expected = {"LeftLeg": 43.5, "LeftFoot": 42.37, "LeftToe": 17.3, "LeftForeArm": 33.0, "LeftHand": 25.2}
     lengths = {name: np.linalg.norm(walk.offsets[_joint(walk, name)]) for name in expected}
     assert lengths == pytest.approx(expected)
@@ -414,3 +414,8 @@ def test_committed_sample_matches_the_generator():
     walk = make_lafan1_walk(seconds=4.0, fps=30.0, seed=0)
     np.testing.assert_allclose(sample.motion, walk.motion, atol=2e-6)  # 6 decimals, allowing last-digit drift
     np.testing.assert_allclose(bvh_fk(sample)[0], bvh_fk(walk)[0], atol=1e-4)
+
+
+def test_bundled_sample_is_the_generators_default_walk(tmp_path):
+    write_clip(tmp_path / "sample.bvh", make_lafan1_walk())
+    assert (tmp_path / "sample.bvh").read_bytes() == SAMPLE.read_bytes()

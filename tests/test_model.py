@@ -6,15 +6,15 @@ import pinocchio as pin
 import pytest
 
 from stubborn.motionlib import quat as Q
-from stubborn.motionlib.model import (
+from stubborn.motionlib.robot import (
     BatchedFK,
     body_names,
     build_mj_model,
     build_pin_model,
     joint_qpos_indices,
+    load_robot_config,
     mj_qpos_to_pin_q,
 )
-from stubborn.motionlib.robot import load_robot_config
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +44,7 @@ def test_model_structure(model):
         assert -act.biasprm[2] == pytest.approx(cfg.kd[i])
         assert act.forcerange[1] == pytest.approx(cfg.effort_limit[i])
         assert model.dof_armature[model.joint(name).dofadr[0]] == pytest.approx(cfg.armature[i])
-    assert 33.0 < sum(model.body_mass) < 33.7  # REFERENCE.md: 33.341 kg
+    assert 33.0 < sum(model.body_mass) < 33.7  # the URDF's total: 33.341 kg
     for site in ("left_ankle_roll_link_site", "right_ankle_roll_link_site", "left_rubber_hand_site"):
         assert model.site(site).id >= 0
 

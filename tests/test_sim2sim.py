@@ -9,6 +9,7 @@ import shutil
 import onnx
 import pytest
 import torch
+from test_env import write_library
 from typer.testing import CliRunner
 
 from stubborn.cli.main import app
@@ -18,8 +19,6 @@ from stubborn.trainer.evaluate import evaluate_checkpoint
 from stubborn.trainer.export import export_onnx
 from stubborn.trainer.sim2sim import Sim2Sim
 from stubborn.trainer.train import StubbornRunner
-
-from test_env import write_library
 
 
 @pytest.fixture(scope="module")

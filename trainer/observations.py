@@ -37,8 +37,9 @@ restores BeyondMimic's actor layout. The critic (training only) reads everything
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import torch
 

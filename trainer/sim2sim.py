@@ -1,14 +1,14 @@
 """Sim-to-sim: run an exported ONNX policy the way a deployment stack does, in plain MuJoCo.
 
 Nothing comes from the checkpoint or the training configuration. The robot is the G1 of
-:func:`stubborn.motionlib.model.build_mj_model` (one ``MjData``, ``mj_step``); everything about
+:func:`stubborn.motionlib.robot.build_mj_model` (one ``MjData``, ``mj_step``); everything about
 the policy is read from the ONNX file's metadata (:mod:`stubborn.trainer.export`):
 
     joint_names          which MuJoCo joint/actuator each action and joint observation column is
     joint_stiffness/damping   PD gains written into the position actuators
     default_joint_pos, action_scale   target = default_joint_pos + action_scale * action
     policy_dt            control period; physics substeps = policy_dt / the model's timestep
-    observation_names/dims   the actor's terms and their order (:mod:`~stubborn.trainer.observations`)
+    observation_names/dims   the actor's terms and their order (trainer.observations)
     body_names, anchor_body_name, root_body_name   the tracked bodies, anchor and root
 
 Protocol and metrics are :mod:`stubborn.trainer.evaluate`'s: each clip starts exactly in the
@@ -33,8 +33,7 @@ import onnx
 import torch
 
 from stubborn.motionlib.library import MotionLibrary
-from stubborn.motionlib.model import build_mj_model
-from stubborn.motionlib.robot import RobotConfig, load_robot_config
+from stubborn.motionlib.robot import RobotConfig, build_mj_model, load_robot_config
 from stubborn.motionlib.trajectory import FRAME_FIELDS
 
 from .evaluate import SUCCESS_HEIGHT, ClipResult

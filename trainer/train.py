@@ -30,9 +30,9 @@ import logging
 import os
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import torch
 from rsl_rl.algorithms import PPO
@@ -42,6 +42,7 @@ from rsl_rl.utils.logger import Logger
 from torch.utils.tensorboard import SummaryWriter
 
 from . import checkpoint as ckpt
+from . import distributed
 from .config import TrainCfg, dump_yaml, rsl_rl_config, to_dict
 from .env import TrackingEnv
 from .termination import termination_at
@@ -255,6 +256,9 @@ class StubbornRunner(OnPolicyRunner):
         """Seconds of the last iteration: collect (env + policy), env (env.step only), update."""
         self._deadline = float("inf")
 
+    def _configure_multi_gpu(self) -> None:
+        distributed.configure_runner(self)  # the process group is made by distributed.init
+
     def add_callback(
         self, every: int, fn: Callable[[StubbornRunner, int, MLPModel], dict | None]
     ) -> None:
@@ -306,7 +310,7 @@ class StubbornRunner(OnPolicyRunner):
             for cb in due:
                 self.logger.scalars(cb.fn(self, done, policy) or {}, done)
         self.env.termination = termination_at(self.train_cfg.env.termination, done)
-        if time.monotonic() >= self._deadline:
+        if distributed.agree(time.monotonic() >= self._deadline):  # all ranks stop together
             raise _BudgetSpent
 
     def policy_copy(self) -> MLPModel:
@@ -382,15 +386,22 @@ def train(
     cfg.validate()
     if cfg.runner.torch_threads > 0:
         torch.set_num_threads(cfg.runner.torch_threads)
-    torch.manual_seed(cfg.runner.seed)
-    env = TrackingEnv(cfg.env, cfg.motions, device=cfg.runner.device, seed=cfg.runner.seed)
-    run_dir = Path(cfg.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.yaml").write_text(dump_yaml(cfg))
+    # torchrun: one process per device, own envs and seed; rank 0 alone writes (distributed.py).
+    rank = distributed.current_rank()
+    cfg.runner.device = distributed.rank_device(cfg.runner.device, rank)
+    distributed.init(cfg.runner.device, rank)
+    seed = cfg.runner.seed + rank.rank
+    torch.manual_seed(seed)
+    env = TrackingEnv(cfg.env, cfg.motions, device=cfg.runner.device, seed=seed)
+    run_dir = Path(cfg.run_dir) if rank.is_main else None
+    if run_dir is not None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.yaml").write_text(dump_yaml(cfg))
     runner = StubbornRunner(env, cfg, run_dir, callbacks)
     if resume is not None:
         runner.load(resume)
         log.info("resumed %s at iteration %d", resume, runner.current_learning_iteration)
+    distributed.sync_start(runner, seed, rank)
     remaining = cfg.runner.max_iterations - runner.current_learning_iteration
     if remaining > 0:
         runner.learn(remaining)

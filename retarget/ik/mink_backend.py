@@ -1,0 +1,171 @@
+"""Frame-by-frame differential IK with mink (daqp QP solver) on the one G1 model.
+
+Tasks: the poses of all mapped bodies (one BodyPosesTask, `mink_tasks.py`: what one
+FrameTask per body would do, about four times cheaper; position/orientation costs from the
+targets, per frame) and a PostureTask toward the default pose. Limits: joint ranges
+(ConfigurationLimit), joint speeds (VelocityLimit with the robot's limits, split over the
+iterations of a frame so a frame-to-frame step never exceeds them), and collision avoidance
+(`GapLimit`, a corrected mink CollisionAvoidanceLimit, `mink_limits.py`) on the configured self-collision pairs
+(hands/forearms against torso and thighs, knee against knee) and on the foot contact spheres
+against the floor, so no foot is solved into the ground.
+
+The model's robot geoms have contype 0 (robot-robot contacts come only from explicit pairs), which
+mink's pair filter would read as "never collide": the IK's private model copy sets contype 1 on
+them, which changes nothing else since this model is only used for kinematics and distances.
+
+The first frame starts from the default pose placed on the pelvis target and is iterated to
+convergence in small speed-limited steps; every later frame starts from the previous solution,
+its root pose extrapolated by the last step (a rigid motion of the whole robot, which changes no
+self-collision distance; extrapolating the joints too would start arms inside the torso), and
+takes `max_iters` QP steps (default 1: the warm start leaves a small correction, and a second
+step halves the speed on 30 fps input for millimetres of keypoint error). A step that sinks a
+self-collision pair into contact is shortened for the joints moving that pair (`_step`). Task and
+limit objects are built once and reused; the output is deterministic.
+"""
+
+from __future__ import annotations
+
+import mink
+import mujoco
+import numpy as np
+
+from ...motionlib.robot import RobotGeometry, build_mj_model, chain_hinges
+from ..mapping import IKTargets
+from .base import IKFailed, IKParams, IKSolution
+from .mink_limits import GapLimit
+from .mink_tasks import BodyPosesTask
+
+
+class MinkIK:
+    """The mink `IKSolver` (module docstring)."""
+
+    def __init__(self, robot: RobotGeometry, body_names: tuple[str, ...], params: IKParams = IKParams()):
+        self.robot = robot
+        self.params = params
+        model = build_mj_model(robot.cfg)
+        robot_geoms = model.geom_bodyid > 0
+        model.geom_contype[robot_geoms & (model.geom_conaffinity > 0)] = 1
+        self.configuration = mink.Configuration(model, robot.default_qpos)
+        self.bodies = BodyPosesTask(model, body_names)
+        self.posture = mink.PostureTask(model, cost=params.posture_weight)
+        self.posture.set_target(robot.default_qpos)
+        self.tasks = [self.bodies, self.posture]
+        self.joint_limits = mink.ConfigurationLimit(model)
+        self.velocity_limit = mink.VelocityLimit(
+            model, dict(zip(robot.cfg.joint_names, robot.cfg.velocity_limit.tolist()))
+        )
+        self.limits = [self.joint_limits, self.velocity_limit]
+        # Foot against foot is left to the planted-foot targets: its 16 sphere pairs would cost more
+        # than all the others.
+        feet = {sole.body for sole in robot.soles.values()}
+        pairs = [(list(a), list(b)) for (a, b), names in zip(robot.self_pairs, robot.cfg.self_pairs)
+                 if a and b and not set(names) <= feet] if params.collision else []
+        self.self_limit = None
+        if pairs:
+            self.self_limit = GapLimit(
+                model,
+                pairs,
+                gain=params.collision_gain,
+                minimum_distance_from_collisions=params.collision_margin,
+                collision_detection_distance=params.collision_detect,
+            )
+            self.limits.append(self.self_limit)
+            self._pair_dofs = [_chain_dofs(model, model.geom_bodyid[g1]) | _chain_dofs(model, model.geom_bodyid[g2])
+                               for g1, g2 in self.self_limit.geom_id_pairs]
+        floor = [([robot.floor_geom], list(sole.geoms)) for sole in robot.soles.values()]
+        self.limits.append(
+            GapLimit(model, floor, gain=params.collision_gain, minimum_distance_from_collisions=0.0,
+                      collision_detection_distance=params.floor_detect)
+        )
+
+    def _set_targets(self, targets: IKTargets, t: int) -> None:
+        self.bodies.set_targets(targets.pos[t], targets.quat[t])
+        self.bodies.set_costs(targets.position_weight[t], targets.orientation_weight)
+
+    def _iterate(self, dt: float, iters: int, tol: float, limits) -> int:
+        conf = self.configuration
+        for i in range(iters):
+            try:
+                v = mink.solve_ik(conf, self.tasks, dt, "daqp", damping=self.params.damping, limits=limits)
+            except mink.NoSolutionFound:
+                # Pushing every pair out at once can conflict with the joint ranges: this step
+                # then keeps the ranges and speeds only, and the next one separates again.
+                v = mink.solve_ik(conf, self.tasks, dt, "daqp", damping=self.params.damping, limits=self.limits[:2])
+            self._step(v, dt)
+            if np.abs(v).max() * dt < tol:
+                return i + 1
+        return iters
+
+    def _step(self, v: np.ndarray, dt: float) -> None:
+        """Integrate the step; where it sinks a self-collision pair into contact (the distance
+        constraints are first order: a hand sliding along the curved torso at speed sinks by about
+        s^2 / 2r), halve the step of the joints that move that pair, up to `backtracks` times."""
+        conf = self.configuration
+        if self.self_limit is None:
+            conf.integrate_inplace(v, dt)
+            return
+        q0 = conf.q.copy()
+        conf.integrate_inplace(v, dt)
+        for _ in range(self.params.backtracks):
+            hit = self._sinking_dofs()
+            if hit is None:
+                return
+            v = v.copy()
+            v[hit] *= 0.5
+            conf.update(q0)
+            conf.integrate_inplace(v, dt)
+
+    def _sinking_dofs(self) -> np.ndarray | None:
+        """Boolean mask (nv,) of the joints moving the self-collision pairs now in contact, or None."""
+        lim, data = self.self_limit, self.configuration.data
+        hit = None
+        for idx in lim.near_pairs(data, 0.0):
+            g1, g2 = lim.geom_id_pairs[idx]
+            if mujoco.mj_geomDistance(lim.model, data, g1, g2, 0.0, lim.fromto) < 0.0:
+                hit = self._pair_dofs[idx] if hit is None else hit | self._pair_dofs[idx]
+        return hit
+
+    def solve(self, targets: IKTargets, fps: float) -> IKSolution:
+        T = targets.num_frames
+        p = self.params
+        out = np.empty((T, self.robot.model.nq))
+        t = 0
+        try:
+            self.configuration.update(self.robot.start_qpos(targets))
+            self._set_targets(targets, 0)
+            # Small speed-limited steps, so that no step jumps a hand through the torso between two
+            # linearisations of the collision constraints.
+            first_frame_iters = self._iterate(p.first_dt, p.first_iters, p.first_tol, self.limits)
+            out[0] = self.configuration.q
+            # Each of a frame's iterations may use 1/max_iters of the frame's speed budget.
+            dt = 1.0 / fps / p.max_iters
+            iterations = 0
+            for t in range(1, T):
+                guess = out[t - 1].copy()
+                if t >= 2:
+                    guess[:7] = _extrapolate_root(out[t - 1, :7], out[t - 2, :7])
+                self.configuration.update(guess)
+                self._set_targets(targets, t)
+                iterations += self._iterate(dt, p.max_iters, p.tol, self.limits)
+                out[t] = self.configuration.q
+        except Exception as exc:  # a QP failure names the frame it happened on
+            raise IKFailed(t, exc) from exc
+        return IKSolution(out, first_frame_iters, iterations)
+
+
+def _chain_dofs(model: mujoco.MjModel, body: int) -> np.ndarray:
+    """Boolean mask (nv,) of the hinge joints between the root and `body` (the free joint excluded)."""
+    mask = np.zeros(model.nv, dtype=bool)
+    mask[model.jnt_dofadr[chain_hinges(model, body)]] = True
+    return mask
+
+
+def _extrapolate_root(q1: np.ndarray, q0: np.ndarray) -> np.ndarray:
+    """Constant-velocity root pose (7,) from the last two: position 2 p1 - p0, rotation on SO(3)."""
+    g = 2.0 * q1 - q0
+    step = np.empty(4)
+    mujoco.mju_negQuat(step, q0[3:7])
+    mujoco.mju_mulQuat(step, q1[3:7], step)
+    mujoco.mju_mulQuat(g[3:7], step, q1[3:7])
+    mujoco.mju_normalize4(g[3:7])
+    return g

@@ -1,0 +1,134 @@
+"""Post-IK cleanup of a clip: zero-phase low-pass, planted legs re-solved, root lowered where a
+stretched leg cannot reach, joint ranges, joint speeds, floor.
+
+Order matters: the filter first (it may overshoot a range or a speed by a little and moves planted
+feet by millimetres), then the planted legs are re-solved (`replant.py`); where a planted
+foot still hangs above its spot (a heel strike with the knee straight: the scaled human leg reaches
+further than the G1's) by more than a tolerance, the root is lowered by the excess, less wherever
+that would put a body below the floor, and the legs re-solved, in up to `reach_passes` passes (a
+stretched leg that is also short horizontally gains less height than the drop, so what remains is
+lowered again); then
+ranges and speeds are enforced, and last the whole robot is lifted wherever a body would be below
+the floor. Lowering and lifting use the same smooth envelope, never below the needed height: a
+running maximum over 2r+1 frames averaged over the same 2r+1 frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import maximum_filter1d, uniform_filter1d
+from scipy.signal import butter, filtfilt
+
+from ...motionlib import quat as Q
+from ...motionlib.robot import RobotGeometry
+from ..mapping import IKTargets
+from .collisions import CollisionScanner
+from .replant import LegReplanter, ReplantParams
+
+
+@dataclass(frozen=True)
+class CleanupParams:
+    cutoff_hz: float = 10.0  # low-pass cutoff; the filter is skipped when at or above Nyquist
+    order: int = 2  # Butterworth order (applied forward and backward: zero phase, order 4 magnitude)
+    floor_window: float = 0.1  # s, half width r of the floor-lift and root-lowering envelopes
+    reach_tolerance: float = 0.0005  # m a planted foot may stay above its spot before the root is lowered
+    reach_passes: int = 3  # lower-and-re-solve passes (0: never lower the root)
+    replant: ReplantParams = field(default_factory=ReplantParams)  # the planted legs' re-solve
+
+
+def lowpass(x: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:
+    """Zero-phase Butterworth low-pass of x (T, ...) along time; unchanged if too short."""
+    if params.cutoff_hz >= 0.5 * fps:
+        return x
+    b, a = butter(params.order, params.cutoff_hz / (0.5 * fps))
+    if len(x) <= 3 * max(len(a), len(b)):
+        return x
+    return filtfilt(b, a, x, axis=0, padtype="odd")
+
+
+def smooth_qpos(qpos: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:
+    """Low-pass root position, root orientation (sign-continuous quaternions, renormalised) and joints."""
+    out = qpos.copy()
+    quat = qpos[:, 3:7].copy()
+    flips = np.cumprod(np.where(np.sum(quat[1:] * quat[:-1], axis=1) < 0, -1.0, 1.0))
+    quat[1:] *= flips[:, None]
+    out[:, :3] = lowpass(qpos[:, :3], fps, params)
+    out[:, 3:7] = Q.normalize(lowpass(quat, fps, params))
+    out[:, 7:] = lowpass(qpos[:, 7:], fps, params)
+    return out
+
+
+def enforce_joint_limits(joint_pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, vmax: np.ndarray, fps: float) -> np.ndarray:
+    """Clip joints (T, J) rad into [lo, hi] and limit every frame-to-frame step to vmax / fps.
+
+    The step limit is a causal pass (a step toward an in-range value stays in range); it only
+    acts where the filtered IK exceeded a speed limit, which the IK's own limit makes rare.
+    """
+    q = np.clip(joint_pos, lo, hi)
+    step = vmax / fps
+    dq = np.diff(q, axis=0)
+    if np.all(np.abs(dq) <= step):
+        return q
+    for t in range(1, len(q)):
+        q[t] = q[t - 1] + np.clip(q[t] - q[t - 1], -step, step)
+    return q
+
+
+def envelope(need: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:
+    """Smooth (T,) curve >= need (T,) >= 0: running max over 2r+1 frames, then their mean."""
+    r = max(1, int(round(params.floor_window * fps)))
+    smooth = uniform_filter1d(maximum_filter1d(need, 2 * r + 1, mode="nearest"), 2 * r + 1, mode="nearest")
+    return np.maximum(smooth, need)  # the envelope covers the need by construction; this guards rounding
+
+
+def lift_off_floor(qpos: np.ndarray, scanner: CollisionScanner, fps: float, params: CleanupParams) -> tuple[np.ndarray, np.ndarray]:
+    """Raise the root wherever a body is below the floor; returns (qpos, lift (T,) m)."""
+    depth = scanner(qpos).floor_depth
+    if not depth.any():
+        return qpos, depth
+    lift = envelope(depth, fps, params)
+    out = qpos.copy()
+    out[:, 2] += lift
+    return out, lift
+
+
+def lower_to_reach(qpos: np.ndarray, targets: IKTargets, replant: LegReplanter, scanner: CollisionScanner, fps: float,
+                   params: CleanupParams, blend_frames: int) -> np.ndarray:
+    """Lower the root where a planted foot cannot reach its spot, then re-solve the planted legs.
+
+    Where lowering would push a body (a swinging foot, the planted foot's other sole spheres) into
+    the floor, the drop is reduced by that depth again, so the final floor lift has nothing to undo.
+    """
+    def lowered(drop: np.ndarray) -> np.ndarray:
+        out = qpos.copy()
+        out[:, 2] -= drop
+        return replant(out, targets, blend_frames)
+
+    drop = np.zeros(len(qpos))
+    out = qpos
+    for _ in range(params.reach_passes):
+        short = np.maximum(replant.unreached_height(out, targets) - params.reach_tolerance, 0.0)
+        if not short.any():
+            break
+        drop = drop + envelope(short, fps, params)
+        out = lowered(drop)
+        depth = np.zeros(len(out))
+        moved = drop > 0
+        depth[moved] = scanner(out[moved]).floor_depth
+        if depth.any():
+            drop = np.maximum(drop - envelope(depth, fps, params), 0.0)
+            out = lowered(drop)
+    return out
+
+
+def cleanup(qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, scanner: CollisionScanner,
+            replant: LegReplanter, fps: float, params: CleanupParams, blend_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Filtered, replanted, limited, floor-free qpos (T, nq) and the floor lift applied (T,) m."""
+    out = replant(smooth_qpos(qpos, fps, params), targets, blend_frames)
+    out = lower_to_reach(out, targets, replant, scanner, fps, params, blend_frames)
+    adr = robot.joint_qpos
+    out[:, adr] = enforce_joint_limits(out[:, adr], robot.joint_range[:, 0], robot.joint_range[:, 1],
+                                       robot.cfg.velocity_limit, fps)
+    return lift_off_floor(out, scanner, fps, params)

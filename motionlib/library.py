@@ -1,6 +1,6 @@
 """The frame-indexed motion library (HDF5): schema, writer and reader.
 
-Layout of a library file (schema version 1)::
+Layout of a library file (schema version 2)::
 
     /                  attrs: schema_version, fps, joint_names, body_names, robot_name,
                               robot_fingerprint, writer, num_frames, runs (JSON list of the
@@ -14,6 +14,15 @@ Layout of a library file (schema version 1)::
     /clips/start       (C,) int64    first global frame
     /clips/length      (C,) int64    frames at the library rate
     /clips/quality     (C,) str      JSON object of per-clip quality metrics
+
+Added in schema version 2 (a version-1 file reads as all frames flat, no boxes, no skeleton)::
+
+    /frames/flat_ground      (N,) bool     False where the source stands on something above the
+                                           floor (a box not in the data): no episode starts there
+    /frames/source_keypoints (N, S, 3) float32 m, world (optional): the scaled source skeleton,
+                                           attr names (JSON list, S); NaN for clips without one
+    /clips/support           (C,) str      JSON list of support boxes {lo, hi (2,) m, top m,
+                                           top_human m, segments [[start, stop] library frames]}
 
 Writes are atomic: the writer works on a temporary file next to the target and renames it over
 the target when it is committed, so a crash or an interrupted run never leaves a half-written
@@ -36,9 +45,10 @@ import numpy as np
 import stubborn
 from stubborn.motionlib.robot import BatchedFK, body_names, build_mj_model
 from stubborn.motionlib.robot import RobotConfig, load_robot_config
-from stubborn.motionlib.trajectory import FRAME_FIELDS, RobotTrajectory, library_frames
+from stubborn.motionlib.trajectory import FRAME_FIELDS, RobotTrajectory, library_frames, resample_box
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_SCHEMAS = (1, 2)  # version 1: no support boxes / flat_ground / source skeleton
 DEFAULT_FPS = 50.0
 _READ_BLOCK = 65536  # frames per read when loading a library
 _STR = h5py.string_dtype()
@@ -74,6 +84,7 @@ class ClipInfo:
     start: int
     length: int
     quality: dict = field(default_factory=dict)
+    support: list = field(default_factory=list)  # support boxes (dicts, see the module docstring)
 
     @property
     def stop(self) -> int:
@@ -138,6 +149,7 @@ class LibraryWriter:
         if exists and append:
             shutil.copyfile(self.path, self._tmp)
             self._h5 = h5py.File(self._tmp, "r+")
+            _upgrade_to_v2(self._h5)
         else:
             self._h5 = h5py.File(self._tmp, "w")
             self._init_file()
@@ -165,6 +177,7 @@ class LibraryWriter:
         clips = h.create_group("clips")
         for key, dtype in _CLIP_COLUMNS.items():
             clips.create_dataset(key, shape=(0,), maxshape=(None,), dtype=dtype, chunks=(256,))
+        _init_support(h)
 
     # -- adding clips --------------------------------------------------------------------------
     def has_clip(self, name: str) -> bool:
@@ -201,6 +214,7 @@ class LibraryWriter:
         row = {**info.__dict__, "quality": json.dumps(info.quality)}
         for key in _CLIP_COLUMNS:
             clips[key][c] = row[key]
+        info.support = _write_support(self._h5, traj, frames, start, n, self.fps)
         self._h5.attrs["num_frames"] = start + n
         self._names.add(traj.name)
         return info
@@ -278,6 +292,8 @@ class MotionLibrary:
         self.clip_start = self._as_backend(starts)
         self.clip_length = self._as_backend(lengths)
         self.body_names: list[str] = []
+        self.flat_ground = np.ones(self.num_frames, dtype=bool)  # (N,) start frames allowed
+        self.source_keypoint_names: list[str] = []  # empty: no source skeleton stored
 
     @property
     def duration(self) -> float:
@@ -333,9 +349,9 @@ class MotionLibrary:
                     raise LibraryError(path, f"missing attribute {key!r}: not a Stubborn motion library")
             attrs.setdefault("robot_name", "")
             attrs.setdefault("writer", "")
-            if int(attrs["schema_version"]) != SCHEMA_VERSION:
+            if int(attrs["schema_version"]) not in READABLE_SCHEMAS:
                 raise LibraryError(path, f"schema version {attrs['schema_version']}, this Stubborn reads "
-                                   f"version {SCHEMA_VERSION}; rebuild the library with this version")
+                                   f"versions {READABLE_SCHEMAS}; rebuild the library with this version")
             if expected_fingerprint and attrs["robot_fingerprint"] != expected_fingerprint:
                 raise LibraryError(path, f"was written for robot {attrs['robot_fingerprint']}, expected "
                                    f"{expected_fingerprint}")
@@ -353,6 +369,7 @@ class MotionLibrary:
                 if f"clips/{key}" not in h:
                     raise LibraryError(path, f"missing dataset clips/{key}")
             clips = _read_clip_table(h, path, n)
+            flat_ground, keypoint_names = _read_support(h, path, n, clips)
 
             body_idx = list(range(len(all_bodies)))
             if bodies is not None:
@@ -392,6 +409,7 @@ class MotionLibrary:
             packed = torch.from_numpy(packed).to(device)
         lib = cls(path, attrs, clips, packed, layout, device)
         lib.body_names = [all_bodies[i] for i in body_idx]
+        lib.flat_ground, lib.source_keypoint_names = flat_ground, keypoint_names
         return lib
 
     # -- frame indexing ------------------------------------------------------------------------
@@ -417,6 +435,16 @@ class MotionLibrary:
             rows = torch.index_select(self.packed, 0, global_frame.reshape(-1))
         n = rows.shape[0]
         return {key: rows[:, cols].reshape(n, *shape) for key, (cols, shape) in self.layout.items()}
+
+    def source_keypoints(self, name: str) -> np.ndarray | None:
+        """(L, S, 3) m world scaled source skeleton of a clip (names: source_keypoint_names), read
+        from the file on demand; None if the library stores none or the clip has none (NaN)."""
+        if not self.source_keypoint_names:
+            return None
+        c = self.clip(name)
+        with h5py.File(self.path, "r") as h:
+            kp = h["frames/source_keypoints"][c.start:c.stop]
+        return None if np.isnan(kp).all() else kp
 
     def clip_fields(self, name: str) -> dict:
         c = self.clip(name)
@@ -454,3 +482,80 @@ def _read_clip_table(h: h5py.File, path: Path, num_frames: int) -> list[ClipInfo
     if expect != num_frames:
         raise LibraryError(path, f"clip table covers {expect} frames, the file has {num_frames}")
     return clips
+
+
+# -- schema 2: support above the floor and the source skeleton (see the module docstring) -------
+def _init_support(h: h5py.File) -> None:
+    h["frames"].create_dataset("flat_ground", shape=(0,), maxshape=(None,), dtype=bool, chunks=(65536,))
+    h["clips"].create_dataset("support", shape=(0,), maxshape=(None,), dtype=_STR, chunks=(256,))
+
+
+def _upgrade_to_v2(h: h5py.File) -> None:
+    """Appending to a version-1 file: every existing frame is flat ground, no clip has boxes."""
+    if int(h.attrs["schema_version"]) >= 2:
+        return
+    n, c = int(h.attrs["num_frames"]), h["clips/name"].shape[0]
+    _init_support(h)
+    h["frames/flat_ground"].resize(n, axis=0)
+    h["frames/flat_ground"][:] = True
+    h["clips/support"].resize(c, axis=0)
+    h["clips/support"][:] = "[]"
+    h.attrs["schema_version"] = SCHEMA_VERSION
+
+
+def _write_support(h: h5py.File, traj: RobotTrajectory, frames: dict, start: int, n: int, fps: float) -> list:
+    """Append a clip's flat_ground, source skeleton and support boxes; returns the boxes."""
+    flat = frames.get("flat_ground")
+    ds = h["frames/flat_ground"]
+    ds.resize(start + n, axis=0)
+    ds[start:] = True if flat is None else flat
+    kp = frames.get("source_keypoints")
+    if kp is not None and "source_keypoints" not in h["frames"]:
+        # the first clip with a skeleton fixes the names; earlier clips get NaN
+        S = kp.shape[1]
+        ds = h["frames"].create_dataset("source_keypoints", shape=(start, S, 3), maxshape=(None, S, 3),
+                                        dtype=np.float32, chunks=(max(1, 65536 // (3 * S)), S, 3),
+                                        fillvalue=np.nan)
+        ds.attrs["names"] = json.dumps(list(traj.source_keypoint_names))
+    if "source_keypoints" in h["frames"]:
+        ds = h["frames/source_keypoints"]
+        names = json.loads(ds.attrs["names"])
+        ds.resize(start + n, axis=0)
+        rows = np.full((n, len(names), 3), np.nan, dtype=np.float32)
+        if kp is not None:
+            have = list(traj.source_keypoint_names)
+            for i, name in enumerate(names):
+                if name in have:
+                    rows[:, i] = kp[:, have.index(name)]
+        ds[start:] = rows
+    boxes = [resample_box(b, traj.fps, fps) for b in traj.support_boxes]
+    clips = h["clips/support"]
+    clips.resize(clips.shape[0] + 1, axis=0)
+    clips[-1] = json.dumps(boxes)
+    return boxes
+
+
+def _read_support(h: h5py.File, path: Path, n: int, clips: list[ClipInfo]) -> tuple[np.ndarray, list[str]]:
+    """flat_ground (N,) bool (all True in a version-1 file), the source keypoint names ([] if
+    none) and each clip's support boxes (set on `clips`)."""
+    if int(h.attrs["schema_version"]) < 2:
+        return np.ones(n, dtype=bool), []
+    for key in ("frames/flat_ground", "clips/support"):
+        if key not in h:
+            raise LibraryError(path, f"missing dataset {key} (schema version 2)")
+    flat = h["frames/flat_ground"][...].astype(bool)
+    if flat.shape != (n,):
+        raise LibraryError(path, f"dataset frames/flat_ground has shape {flat.shape}, expected {(n,)}")
+    support = h["clips/support"].asstr()[...]
+    if len(support) != len(clips):
+        raise LibraryError(path, "clips/support has a different length than the clip table")
+    for c, s in zip(clips, support):
+        c.support = json.loads(s or "[]")
+    names = []
+    if "frames/source_keypoints" in h:
+        ds = h["frames/source_keypoints"]
+        names = json.loads(ds.attrs["names"])
+        if ds.shape != (n, len(names), 3):
+            raise LibraryError(path, f"dataset frames/source_keypoints has shape {ds.shape}, "
+                               f"expected {(n, len(names), 3)}")
+    return flat, names

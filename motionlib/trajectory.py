@@ -32,6 +32,11 @@ class RobotTrajectory:
 
     root_pos (T, 3) m world, root_quat (T, 4) wxyz world, joint_pos (T, J) rad in the robot's
     joint order, fps in Hz. `quality` holds per-clip metrics (floats) that the library stores.
+
+    Optional, from a retargeter (library schema 2): flat_ground (T,) bool, False where the
+    source stands on something above the floor (support_boxes: JSON-able dicts lo, hi (2,) m,
+    top m, segments); source_keypoints (T, S, 3) m world, the scaled source skeleton, named by
+    source_keypoint_names (S,).
     """
 
     name: str
@@ -42,6 +47,10 @@ class RobotTrajectory:
     source_file: str = ""
     source_format: str = ""
     quality: dict = field(default_factory=dict)
+    flat_ground: np.ndarray | None = None
+    support_boxes: list = field(default_factory=list)
+    source_keypoints: np.ndarray | None = None
+    source_keypoint_names: tuple = ()
 
     @property
     def num_frames(self) -> int:
@@ -92,7 +101,19 @@ def resample(traj: RobotTrajectory, fps: float) -> RobotTrajectory:
         source_file=traj.source_file,
         source_format=traj.source_format,
         quality=dict(traj.quality),
+        # a library frame is flat only if both source frames around it are
+        flat_ground=None if traj.flat_ground is None else traj.flat_ground[i0] & traj.flat_ground[i1],
+        support_boxes=[resample_box(b, traj.fps, fps) for b in traj.support_boxes],
+        source_keypoints=None if traj.source_keypoints is None else
+        traj.source_keypoints[i0] + (traj.source_keypoints[i1] - traj.source_keypoints[i0]) * a[:, None, None],
+        source_keypoint_names=traj.source_keypoint_names,
     )
+
+
+def resample_box(box: dict, fps_src: float, fps: float) -> dict:
+    """A support box with its source-frame segments converted to frames at `fps`."""
+    r = fps / fps_src
+    return {**box, "segments": [[int(round(a * r)), int(round(b * r))] for a, b in box.get("segments", [])]}
 
 
 def central_difference(x: np.ndarray, dt: float) -> np.ndarray:
@@ -144,7 +165,13 @@ def library_frames(traj: RobotTrajectory, fps: float, fk: BatchedFK) -> dict[str
         "body_lin_vel_w": body_lin,
         "body_ang_vel_w": body_ang,
     }
-    return {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in out.items()}
+    out = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in out.items()}
+    # Optional fields (schema 2), only when the trajectory has them: see `library.py`.
+    if traj.flat_ground is not None:
+        out["flat_ground"] = np.asarray(traj.flat_ground, dtype=bool)
+    if traj.source_keypoints is not None:
+        out["source_keypoints"] = np.ascontiguousarray(traj.source_keypoints, dtype=np.float32)
+    return out
 
 
 def _continuous(q: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ from .mapping import (
     BodyMap,
     CalibrationParams,
     ContactParams,
+    SupportParams,
     blend_frames,
     body_map_for,
     build_targets,
@@ -41,6 +42,7 @@ class RetargetConfig:
     ik: IKParams = field(default_factory=IKParams)
     contact: ContactParams = field(default_factory=ContactParams)
     calibration: CalibrationParams = field(default_factory=CalibrationParams)
+    support: SupportParams = field(default_factory=SupportParams)  # boxes the human stands on
     cleanup: CleanupParams = field(default_factory=CleanupParams)
 
 
@@ -88,7 +90,8 @@ class Retargeter:
         t0 = time.perf_counter()
         human = decimate(human, self.config.max_ik_fps)
         bmap = self.body_map(human)
-        targets = build_targets(human, bmap, self.robot, self.config.contact, self.config.calibration)
+        targets = build_targets(human, bmap, self.robot, self.config.contact, self.config.calibration,
+                                self.config.support)
         t1 = time.perf_counter()
         try:
             qpos = self._solver(bmap).solve(targets, human.fps).qpos
@@ -115,5 +118,10 @@ class Retargeter:
             source_file=human.source_file,
             source_format=human.source_format,
             quality=quality,
+            # support above the floor and the scaled source skeleton, for the library (schema 2)
+            flat_ground=targets.support.flat_ground.copy(),
+            support_boxes=[b.to_dict() for b in targets.support.boxes],
+            source_keypoints=targets.source_keypoints,
+            source_keypoint_names=targets.source_keypoint_names,
         )
         return traj, times

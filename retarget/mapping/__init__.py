@@ -4,6 +4,7 @@ from .bodymap import BodyMap, body_map_for, load_body_map
 from .calibration import CalibrationParams
 from .contacts import ANCHOR, FLAT, HEEL, NONE, TOE, ContactParams
 from .planting import blend_frames, fade_weights
+from .support import Support, SupportBox, SupportParams, estimate_support
 from .targets import IKTargets, build_targets
 
 __all__ = [
@@ -16,9 +17,13 @@ __all__ = [
     "CalibrationParams",
     "ContactParams",
     "IKTargets",
+    "Support",
+    "SupportBox",
+    "SupportParams",
     "blend_frames",
     "body_map_for",
     "build_targets",
+    "estimate_support",
     "fade_weights",
     "load_body_map",
 ]

@@ -26,19 +26,22 @@ def blend_frames(params: ContactParams, fps: float) -> int:
 
 
 def plant_foot(
-    pos: np.ndarray, quat: np.ndarray, state: np.ndarray, sole: Sole, fps: float, params: ContactParams
+    pos: np.ndarray, quat: np.ndarray, state: np.ndarray, sole: Sole, fps: float, params: ContactParams,
+    ground: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Planted foot body targets: pos (T, 3) m and quat (T, 4) wxyz from the raw ones.
 
-    state: (T,) contact_state. The floor is z = 0; sole anchors are at sphere-centre height, so a
-    planted anchor sits at z = sole.radius.
+    state: (T,) contact_state. ground: (T,) m height of the surface under the foot (the floor,
+    z = 0, if None; a box top where `support.py` found one); sole anchors are at sphere-centre
+    height, so a planted anchor sits at z = ground + sole.radius.
     """
     T = len(pos)
+    ground = np.zeros(T) if ground is None else ground
     out_p, out_q = pos.copy(), quat.copy()
     anchors = {st: sole.anchors[name] for st, name in ANCHOR.items()}
     toe_down = (state == FLAT) | (state == TOE)
     pivot_q = quat.copy()
-    pivot_q[toe_down] = _toe_pivot(pos[toe_down, 2] - params.flat_dead_zone, quat[toe_down], anchors[TOE], sole.radius)
+    pivot_q[toe_down] = _toe_pivot(pos[toe_down, 2] - ground[toe_down] - params.flat_dead_zone, quat[toe_down], anchors[TOE], sole.radius)
     rotated = {st: Q.rotate(pivot_q, np.broadcast_to(a, (T, 3))) for st, a in anchors.items()}
     anchor_w = None
     for t in np.flatnonzero(state != NONE).tolist():
@@ -48,7 +51,7 @@ def plant_foot(
             # contact goes on), so the target does not jump.
             base_p, base_q = (out_p[t - 1], out_q[t - 1]) if t > 0 and state[t - 1] != NONE else (pos[t], quat[t])
             anchor_w = base_p + Q.rotate(base_q, anchors[s])
-            anchor_w[2] = sole.radius
+            anchor_w[2] = ground[t] + sole.radius
         out_p[t], out_q[t] = anchor_w - rotated[s][t], pivot_q[t]
     return _blend(pos, quat, out_p, out_q, state != NONE, blend_frames(params, fps))
 
@@ -96,12 +99,13 @@ def _blend(pos, quat, new_p, new_q, contact, frames) -> tuple[np.ndarray, np.nda
     return new_p, new_q
 
 
-def lift_above_floor(pos: np.ndarray, quat: np.ndarray, sole: Sole) -> np.ndarray:
-    """pos (T, 3) raised where a contact sphere of the foot pose would be below z = 0."""
+def lift_above_floor(pos: np.ndarray, quat: np.ndarray, sole: Sole, ground: np.ndarray | None = None) -> np.ndarray:
+    """pos (T, 3) raised where a contact sphere of the foot pose would be below the ground:
+    z = ground (T,) m under the foot, the floor z = 0 if None."""
     T = len(pos)
     lowest = np.min(
         [Q.rotate(quat, np.broadcast_to(c, (T, 3)))[:, 2] for c in sole.centres], axis=0
     ) + pos[:, 2] - sole.radius
     out = pos.copy()
-    out[:, 2] += np.maximum(0.0, -lowest)
+    out[:, 2] += np.maximum(0.0, (0.0 if ground is None else ground) - lowest)
     return out

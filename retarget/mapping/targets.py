@@ -3,7 +3,9 @@
 Pipeline (all frames at once): check the skeleton against the map, calibrate orientation offsets,
 scale the human (`scaling.py`) about the per-clip ground, turn each mapped joint into a
 target pose of its robot body, then plant the feet during contacts (`contacts.py`, `planting.py`) and
-keep every foot target above the floor.
+keep every foot target above the floor. Where the human stands on something above the floor (a
+box that is not in the data, `support.py`) the feet are planted on that surface instead: the
+per-frame, per-foot ground height `IKTargets.support.ground` replaces z = 0 for the feet.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from . import planting as P
 from .bodymap import FEET, BodyMap
 from .calibration import CalibrationParams, calibrated_offsets
 from .scaling import chain_scales, scale_positions
+from .support import Support, SupportParams, estimate_support
 
 
 @dataclass
@@ -30,7 +33,11 @@ class IKTargets:
     position_weight (T, K) (feet weigh more while in contact), orientation_weight (K,); keypoints (T, K, 3) m: the scaled human points the
     bodies' matched points (local_points (K, 3) m in body frames) should reach; contact: foot ->
     (T,) bool; anchor_state: foot -> (T,) int (contacts.NONE/FLAT/TOE/HEEL); ground (m, human z
-    mapped to the floor); scales: chain -> factor; flipped: bodies whose offset was turned.
+    mapped to the floor); scales: chain -> factor; flipped: bodies whose offset was turned;
+    support: boxes the human stands on and, per foot, the ground height (T,) m under it (0 on the
+    floor): the one array every floor check of a foot should use instead of z = 0;
+    source_keypoints (T, S, 3) m: the scaled human skeleton drawn by renders, named by
+    source_keypoint_names (the bodies' keypoints, then the toes).
     """
 
     bodies: tuple[str, ...]
@@ -45,6 +52,13 @@ class IKTargets:
     ground: float
     scales: dict
     flipped: list
+    support: Support | None = None
+    source_keypoints: np.ndarray | None = None
+    source_keypoint_names: tuple[str, ...] = ()
+
+    def ground_height(self, foot: str) -> np.ndarray:
+        """(T,) m height of the surface under `foot` (0: the floor)."""
+        return self.support.ground[foot] if self.support is not None else np.zeros(self.num_frames)
 
     @property
     def num_frames(self) -> int:
@@ -57,6 +71,7 @@ def build_targets(
     robot: RobotGeometry,
     params: C.ContactParams = C.ContactParams(),
     calibration: CalibrationParams = CalibrationParams(),
+    support_params: SupportParams = SupportParams(),
 ) -> IKTargets:
     """All IK targets of a clip (see the module docstring)."""
     bmap.check(human)
@@ -74,6 +89,12 @@ def build_targets(
     sole_height = np.mean([robot.soles[f].height for f in FEET])
     ground = planted["heel"] - sole_height / s_root
     scaled = scale_positions(human, bmap, scales, ground)
+    scaled_track = {k: scaled[:, human.index(j)] for k, j in bmap.contact.items()}
+    scaled_planted = {
+        part: C.planted_height([scaled_track[f"{foot}_{part}"] for foot in FEET], fps, params)
+        for part in ("heel", "toe")
+    }
+    support = estimate_support(track, scaled_track, planted, scaled_planted, fps, support_params)
 
     K = len(bmap.bodies)
     T = human.num_frames
@@ -94,12 +115,14 @@ def build_targets(
         flags = {}
         for part in ("heel", "toe"):
             p = track[f"{foot}_{part}"]
-            flags[part] = C.detect(p[:, 2] - planted[part], C.horizontal_speed(p, fps), params)
+            height = p[:, 2] - planted[part] - support.ground_human[foot]
+            flags[part] = C.detect(height, C.horizontal_speed(p, fps), params)
         sole = robot.soles[foot]
         anchor_state[foot] = C.contact_state(flags["heel"], flags["toe"])
         contact[foot] = anchor_state[foot] != C.NONE
-        pos[:, k], quat[:, k] = P.plant_foot(pos[:, k], quat[:, k], anchor_state[foot], sole, fps, params)
-        pos[:, k] = P.lift_above_floor(pos[:, k], quat[:, k], sole)
+        g = support.ground[foot]
+        pos[:, k], quat[:, k] = P.plant_foot(pos[:, k], quat[:, k], anchor_state[foot], sole, fps, params, g)
+        pos[:, k] = P.lift_above_floor(pos[:, k], quat[:, k], sole, g)
         weights[contact[foot], k] *= params.planted_weight_gain
 
     return IKTargets(
@@ -115,4 +138,7 @@ def build_targets(
         ground=float(ground),
         scales=scales,
         flipped=flipped,
+        support=support,
+        source_keypoints=np.concatenate([keypoints, np.stack([scaled_track[f"{f}_toe"] for f in FEET], 1)], 1),
+        source_keypoint_names=tuple(b.robot for b in bmap.bodies) + tuple(f"{f}_toe" for f in FEET),
     )

@@ -1,0 +1,172 @@
+"""Support above the floor: where the human stands on something that is not in the data.
+
+Motion capture records the actor, not the props: in LAFAN1's obstacles clips the actor stands
+and climbs on boxes 0.45-1.4 m high. Retargeted onto a flat floor those frames become a
+different motion (feet pulled down, or a robot standing in the air), so they are found here
+and the feet are planted on the estimated surface instead.
+
+A foot is *still and raised* on a frame where its heel (ankle) and toe joints both move slower
+than `still_speed` horizontally and `still_vertical_speed` vertically, and the lower of the two
+is more than `min_height` above its own planted height on the floor (`contacts.planted_height`).
+Every run of such frames lasting `min_still_time` or more is a support contact: its height is
+the median of that lowest point, its footprint the horizontal extent of the foot's points,
+padded by `footprint_margin`. Contacts of either foot at a similar height (`merge_height`) whose
+footprints lie within `merge_gap` of each other are one box: an axis-aligned box standing on
+the floor, top at the weighted mean height. Only the part of a box the feet touched is known,
+which is all that planting needs.
+
+Per frame and foot, the ground under the foot is the highest box top whose footprint holds the
+foot (heel or toe point) and that the foot is not below (by more than `on_box_tolerance`); 0
+(the floor) elsewhere. Heights exist in two units: the human's (above the floor planted height,
+for contact detection) and the scaled robot world's (for the planted targets).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import binary_dilation
+
+from .bodymap import FEET
+
+
+@dataclass(frozen=True)
+class SupportParams:
+    """Support-surface detection; heights and speeds in the human's metres (before scaling)."""
+
+    enabled: bool = True  # False: every frame is on the floor (the behaviour before boxes)
+    min_height: float = 0.10  # m a still foot's lowest joint must be above its floor height
+    still_speed: float = 0.25  # m/s horizontal speed below which heel and toe count as still ...
+    still_vertical_speed: float = 0.25  # m/s ... and this vertical speed (not mid-jump)
+    min_still_time: float = 0.20  # s a still, raised run must last to be a support contact
+    merge_height: float = 0.10  # m: contacts whose heights differ less than this ...
+    merge_gap: float = 0.40  # m: ... and whose footprints are this close (horizontally) are one box
+    footprint_margin: float = 0.05  # m (robot) padded around the foot points that touched a box
+    on_box_tolerance: float = 0.05  # m: a foot over a box this far below its top is still on it
+    flat_margin: float = 0.5  # s: frames this close to standing on a box are not flat ground
+
+
+@dataclass
+class SupportBox:
+    """An axis-aligned box on the floor, in the scaled robot world: footprint lo/hi (2,) m,
+    top m; top_human: its height in the human's metres above the floor planted height;
+    segments: (start, stop) source frames of the foot contacts that found it."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    top: float
+    top_human: float
+    segments: list[tuple[int, int]]
+
+    def to_dict(self) -> dict:
+        return {"lo": [float(v) for v in self.lo], "hi": [float(v) for v in self.hi], "top": float(self.top),
+                "top_human": float(self.top_human), "segments": [[int(a), int(b)] for a, b in self.segments]}
+
+
+@dataclass
+class Support:
+    """What the rest of the retarget uses: boxes; per foot the ground height (T,) m in the robot
+    world (`ground`, 0 on the floor) and the same in the human's metres above the floor planted
+    height (`ground_human`); on_support (T,) bool: a foot stands on a box (within min_height of
+    its top); flat_ground (T,) bool: no foot on a box within flat_margin."""
+
+    boxes: list[SupportBox]
+    ground: dict[str, np.ndarray]
+    ground_human: dict[str, np.ndarray]
+    on_support: np.ndarray
+    flat_ground: np.ndarray
+
+    @classmethod
+    def flat(cls, T: int) -> "Support":
+        zeros = {foot: np.zeros(T) for foot in FEET}
+        return cls([], zeros, dict(zeros), np.zeros(T, bool), np.ones(T, bool))
+
+    def segments(self) -> list[tuple[int, int]]:
+        """(start, stop) frame runs that are not flat ground."""
+        return _runs(~self.flat_ground, 1)
+
+
+def _runs(mask: np.ndarray, min_len: int) -> list[tuple[int, int]]:
+    """(start, stop) of every run of True in mask (T,) at least min_len long."""
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return [(int(a), int(b)) for a, b in zip(starts, stops) if b - a >= min_len]
+
+
+def _speed(p: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal and vertical speed (T,) m/s of a track (T, 3)."""
+    if len(p) < 2:
+        return np.zeros(len(p)), np.zeros(len(p))
+    v = np.gradient(p, axis=0) * fps
+    return np.linalg.norm(v[:, :2], axis=-1), np.abs(v[:, 2])
+
+
+def _gap(lo_a, hi_a, lo_b, hi_b) -> float:
+    """Horizontal distance (m) between two axis-aligned rectangles (0 when they overlap)."""
+    d = np.maximum(0.0, np.maximum(lo_a - hi_b, lo_b - hi_a))
+    return float(np.linalg.norm(d))
+
+
+def estimate_support(
+    human: dict[str, np.ndarray],
+    scaled: dict[str, np.ndarray],
+    planted: dict[str, float],
+    scaled_planted: dict[str, float],
+    fps: float,
+    params: SupportParams = SupportParams(),
+) -> Support:
+    """Boxes and per-frame ground heights (see the module docstring).
+
+    human / scaled: "<foot>_heel" and "<foot>_toe" -> (T, 3) tracks, human m / scaled robot m;
+    planted / scaled_planted: "heel", "toe" -> floor planted height of that joint, same units.
+    """
+    T = len(next(iter(human.values())))
+    if not params.enabled or T < 2:
+        return Support.flat(T)
+    rise = {f: np.minimum(*(human[f"{f}_{p}"][:, 2] - planted[p] for p in ("heel", "toe"))) for f in FEET}
+    rise_s = {f: np.minimum(*(scaled[f"{f}_{p}"][:, 2] - scaled_planted[p] for p in ("heel", "toe")))
+              for f in FEET}
+    min_len = max(1, int(round(params.min_still_time * fps)))
+    contacts = []  # (foot, start, stop, top_human, top, lo, hi)
+    for f in FEET:
+        still = np.ones(T, bool)
+        for p in ("heel", "toe"):
+            h, v = _speed(human[f"{f}_{p}"], fps)
+            still &= (h < params.still_speed) & (v < params.still_vertical_speed)
+        for a, b in _runs(still & (rise[f] > params.min_height), min_len):
+            xy = np.concatenate([scaled[f"{f}_{p}"][a:b, :2] for p in ("heel", "toe")])
+            contacts.append((b - a, float(np.median(rise[f][a:b])), float(np.median(rise_s[f][a:b])),
+                             xy.min(axis=0) - params.footprint_margin, xy.max(axis=0) + params.footprint_margin,
+                             (a, b)))
+    boxes: list[SupportBox] = []
+    weights: list[int] = []
+    for n, top_h, top, lo, hi, seg in sorted(contacts, key=lambda c: c[5]):
+        for i, box in enumerate(boxes):
+            if abs(box.top_human - top_h) < params.merge_height and _gap(box.lo, box.hi, lo, hi) <= params.merge_gap:
+                w = weights[i]
+                box.top = (box.top * w + top * n) / (w + n)
+                box.top_human = (box.top_human * w + top_h * n) / (w + n)
+                box.lo, box.hi = np.minimum(box.lo, lo), np.maximum(box.hi, hi)
+                box.segments.append(seg)
+                weights[i] = w + n
+                break
+        else:
+            boxes.append(SupportBox(lo, hi, top, top_h, [seg]))
+            weights.append(n)
+
+    ground = {f: np.zeros(T) for f in FEET}
+    ground_h = {f: np.zeros(T) for f in FEET}
+    on_support = np.zeros(T, bool)
+    for f in FEET:
+        for box in sorted(boxes, key=lambda b: b.top):  # the highest box that holds the foot wins
+            inside = np.zeros(T, bool)
+            for p in ("heel", "toe"):
+                xy = scaled[f"{f}_{p}"][:, :2]
+                inside |= np.all((xy >= box.lo) & (xy <= box.hi), axis=1)
+            over = inside & (rise[f] >= box.top_human - params.on_box_tolerance)
+            ground[f][over], ground_h[f][over] = box.top, box.top_human
+            on_support |= over & (rise[f] - box.top_human < params.min_height)
+    margin = int(round(params.flat_margin * fps))
+    raised = binary_dilation(on_support, iterations=margin) if margin > 0 and on_support.any() else on_support
+    return Support(boxes, ground, ground_h, on_support, ~raised)

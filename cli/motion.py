@@ -23,11 +23,17 @@ def inspect_motion(
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write joint trajectories and root path of a clip (PNG)"),
     render: Optional[Path] = typer.Option(None, "--render", help="Render a clip headless to .mp4 or .gif"),
     seconds: Optional[float] = typer.Option(None, "--seconds", help="Render at most this many seconds"),
+    start: float = typer.Option(0.0, "--start", help="Render from this time in the clip (s)"),
+    no_skeleton: bool = typer.Option(False, "--no-skeleton", help="Render without the source stick "
+                                     "figure and support boxes"),
 ) -> None:
     """Summarise a motion library: clips, frames, robot, per-clip statistics and quality metrics."""
     lib = MotionLibrary.open(library)
     clips = [lib.clip(clip)] if clip else lib.clips
     rows = [clip_summary(lib, c) for c in clips]
+    for r, c in zip(rows, clips):  # support above the floor (schema 2), see `retarget/mapping/support.py`
+        r["support_boxes"] = c.support
+        r["flat_ground_pct"] = 100 * float(lib.flat_ground[c.start:c.stop].mean())
     summary = {
         "path": str(library), "schema_version": lib.schema_version, "fps": lib.fps,
         "robot": lib.robot_name, "robot_fingerprint": lib.fingerprint, "writer": lib.writer,
@@ -49,6 +55,12 @@ def inspect_motion(
                           f"{r['max_joint_speed']:.2f} ({r['max_joint_speed_joint']})",
                           f"{r['min_limit_margin']:.3f} ({r['min_limit_margin_joint']})", q)
         console.print(table)
+        for r in rows:
+            if r["support_boxes"]:
+                tops = ", ".join(f"{b['top']:.2f}" for b in r["support_boxes"])
+                console.print(f"{r['name']}: stands above the floor on {len(r['support_boxes'])} support box(es), "
+                              f"tops {tops} m; flat ground {r['flat_ground_pct']:.0f}% of frames "
+                              "(episodes start only there)")
     target = clips[0].name if clips else None
     if (plot or render) and len(clips) != 1 and not clip:
         console.print(f"(plotting/rendering the first clip, {target!r}; choose one with --clip)")
@@ -60,8 +72,18 @@ def inspect_motion(
         from stubborn.motionlib.render import render_qpos
 
         f = lib.clip_fields(target)
-        qpos = np.concatenate([f["root_pos"], f["root_quat"], f["joint_pos"]], axis=1)
-        console.print(f"render: {render_qpos(qpos, lib.fps, render, max_seconds=seconds)}")
+        first = int(round(start * lib.fps))
+        if not 0 <= first < lib.clip(target).length:
+            raise ValueError(f"--start {start} s is outside clip {target!r} "
+                             f"({lib.clip(target).length / lib.fps:.1f} s)")
+        qpos = np.concatenate([f["root_pos"], f["root_quat"], f["joint_pos"]], axis=1)[first:]
+        # The scaled source skeleton (stick figure) and the support boxes, where the library has them.
+        skeleton = None if no_skeleton else lib.source_keypoints(target)
+        boxes = [] if no_skeleton else lib.clip(target).support
+        out = render_qpos(qpos, lib.fps, render, max_seconds=seconds,
+                          skeleton=None if skeleton is None else skeleton[first:],
+                          skeleton_names=lib.source_keypoint_names, boxes=boxes)
+        console.print(f"render: {out}")
 
 
 @user_errors

@@ -10,12 +10,15 @@ All figures are computed on the final trajectory at the source rate:
   spheres while the toe is down, back spheres on the heel only) over consecutive frames holding
   the same point;
 - foot_float_mean_mm / foot_float_max_mm: height of that sole point's sphere bottom above the
-  floor during contact;
+  ground under the foot (the floor, or a support box's top) during contact;
 - self_collision_pct: frames with an overlapping self-collision pair (%);
 - joint_speed_ratio_max: largest |frame-to-frame joint step| * fps / velocity limit (the library's
   linear resampling never exceeds a source step's speed); joint_speed_max_rad_s: the same speed;
 - jerk_mean: mean |third difference| * fps^3 over joints and frames (rad/s^3);
-- contact_pct, floor_lift_max_mm, ground_m, scale_<chain>, twist_flips: how the clip was handled.
+- contact_pct, floor_lift_max_mm, ground_m, scale_<chain>, twist_flips: how the clip was handled;
+- support_boxes, support_height_max_m (robot world), not_flat_pct, not_flat_segments: the support
+  above the floor (`mapping/support.py`); the segments themselves (frames, box heights) are in
+  `support_segments`, which returns them as a list.
 """
 
 from __future__ import annotations
@@ -65,7 +68,7 @@ def quality_report(
         held = np.array([ANCHOR.get(int(s), "") for s in state])
         same = (held[1:] == held[:-1]) & (state[1:] != NONE)
         slides.append(np.linalg.norm(np.diff(anchor[:, :2], axis=0), axis=-1)[same] * fps)
-        floats.append(anchor[state != NONE, 2] - sole.radius)
+        floats.append((anchor[:, 2] - targets.ground_height(foot))[state != NONE] - sole.radius)
     slide = np.concatenate(slides)
     float_ = np.maximum(np.concatenate(floats), 0.0)
     scan = scanner(qpos)
@@ -91,4 +94,24 @@ def quality_report(
         "twist_flips": float(len(targets.flipped)),
     }
     report.update({f"scale_{k}": v for k, v in targets.scales.items()})
+    if targets.support is not None:
+        sup = targets.support
+        report.update(support_boxes=float(len(sup.boxes)),
+                      support_height_max_m=max((b.top for b in sup.boxes), default=0.0),
+                      not_flat_pct=100 * float(np.mean(~sup.flat_ground)),
+                      not_flat_segments=float(len(sup.segments())))
     return report
+
+
+def support_segments(targets: IKTargets, fps: float) -> list[dict]:
+    """The runs of frames that are not flat ground: start/stop frame, seconds, and the heights
+    (robot world, m) of the boxes a foot stands on in them."""
+    sup = targets.support
+    if sup is None:
+        return []
+    out = []
+    for a, b in sup.segments():
+        tops = sorted({round(float(g), 3) for f in sup.ground for g in sup.ground[f][a:b][sup.on_support[a:b]]
+                       if g > 0})
+        out.append({"start": a, "stop": b, "start_s": a / fps, "stop_s": b / fps, "box_tops_m": tops})
+    return out

@@ -67,7 +67,7 @@ from stubborn.motionlib.trajectory import FRAME_FIELDS
 from .backend import MujocoCpuBackend, PhysicsBackend, PhysicsParams
 from .config import EnvCfg
 from .rewards import TrackingState, compute_rewards
-from .sampling import AdaptiveSampler, EpisodeErrorTracker, keypoint_error
+from .sampling import AdaptiveSampler, EpisodeErrorTracker, keypoint_error, valid_starts
 from .termination import TerminationOut, probabilistic_termination
 from .torch_math import (
     projected_gravity,
@@ -172,8 +172,10 @@ class TrackingEnv(VecEnv):
         self.action_scale = torch.as_tensor(robot.action_scale, **f32)
         self.joint_limits = self.backend.joint_limits.to(self.device)
 
-        # paper Algorithm 1: AdpS over all reference frames; a clip's last frame cannot start one.
-        self.sampler = AdaptiveSampler(self.num_frames, cfg.sampling, self.device, valid_start_mask=self.frames_left > 0)
+        # paper Algorithm 1: AdpS over all reference frames; a clip's last frame cannot start one,
+        # nor (by default) a frame whose source stands above the floor (library flat_ground).
+        starts = valid_starts(self.frames_left, lib.flat_ground, cfg.sampling)
+        self.sampler = AdaptiveSampler(self.num_frames, cfg.sampling, self.device, valid_start_mask=starts)
         self.tracker = EpisodeErrorTracker(N, self.device)
 
         long = dict(dtype=torch.long, device=self.device)

@@ -23,6 +23,9 @@ Decisions where the paper leaves a gap:
   push weight onto the frames before an early termination, and a clip end is no such event.
 - With several clips in one frame index, frames that cannot start an episode (e.g. the last frame
   of each clip) are excluded from p_t by ``valid_start_mask``; the paper has one trajectory.
+- Frames where the source stands on something above the floor (the library's ``flat_ground``
+  False: a box that the simulation does not have) are excluded too, by default
+  (``flat_ground_only``; not in the paper, whose trainer has the same flat world).
 """
 
 from __future__ import annotations
@@ -49,6 +52,21 @@ class AdaptiveSamplingCfg:
     w_max: float = 1.0
     t_max: int = 1000
     """Maximum episode length T_max, steps (only used to validate lengths)."""
+    flat_ground_only: bool = True
+    """Start episodes only on the library's flat-ground frames (False: every frame)."""
+
+
+def valid_starts(frames_left: torch.Tensor, flat_ground, cfg: AdaptiveSamplingCfg) -> torch.Tensor:
+    """(N,) bool start frames: not a clip's last frame (frames_left (N,) > 0) and, with
+    ``cfg.flat_ground_only``, on flat ground (flat_ground (N,) bool, array or tensor)."""
+    valid = frames_left > 0
+    if cfg.flat_ground_only:
+        flat = torch.as_tensor(flat_ground, dtype=torch.bool, device=valid.device)
+        if not bool((valid & flat).any()):
+            raise ValueError("no frame of the motion library is on flat ground (frames/flat_ground), so no "
+                             "episode can start; pass --set env.sampling.flat_ground_only=false to start anywhere")
+        valid = valid & flat
+    return valid
 
 
 def keypoint_error(p_tilde_robot: torch.Tensor, p_tilde_ref: torch.Tensor) -> torch.Tensor:

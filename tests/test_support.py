@@ -1,0 +1,191 @@
+"""Support above the floor: box detection, feet planted on the box, flat_ground in the library,
+start frames only on flat ground, schema-1 libraries, the render's stick figure and boxes."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from stubborn.cli.main import app
+from stubborn.motionlib import quat as Q
+from stubborn.motionlib.library import LibraryWriter, MotionLibrary
+from stubborn.retarget.io.bvh import to_human_motion
+from stubborn.retarget.mapping import SupportParams, build_targets
+from stubborn.retarget.pipeline import RetargetConfig, Retargeter
+from stubborn.trainer.sampling import AdaptiveSampler, AdaptiveSamplingCfg, valid_starts
+from tests.fixtures.box_step import make_box_step
+from tests.fixtures.synthetic import make_lafan1_walk
+
+BOX = 0.5  # m, human
+ON, OFF, RAMP = 2.5, 5.5, 0.3  # s
+
+
+@pytest.fixture(scope="module")
+def retargeter():
+    return Retargeter()
+
+
+@pytest.fixture(scope="module")
+def step(retargeter):
+    human = to_human_motion(make_box_step(box_height=BOX, on=ON, off=OFF, ramp=RAMP), "box_step")
+    targets = build_targets(human, retargeter.body_map(human), retargeter.robot)
+    traj, _ = retargeter.retarget(human)
+    return human, targets, traj
+
+
+def _sole_bottom(retargeter, traj, foot):
+    """(T,) m lowest point of a foot's contact spheres."""
+    robot = retargeter.robot
+    sole = robot.soles[foot]
+    pos, quat = retargeter.replant.fk(traj.root_pos, traj.root_quat, traj.joint_pos)
+    b = robot.model.body(sole.body).id - 1
+    T = traj.num_frames
+    return np.min([(pos[:, b] + Q.rotate(quat[:, b], np.broadcast_to(c, (T, 3))))[:, 2] for c in sole.centres],
+                  axis=0) - sole.radius
+
+
+def test_box_is_detected_at_its_height(step):
+    human, targets, _ = step
+    boxes = targets.support.boxes
+    assert len(boxes) == 1
+    box = boxes[0]
+    assert box.top_human == pytest.approx(BOX, abs=0.02)
+    assert box.top == pytest.approx(BOX * targets.scales["leg"], rel=0.15)  # scaled to the robot
+    t = np.arange(human.num_frames) / human.fps
+    first, last = min(a for a, _ in box.segments), max(b for _, b in box.segments)
+    assert ON + RAMP <= t[first] and t[last - 1] <= OFF
+
+
+def test_flat_ground_false_on_the_box_only(step):
+    human, targets, _ = step
+    t = np.arange(human.num_frames) / human.fps
+    flat = targets.support.flat_ground
+    assert not flat[(t > ON + RAMP) & (t < OFF)].any()
+    margin = SupportParams().flat_margin
+    assert flat[(t < ON - margin - 0.1) | (t > OFF + RAMP + margin + 0.1)].all()
+
+
+def test_no_box_on_a_flat_walk(retargeter):
+    human = to_human_motion(make_lafan1_walk(6.0), "walk")
+    support = build_targets(human, retargeter.body_map(human), retargeter.robot).support
+    assert support.boxes == [] and support.flat_ground.all()
+
+
+def test_robot_feet_stand_on_the_box(retargeter, step):
+    human, targets, traj = step
+    top = targets.support.boxes[0].top
+    for foot in ("left", "right"):
+        on_box = targets.contact[foot] & (targets.ground_height(foot) > 0)
+        assert on_box.sum() > 30
+        bottom = _sole_bottom(retargeter, traj, foot)[on_box]
+        # on the box top, not pulled down to the floor (nor floating above it)
+        assert np.abs(bottom - top).max() < 0.01, np.abs(bottom - top).max()
+    assert traj.quality["support_boxes"] == 1.0 and traj.quality["foot_float_max_mm"] < 10.0
+
+
+def test_without_support_the_feet_on_the_box_are_not_planted(retargeter, step):
+    """Without support detection (the behaviour before it) no contact is found on the box, so
+    the feet there are neither held still nor held on a surface."""
+    human, targets, _ = step
+    flat = build_targets(human, retargeter.body_map(human), retargeter.robot,
+                         support_params=SupportParams(enabled=False))
+    assert flat.support.boxes == [] and flat.support.flat_ground.all()
+    for foot in ("left", "right"):
+        on_box = targets.contact[foot] & (targets.ground_height(foot) > 0)
+        assert not flat.contact[foot][on_box].any()
+
+
+@pytest.fixture(scope="module")
+def library(step, tmp_path_factory):
+    _, _, traj = step
+    path = tmp_path_factory.mktemp("support") / "lib.h5"
+    with LibraryWriter(path) as w:
+        w.add(traj)
+        w.add(replace(traj, name="walk_copy", flat_ground=None, support_boxes=[], source_keypoints=None))
+    return path
+
+
+def test_library_stores_flat_ground_boxes_and_skeleton(library, step):
+    _, targets, traj = step
+    lib = MotionLibrary.open(library)
+    assert lib.schema_version == 2
+    c = lib.clip("box_step")
+    t = np.arange(c.length) / lib.fps
+    flat = lib.flat_ground[c.start:c.stop]
+    assert not flat[(t > ON + RAMP) & (t < OFF)].any() and flat[t < 1.5].all()
+    assert lib.flat_ground[lib.clip("walk_copy").start:].all()  # a clip without support: all flat
+    assert len(c.support) == 1 and c.support[0]["top"] == pytest.approx(targets.support.boxes[0].top)
+    kp = lib.source_keypoints("box_step")
+    assert kp.shape == (c.length, len(targets.source_keypoint_names), 3)
+    assert lib.source_keypoint_names == list(targets.source_keypoint_names)
+    # the stored skeleton is the scaled source: its left ankle stands on the box in the middle
+    ankle = lib.source_keypoint_names.index("left_ankle_roll_link")
+    mid = (t > ON + RAMP) & (t < OFF)
+    assert kp[mid, ankle, 2].min() > c.support[0]["top"]
+    assert lib.source_keypoints("walk_copy") is None
+
+
+def test_sampler_never_starts_on_a_box_by_default(library):
+    lib = MotionLibrary.open(library, fields=())
+    frames_left = torch.as_tensor(lib.frames_left)
+    gen = torch.Generator().manual_seed(0)
+    mask = valid_starts(frames_left, lib.flat_ground, AdaptiveSamplingCfg())
+    t0 = AdaptiveSampler(lib.num_frames, AdaptiveSamplingCfg(), valid_start_mask=mask).sample(20000, gen)
+    assert lib.flat_ground[t0.numpy()].all()
+    cfg = AdaptiveSamplingCfg(flat_ground_only=False)
+    mask = valid_starts(frames_left, lib.flat_ground, cfg)
+    t0 = AdaptiveSampler(lib.num_frames, cfg, valid_start_mask=mask).sample(20000, gen)
+    assert not lib.flat_ground[t0.numpy()].all()
+    with pytest.raises(ValueError, match="flat_ground_only=false"):
+        valid_starts(frames_left, np.zeros(lib.num_frames, bool), AdaptiveSamplingCfg())
+
+
+def _as_schema_1(src: Path, dst: Path) -> None:
+    dst.write_bytes(src.read_bytes())
+    with h5py.File(dst, "r+") as h:
+        for key in ("frames/flat_ground", "frames/source_keypoints", "clips/support"):
+            del h[key]
+        h.attrs["schema_version"] = 1
+
+
+def test_schema_1_library_reads_as_all_flat_and_appends(library, step, tmp_path):
+    old = tmp_path / "v1.h5"
+    _as_schema_1(library, old)
+    lib = MotionLibrary.open(old)
+    assert lib.schema_version == 1 and lib.flat_ground.all() and lib.flat_ground.shape == (lib.num_frames,)
+    assert lib.source_keypoint_names == [] and all(c.support == [] for c in lib.clips)
+    with LibraryWriter(old, append=True) as w:  # appending upgrades the file to schema 2
+        w.add(replace(step[2], name="box_again"))
+    lib = MotionLibrary.open(old)
+    assert lib.schema_version == 2 and len(lib.clips) == 3
+    assert lib.flat_ground[:lib.clip("box_again").start].all() and not lib.flat_ground.all()
+    assert lib.source_keypoints("box_again") is not None and lib.source_keypoints("box_step") is None
+
+
+def test_render_draws_stick_figure_and_boxes(library, tmp_path):
+    import imageio.v3 as iio
+
+    runner = CliRunner()
+    out = {}
+    for name, extra in (("plain", ["--no-skeleton"]), ("skeleton", [])):
+        gif = tmp_path / f"{name}.gif"
+        r = runner.invoke(app, ["inspect-motion", str(library), "--clip", "box_step", "--render", str(gif),
+                                "--start", "3.5", "--seconds", "0.3", *extra])
+        assert r.exit_code == 0, r.output
+        out[name] = iio.imread(gif)
+        assert out[name].shape[0] >= 3
+    orange = lambda f: np.mean((f[..., 0] > 180) & (f[..., 1] < 140) & (f[..., 2] < 90))  # noqa: E731
+    brown = lambda f: np.mean((np.abs(f[..., 0].astype(int) - 140) < 40) & (f[..., 2] < 110)  # noqa: E731
+                              & (f[..., 0] > f[..., 2] + 30))
+    assert orange(out["skeleton"]) > orange(out["plain"]) + 1e-3  # the stick figure is drawn
+    assert brown(out["skeleton"]) > brown(out["plain"]) + 1e-3  # and the box under the robot
+    r = runner.invoke(app, ["inspect-motion", str(library), "--json"])
+    clip = next(c for c in json.loads(r.output)["clips"] if c["name"] == "box_step")
+    assert len(clip["support_boxes"]) == 1 and 0 < clip["flat_ground_pct"] < 100

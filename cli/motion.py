@@ -31,7 +31,7 @@ def inspect_motion(
     lib = MotionLibrary.open(library)
     clips = [lib.clip(clip)] if clip else lib.clips
     rows = [clip_summary(lib, c) for c in clips]
-    for r, c in zip(rows, clips):  # support above the floor (schema 2), see `retarget/mapping/support.py`
+    for r, c in zip(rows, clips):  # support above the floor (schema 2): retarget/mapping/support.py
         r["support_boxes"] = c.support
         r["flat_ground_pct"] = 100 * float(lib.flat_ground[c.start:c.stop].mean())
     summary = {
@@ -58,9 +58,9 @@ def inspect_motion(
         for r in rows:
             if r["support_boxes"]:
                 tops = ", ".join(f"{b['top']:.2f}" for b in r["support_boxes"])
-                console.print(f"{r['name']}: stands above the floor on {len(r['support_boxes'])} support box(es), "
-                              f"tops {tops} m; flat ground {r['flat_ground_pct']:.0f}% of frames "
-                              "(episodes start only there)")
+                console.print(f"{r['name']}: stands above the floor on {len(r['support_boxes'])} "
+                              f"support box(es), tops {tops} m; flat ground "
+                              f"{r['flat_ground_pct']:.0f}% of frames (episodes start only there)")
     target = clips[0].name if clips else None
     if (plot or render) and len(clips) != 1 and not clip:
         console.print(f"(plotting/rendering the first clip, {target!r}; choose one with --clip)")
@@ -77,7 +77,7 @@ def inspect_motion(
             raise ValueError(f"--start {start} s is outside clip {target!r} "
                              f"({lib.clip(target).length / lib.fps:.1f} s)")
         qpos = np.concatenate([f["root_pos"], f["root_quat"], f["joint_pos"]], axis=1)[first:]
-        # The scaled source skeleton (stick figure) and the support boxes, where the library has them.
+        # The scaled source skeleton (stick figure) and the support boxes, where stored
         skeleton = None if no_skeleton else lib.source_keypoints(target)
         boxes = [] if no_skeleton else lib.clip(target).support
         out = render_qpos(qpos, lib.fps, render, max_seconds=seconds,

@@ -45,7 +45,8 @@ import numpy as np
 import stubborn
 from stubborn.motionlib.robot import BatchedFK, body_names, build_mj_model
 from stubborn.motionlib.robot import RobotConfig, load_robot_config
-from stubborn.motionlib.trajectory import FRAME_FIELDS, RobotTrajectory, library_frames, resample_box
+from stubborn.motionlib.trajectory import FRAME_FIELDS, RobotTrajectory, library_frames
+from stubborn.motionlib.trajectory import resample_box
 
 SCHEMA_VERSION = 2
 READABLE_SCHEMAS = (1, 2)  # version 1: no support boxes / flat_ground / source skeleton
@@ -351,7 +352,8 @@ class MotionLibrary:
             attrs.setdefault("writer", "")
             if int(attrs["schema_version"]) not in READABLE_SCHEMAS:
                 raise LibraryError(path, f"schema version {attrs['schema_version']}, this Stubborn reads "
-                                   f"versions {READABLE_SCHEMAS}; rebuild the library with this version")
+                                   f"versions {READABLE_SCHEMAS}; rebuild the library with this "
+                                   "version")
             if expected_fingerprint and attrs["robot_fingerprint"] != expected_fingerprint:
                 raise LibraryError(path, f"was written for robot {attrs['robot_fingerprint']}, expected "
                                    f"{expected_fingerprint}")
@@ -486,7 +488,8 @@ def _read_clip_table(h: h5py.File, path: Path, num_frames: int) -> list[ClipInfo
 
 # -- schema 2: support above the floor and the source skeleton (see the module docstring) -------
 def _init_support(h: h5py.File) -> None:
-    h["frames"].create_dataset("flat_ground", shape=(0,), maxshape=(None,), dtype=bool, chunks=(65536,))
+    h["frames"].create_dataset("flat_ground", shape=(0,), maxshape=(None,), dtype=bool,
+                               chunks=(65536,))
     h["clips"].create_dataset("support", shape=(0,), maxshape=(None,), dtype=_STR, chunks=(256,))
 
 
@@ -503,7 +506,8 @@ def _upgrade_to_v2(h: h5py.File) -> None:
     h.attrs["schema_version"] = SCHEMA_VERSION
 
 
-def _write_support(h: h5py.File, traj: RobotTrajectory, frames: dict, start: int, n: int, fps: float) -> list:
+def _write_support(h: h5py.File, traj: RobotTrajectory, frames: dict, start: int, n: int,
+                   fps: float) -> list:
     """Append a clip's flat_ground, source skeleton and support boxes; returns the boxes."""
     flat = frames.get("flat_ground")
     ds = h["frames/flat_ground"]
@@ -513,9 +517,9 @@ def _write_support(h: h5py.File, traj: RobotTrajectory, frames: dict, start: int
     if kp is not None and "source_keypoints" not in h["frames"]:
         # the first clip with a skeleton fixes the names; earlier clips get NaN
         S = kp.shape[1]
-        ds = h["frames"].create_dataset("source_keypoints", shape=(start, S, 3), maxshape=(None, S, 3),
-                                        dtype=np.float32, chunks=(max(1, 65536 // (3 * S)), S, 3),
-                                        fillvalue=np.nan)
+        ds = h["frames"].create_dataset(
+            "source_keypoints", shape=(start, S, 3), maxshape=(None, S, 3), dtype=np.float32,
+            chunks=(max(1, 65536 // (3 * S)), S, 3), fillvalue=np.nan)
         ds.attrs["names"] = json.dumps(list(traj.source_keypoint_names))
     if "source_keypoints" in h["frames"]:
         ds = h["frames/source_keypoints"]
@@ -535,7 +539,8 @@ def _write_support(h: h5py.File, traj: RobotTrajectory, frames: dict, start: int
     return boxes
 
 
-def _read_support(h: h5py.File, path: Path, n: int, clips: list[ClipInfo]) -> tuple[np.ndarray, list[str]]:
+def _read_support(h: h5py.File, path: Path, n: int,
+                  clips: list[ClipInfo]) -> tuple[np.ndarray, list[str]]:
     """flat_ground (N,) bool (all True in a version-1 file), the source keypoint names ([] if
     none) and each clip's support boxes (set on `clips`)."""
     if int(h.attrs["schema_version"]) < 2:
@@ -545,7 +550,8 @@ def _read_support(h: h5py.File, path: Path, n: int, clips: list[ClipInfo]) -> tu
             raise LibraryError(path, f"missing dataset {key} (schema version 2)")
     flat = h["frames/flat_ground"][...].astype(bool)
     if flat.shape != (n,):
-        raise LibraryError(path, f"dataset frames/flat_ground has shape {flat.shape}, expected {(n,)}")
+        raise LibraryError(path, f"dataset frames/flat_ground has shape {flat.shape}, "
+                           f"expected {(n,)}")
     support = h["clips/support"].asstr()[...]
     if len(support) != len(clips):
         raise LibraryError(path, "clips/support has a different length than the clip table")

@@ -66,7 +66,8 @@ def render_qpos(
             data.qpos[:] = qpos[t]
             mujoco.mj_kinematics(model, data)
             # up with the robot where it stands on a box
-            cam.lookat[:] = [data.xpos[body_id][0], data.xpos[body_id][1], max(0.8, data.xpos[body_id][2])]
+            x, y, z = data.xpos[body_id]
+            cam.lookat[:] = [x, y, max(0.8, z)]
             renderer.update_scene(data, camera=cam)
             if ghost is not None:
                 # The reference is drawn from a second MjData into the same scene, then tinted.
@@ -97,7 +98,8 @@ _BONE_RGBA = np.array([1.0, 0.35, 0.1, 0.9], dtype=np.float32)
 _BOX_RGBA = np.array([0.55, 0.45, 0.3, 0.6], dtype=np.float32)
 
 
-def skeleton_bones(model: mujoco.MjModel, names: list[str] | tuple[str, ...]) -> list[tuple[int, int]]:
+def skeleton_bones(model: mujoco.MjModel, names: list[str] | tuple[str, ...]
+                   ) -> list[tuple[int, int]]:
     """Bones (i, j) between keypoints named by robot bodies: each keypoint joins its nearest
     ancestor body in the robot's tree that is also a keypoint; "<side>_toe" joins that side's
     ankle (the keypoint whose body name starts with "<side>_ankle")."""
@@ -138,20 +140,23 @@ def _new_geom(scene: mujoco.MjvScene):
     return geom
 
 
-def _add_stick_figure(scene: mujoco.MjvScene, points: np.ndarray, bones: list[tuple[int, int]]) -> None:
+def _add_stick_figure(scene: mujoco.MjvScene, points: np.ndarray,
+                      bones: list[tuple[int, int]]) -> None:
     """Capsules between keypoints (S, 3) m and spheres at them, as scene user geoms."""
     eye = np.eye(3).flatten()
     for a, b in bones:
         geom = _new_geom(scene)
         if geom is None:
             return
-        mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), eye, _BONE_RGBA)
+        mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), eye,
+                            _BONE_RGBA)
         mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, 0.012, points[a], points[b])
     for p in points:
         geom = _new_geom(scene)
         if geom is None:
             return
-        mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_SPHERE, np.full(3, 0.022), p, eye, _BONE_RGBA)
+        mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_SPHERE, np.full(3, 0.022), p, eye,
+                            _BONE_RGBA)
 
 
 def _add_boxes(scene: mujoco.MjvScene, boxes) -> None:

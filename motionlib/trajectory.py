@@ -104,16 +104,22 @@ def resample(traj: RobotTrajectory, fps: float) -> RobotTrajectory:
         # a library frame is flat only if both source frames around it are
         flat_ground=None if traj.flat_ground is None else traj.flat_ground[i0] & traj.flat_ground[i1],
         support_boxes=[resample_box(b, traj.fps, fps) for b in traj.support_boxes],
-        source_keypoints=None if traj.source_keypoints is None else
-        traj.source_keypoints[i0] + (traj.source_keypoints[i1] - traj.source_keypoints[i0]) * a[:, None, None],
+        source_keypoints=None if traj.source_keypoints is None
+        else _lerp_points(traj.source_keypoints, i0, i1, a),
         source_keypoint_names=traj.source_keypoint_names,
     )
+
+
+def _lerp_points(p: np.ndarray, i0: np.ndarray, i1: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """(n, S, 3) points between frames i0 and i1 (n,) of p (T, S, 3) at fractions a (n,)."""
+    return p[i0] + (p[i1] - p[i0]) * a[:, None, None]
 
 
 def resample_box(box: dict, fps_src: float, fps: float) -> dict:
     """A support box with its source-frame segments converted to frames at `fps`."""
     r = fps / fps_src
-    return {**box, "segments": [[int(round(a * r)), int(round(b * r))] for a, b in box.get("segments", [])]}
+    segments = [[int(round(a * r)), int(round(b * r))] for a, b in box.get("segments", [])]
+    return {**box, "segments": segments}
 
 
 def central_difference(x: np.ndarray, dt: float) -> np.ndarray:

@@ -90,8 +90,8 @@ class Retargeter:
         t0 = time.perf_counter()
         human = decimate(human, self.config.max_ik_fps)
         bmap = self.body_map(human)
-        targets = build_targets(human, bmap, self.robot, self.config.contact, self.config.calibration,
-                                self.config.support)
+        cfg = self.config
+        targets = build_targets(human, bmap, self.robot, cfg.contact, cfg.calibration, cfg.support)
         t1 = time.perf_counter()
         try:
             qpos = self._solver(bmap).solve(targets, human.fps).qpos

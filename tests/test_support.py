@@ -18,7 +18,7 @@ from stubborn.motionlib import quat as Q
 from stubborn.motionlib.library import LibraryWriter, MotionLibrary
 from stubborn.retarget.io.bvh import to_human_motion
 from stubborn.retarget.mapping import SupportParams, build_targets
-from stubborn.retarget.pipeline import RetargetConfig, Retargeter
+from stubborn.retarget.pipeline import Retargeter
 from stubborn.trainer.sampling import AdaptiveSampler, AdaptiveSamplingCfg, valid_starts
 from tests.fixtures.box_step import make_box_step
 from tests.fixtures.synthetic import make_lafan1_walk
@@ -47,8 +47,16 @@ def _sole_bottom(retargeter, traj, foot):
     pos, quat = retargeter.replant.fk(traj.root_pos, traj.root_quat, traj.joint_pos)
     b = robot.model.body(sole.body).id - 1
     T = traj.num_frames
-    return np.min([(pos[:, b] + Q.rotate(quat[:, b], np.broadcast_to(c, (T, 3))))[:, 2] for c in sole.centres],
-                  axis=0) - sole.radius
+    return (
+        np.min(
+            [
+                (pos[:, b] + Q.rotate(quat[:, b], np.broadcast_to(c, (T, 3))))[:, 2]
+                for c in sole.centres
+            ],
+            axis=0,
+        )
+        - sole.radius
+    )
 
 
 def test_box_is_detected_at_its_height(step):
@@ -94,8 +102,12 @@ def test_without_support_the_feet_on_the_box_are_not_planted(retargeter, step):
     """Without support detection (the behaviour before it) no contact is found on the box, so
     the feet there are neither held still nor held on a surface."""
     human, targets, _ = step
-    flat = build_targets(human, retargeter.body_map(human), retargeter.robot,
-                         support_params=SupportParams(enabled=False))
+    flat = build_targets(
+        human,
+        retargeter.body_map(human),
+        retargeter.robot,
+        support_params=SupportParams(enabled=False),
+    )
     assert flat.support.boxes == [] and flat.support.flat_ground.all()
     for foot in ("left", "right"):
         on_box = targets.contact[foot] & (targets.ground_height(foot) > 0)
@@ -108,7 +120,11 @@ def library(step, tmp_path_factory):
     path = tmp_path_factory.mktemp("support") / "lib.h5"
     with LibraryWriter(path) as w:
         w.add(traj)
-        w.add(replace(traj, name="walk_copy", flat_ground=None, support_boxes=[], source_keypoints=None))
+        w.add(
+            replace(
+                traj, name="walk_copy", flat_ground=None, support_boxes=[], source_keypoints=None
+            )
+        )
     return path
 
 
@@ -118,10 +134,12 @@ def test_library_stores_flat_ground_boxes_and_skeleton(library, step):
     assert lib.schema_version == 2
     c = lib.clip("box_step")
     t = np.arange(c.length) / lib.fps
-    flat = lib.flat_ground[c.start:c.stop]
+    flat = lib.flat_ground[c.start : c.stop]
     assert not flat[(t > ON + RAMP) & (t < OFF)].any() and flat[t < 1.5].all()
-    assert lib.flat_ground[lib.clip("walk_copy").start:].all()  # a clip without support: all flat
-    assert len(c.support) == 1 and c.support[0]["top"] == pytest.approx(targets.support.boxes[0].top)
+    assert lib.flat_ground[lib.clip("walk_copy").start :].all()  # a clip without support: all flat
+    assert len(c.support) == 1 and c.support[0]["top"] == pytest.approx(
+        targets.support.boxes[0].top
+    )
     kp = lib.source_keypoints("box_step")
     assert kp.shape == (c.length, len(targets.source_keypoint_names), 3)
     assert lib.source_keypoint_names == list(targets.source_keypoint_names)
@@ -137,7 +155,9 @@ def test_sampler_never_starts_on_a_box_by_default(library):
     frames_left = torch.as_tensor(lib.frames_left)
     gen = torch.Generator().manual_seed(0)
     mask = valid_starts(frames_left, lib.flat_ground, AdaptiveSamplingCfg())
-    t0 = AdaptiveSampler(lib.num_frames, AdaptiveSamplingCfg(), valid_start_mask=mask).sample(20000, gen)
+    t0 = AdaptiveSampler(lib.num_frames, AdaptiveSamplingCfg(), valid_start_mask=mask).sample(
+        20000, gen
+    )
     assert lib.flat_ground[t0.numpy()].all()
     cfg = AdaptiveSamplingCfg(flat_ground_only=False)
     mask = valid_starts(frames_left, lib.flat_ground, cfg)
@@ -159,14 +179,20 @@ def test_schema_1_library_reads_as_all_flat_and_appends(library, step, tmp_path)
     old = tmp_path / "v1.h5"
     _as_schema_1(library, old)
     lib = MotionLibrary.open(old)
-    assert lib.schema_version == 1 and lib.flat_ground.all() and lib.flat_ground.shape == (lib.num_frames,)
+    assert (
+        lib.schema_version == 1
+        and lib.flat_ground.all()
+        and lib.flat_ground.shape == (lib.num_frames,)
+    )
     assert lib.source_keypoint_names == [] and all(c.support == [] for c in lib.clips)
     with LibraryWriter(old, append=True) as w:  # appending upgrades the file to schema 2
         w.add(replace(step[2], name="box_again"))
     lib = MotionLibrary.open(old)
     assert lib.schema_version == 2 and len(lib.clips) == 3
-    assert lib.flat_ground[:lib.clip("box_again").start].all() and not lib.flat_ground.all()
-    assert lib.source_keypoints("box_again") is not None and lib.source_keypoints("box_step") is None
+    assert lib.flat_ground[: lib.clip("box_again").start].all() and not lib.flat_ground.all()
+    assert (
+        lib.source_keypoints("box_again") is not None and lib.source_keypoints("box_step") is None
+    )
 
 
 def test_render_draws_stick_figure_and_boxes(library, tmp_path):
@@ -176,14 +202,31 @@ def test_render_draws_stick_figure_and_boxes(library, tmp_path):
     out = {}
     for name, extra in (("plain", ["--no-skeleton"]), ("skeleton", [])):
         gif = tmp_path / f"{name}.gif"
-        r = runner.invoke(app, ["inspect-motion", str(library), "--clip", "box_step", "--render", str(gif),
-                                "--start", "3.5", "--seconds", "0.3", *extra])
+        r = runner.invoke(
+            app,
+            [
+                "inspect-motion",
+                str(library),
+                "--clip",
+                "box_step",
+                "--render",
+                str(gif),
+                "--start",
+                "3.5",
+                "--seconds",
+                "0.3",
+                *extra,
+            ],
+        )
         assert r.exit_code == 0, r.output
         out[name] = iio.imread(gif)
         assert out[name].shape[0] >= 3
     orange = lambda f: np.mean((f[..., 0] > 180) & (f[..., 1] < 140) & (f[..., 2] < 90))  # noqa: E731
-    brown = lambda f: np.mean((np.abs(f[..., 0].astype(int) - 140) < 40) & (f[..., 2] < 110)  # noqa: E731
-                              & (f[..., 0] > f[..., 2] + 30))
+    brown = lambda f: np.mean(
+        (np.abs(f[..., 0].astype(int) - 140) < 40)
+        & (f[..., 2] < 110)  # noqa: E731
+        & (f[..., 0] > f[..., 2] + 30)
+    )
     assert orange(out["skeleton"]) > orange(out["plain"]) + 1e-3  # the stick figure is drawn
     assert brown(out["skeleton"]) > brown(out["plain"]) + 1e-3  # and the box under the robot
     r = runner.invoke(app, ["inspect-motion", str(library), "--json"])

@@ -175,7 +175,8 @@ class TrackingEnv(VecEnv):
         # paper Algorithm 1: AdpS over all reference frames; a clip's last frame cannot start one,
         # nor (by default) a frame whose source stands above the floor (library flat_ground).
         starts = valid_starts(self.frames_left, lib.flat_ground, cfg.sampling)
-        self.sampler = AdaptiveSampler(self.num_frames, cfg.sampling, self.device, valid_start_mask=starts)
+        self.sampler = AdaptiveSampler(self.num_frames, cfg.sampling, self.device,
+                                       valid_start_mask=starts)
         self.tracker = EpisodeErrorTracker(N, self.device)
 
         long = dict(dtype=torch.long, device=self.device)

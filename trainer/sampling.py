@@ -63,8 +63,9 @@ def valid_starts(frames_left: torch.Tensor, flat_ground, cfg: AdaptiveSamplingCf
     if cfg.flat_ground_only:
         flat = torch.as_tensor(flat_ground, dtype=torch.bool, device=valid.device)
         if not bool((valid & flat).any()):
-            raise ValueError("no frame of the motion library is on flat ground (frames/flat_ground), so no "
-                             "episode can start; pass --set env.sampling.flat_ground_only=false to start anywhere")
+            raise ValueError("no frame of the motion library is on flat ground "
+                             "(frames/flat_ground), so no episode can start; pass "
+                             "--set env.sampling.flat_ground_only=false to start anywhere")
         valid = valid & flat
     return valid
 

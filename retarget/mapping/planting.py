@@ -26,8 +26,8 @@ def blend_frames(params: ContactParams, fps: float) -> int:
 
 
 def plant_foot(
-    pos: np.ndarray, quat: np.ndarray, state: np.ndarray, sole: Sole, fps: float, params: ContactParams,
-    ground: np.ndarray | None = None,
+    pos: np.ndarray, quat: np.ndarray, state: np.ndarray, sole: Sole, fps: float,
+    params: ContactParams, ground: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Planted foot body targets: pos (T, 3) m and quat (T, 4) wxyz from the raw ones.
 
@@ -41,7 +41,8 @@ def plant_foot(
     anchors = {st: sole.anchors[name] for st, name in ANCHOR.items()}
     toe_down = (state == FLAT) | (state == TOE)
     pivot_q = quat.copy()
-    pivot_q[toe_down] = _toe_pivot(pos[toe_down, 2] - ground[toe_down] - params.flat_dead_zone, quat[toe_down], anchors[TOE], sole.radius)
+    ankle_z = pos[toe_down, 2] - ground[toe_down] - params.flat_dead_zone  # above the ground
+    pivot_q[toe_down] = _toe_pivot(ankle_z, quat[toe_down], anchors[TOE], sole.radius)
     rotated = {st: Q.rotate(pivot_q, np.broadcast_to(a, (T, 3))) for st, a in anchors.items()}
     anchor_w = None
     for t in np.flatnonzero(state != NONE).tolist():
@@ -99,7 +100,8 @@ def _blend(pos, quat, new_p, new_q, contact, frames) -> tuple[np.ndarray, np.nda
     return new_p, new_q
 
 
-def lift_above_floor(pos: np.ndarray, quat: np.ndarray, sole: Sole, ground: np.ndarray | None = None) -> np.ndarray:
+def lift_above_floor(pos: np.ndarray, quat: np.ndarray, sole: Sole,
+                     ground: np.ndarray | None = None) -> np.ndarray:
     """pos (T, 3) raised where a contact sphere of the foot pose would be below the ground:
     z = ground (T,) m under the foot, the floor z = 0 if None."""
     T = len(pos)

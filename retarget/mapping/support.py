@@ -60,8 +60,13 @@ class SupportBox:
     segments: list[tuple[int, int]]
 
     def to_dict(self) -> dict:
-        return {"lo": [float(v) for v in self.lo], "hi": [float(v) for v in self.hi], "top": float(self.top),
-                "top_human": float(self.top_human), "segments": [[int(a), int(b)] for a, b in self.segments]}
+        return {
+            "lo": [float(v) for v in self.lo],
+            "hi": [float(v) for v in self.hi],
+            "top": float(self.top),
+            "top_human": float(self.top_human),
+            "segments": [[int(a), int(b)] for a, b in self.segments],
+        }
 
 
 @dataclass
@@ -124,9 +129,14 @@ def estimate_support(
     T = len(next(iter(human.values())))
     if not params.enabled or T < 2:
         return Support.flat(T)
-    rise = {f: np.minimum(*(human[f"{f}_{p}"][:, 2] - planted[p] for p in ("heel", "toe"))) for f in FEET}
-    rise_s = {f: np.minimum(*(scaled[f"{f}_{p}"][:, 2] - scaled_planted[p] for p in ("heel", "toe")))
-              for f in FEET}
+    rise = {
+        f: np.minimum(*(human[f"{f}_{p}"][:, 2] - planted[p] for p in ("heel", "toe")))
+        for f in FEET
+    }
+    rise_s = {
+        f: np.minimum(*(scaled[f"{f}_{p}"][:, 2] - scaled_planted[p] for p in ("heel", "toe")))
+        for f in FEET
+    }
     min_len = max(1, int(round(params.min_still_time * fps)))
     contacts = []  # (foot, start, stop, top_human, top, lo, hi)
     for f in FEET:
@@ -136,14 +146,24 @@ def estimate_support(
             still &= (h < params.still_speed) & (v < params.still_vertical_speed)
         for a, b in _runs(still & (rise[f] > params.min_height), min_len):
             xy = np.concatenate([scaled[f"{f}_{p}"][a:b, :2] for p in ("heel", "toe")])
-            contacts.append((b - a, float(np.median(rise[f][a:b])), float(np.median(rise_s[f][a:b])),
-                             xy.min(axis=0) - params.footprint_margin, xy.max(axis=0) + params.footprint_margin,
-                             (a, b)))
+            contacts.append(
+                (
+                    b - a,
+                    float(np.median(rise[f][a:b])),
+                    float(np.median(rise_s[f][a:b])),
+                    xy.min(axis=0) - params.footprint_margin,
+                    xy.max(axis=0) + params.footprint_margin,
+                    (a, b),
+                )
+            )
     boxes: list[SupportBox] = []
     weights: list[int] = []
     for n, top_h, top, lo, hi, seg in sorted(contacts, key=lambda c: c[5]):
         for i, box in enumerate(boxes):
-            if abs(box.top_human - top_h) < params.merge_height and _gap(box.lo, box.hi, lo, hi) <= params.merge_gap:
+            if (
+                abs(box.top_human - top_h) < params.merge_height
+                and _gap(box.lo, box.hi, lo, hi) <= params.merge_gap
+            ):
                 w = weights[i]
                 box.top = (box.top * w + top * n) / (w + n)
                 box.top_human = (box.top_human * w + top_h * n) / (w + n)
@@ -168,5 +188,9 @@ def estimate_support(
             ground[f][over], ground_h[f][over] = box.top, box.top_human
             on_support |= over & (rise[f] - box.top_human < params.min_height)
     margin = int(round(params.flat_margin * fps))
-    raised = binary_dilation(on_support, iterations=margin) if margin > 0 and on_support.any() else on_support
+    raised = (
+        binary_dilation(on_support, iterations=margin)
+        if margin > 0 and on_support.any()
+        else on_support
+    )
     return Support(boxes, ground, ground_h, on_support, ~raised)

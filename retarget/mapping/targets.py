@@ -121,10 +121,12 @@ def build_targets(
         anchor_state[foot] = C.contact_state(flags["heel"], flags["toe"])
         contact[foot] = anchor_state[foot] != C.NONE
         g = support.ground[foot]
-        pos[:, k], quat[:, k] = P.plant_foot(pos[:, k], quat[:, k], anchor_state[foot], sole, fps, params, g)
+        pos[:, k], quat[:, k] = P.plant_foot(pos[:, k], quat[:, k], anchor_state[foot], sole, fps,
+                                             params, g)
         pos[:, k] = P.lift_above_floor(pos[:, k], quat[:, k], sole, g)
         weights[contact[foot], k] *= params.planted_weight_gain
 
+    toes = np.stack([scaled_track[f"{f}_toe"] for f in FEET], axis=1)  # (T, 2, 3) m, for renders
     return IKTargets(
         bodies=tuple(b.robot for b in bmap.bodies),
         pos=pos,
@@ -139,6 +141,6 @@ def build_targets(
         scales=scales,
         flipped=flipped,
         support=support,
-        source_keypoints=np.concatenate([keypoints, np.stack([scaled_track[f"{f}_toe"] for f in FEET], 1)], 1),
+        source_keypoints=np.concatenate([keypoints, toes], axis=1),
         source_keypoint_names=tuple(b.robot for b in bmap.bodies) + tuple(f"{f}_toe" for f in FEET),
     )

@@ -111,7 +111,9 @@ def support_segments(targets: IKTargets, fps: float) -> list[dict]:
         return []
     out = []
     for a, b in sup.segments():
-        tops = sorted({round(float(g), 3) for f in sup.ground for g in sup.ground[f][a:b][sup.on_support[a:b]]
-                       if g > 0})
-        out.append({"start": a, "stop": b, "start_s": a / fps, "stop_s": b / fps, "box_tops_m": tops})
+        on = sup.on_support[a:b]
+        tops = sorted({round(float(g), 3) for f in sup.ground
+                       for g in sup.ground[f][a:b][on] if g > 0})
+        out.append({"start": a, "stop": b, "start_s": a / fps, "stop_s": b / fps,
+                    "box_tops_m": tops})
     return out

@@ -33,7 +33,10 @@ def inspect_motion(
     rows = [clip_summary(lib, c) for c in clips]
     for r, c in zip(rows, clips):  # support above the floor (schema 2): retarget/mapping/support.py
         r["support_boxes"] = c.support
-        r["flat_ground_pct"] = 100 * float(lib.flat_ground[c.start:c.stop].mean())
+        flat = lib.flat_ground[c.start:c.stop]
+        r["flat_ground_pct"] = 100 * float(flat.mean())
+        edges = np.flatnonzero(np.diff(np.concatenate([[1], flat.astype(np.int8), [1]])))
+        r["not_flat_frames"] = edges.reshape(-1, 2).tolist()  # [start, stop) library frames
     summary = {
         "path": str(library), "schema_version": lib.schema_version, "fps": lib.fps,
         "robot": lib.robot_name, "robot_fingerprint": lib.fingerprint, "writer": lib.writer,
@@ -61,6 +64,8 @@ def inspect_motion(
                 console.print(f"{r['name']}: stands above the floor on {len(r['support_boxes'])} "
                               f"support box(es), tops {tops} m; flat ground "
                               f"{r['flat_ground_pct']:.0f}% of frames (episodes start only there)")
+                console.print("  not flat: " + ", ".join(f"{a / lib.fps:.1f}-{b / lib.fps:.1f} s"
+                                                          for a, b in r["not_flat_frames"]))
     target = clips[0].name if clips else None
     if (plot or render) and len(clips) != 1 and not clip:
         console.print(f"(plotting/rendering the first clip, {target!r}; choose one with --clip)")

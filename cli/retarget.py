@@ -170,6 +170,7 @@ def _write_report(path: Path, results, output: Path, elapsed: float, workers: in
         row = {"name": r.job.name, "file": str(r.job.path), "status": r.status, "source_frames": r.source_frames}
         if r.status == "ok":
             row["quality"] = r.traj.quality
+            row["support_boxes"] = r.traj.support_boxes  # source frames
             row["times_s"] = r.times
         else:
             row["error"] = r.error

@@ -17,8 +17,8 @@ All figures are computed on the final trajectory at the source rate:
 - jerk_mean: mean |third difference| * fps^3 over joints and frames (rad/s^3);
 - contact_pct, floor_lift_max_mm, ground_m, scale_<chain>, twist_flips: how the clip was handled;
 - support_boxes, support_height_max_m (robot world), not_flat_pct, not_flat_segments: the support
-  above the floor (`mapping/support.py`); the segments themselves (frames, box heights) are in
-  `support_segments`, which returns them as a list.
+  above the floor (`mapping/support.py`); the boxes themselves (height, footprint, the frames a
+  foot stood on each) go to the library's clips/support and to `retarget --report`.
 """
 
 from __future__ import annotations
@@ -102,18 +102,3 @@ def quality_report(
                       not_flat_segments=float(len(sup.segments())))
     return report
 
-
-def support_segments(targets: IKTargets, fps: float) -> list[dict]:
-    """The runs of frames that are not flat ground: start/stop frame, seconds, and the heights
-    (robot world, m) of the boxes a foot stands on in them."""
-    sup = targets.support
-    if sup is None:
-        return []
-    out = []
-    for a, b in sup.segments():
-        on = sup.on_support[a:b]
-        tops = sorted({round(float(g), 3) for f in sup.ground
-                       for g in sup.ground[f][a:b][on] if g > 0})
-        out.append({"start": a, "stop": b, "start_s": a / fps, "stop_s": b / fps,
-                    "box_tops_m": tops})
-    return out

@@ -430,8 +430,8 @@ class LibraryWriter:
             ds.resize(start + n, axis=0)
             ds[start:] = frames[key]
         info = ClipInfo(
-            info.name, info.source_file, info.source_format, info.source_fps, start, n, info.quality,
-            info.support,
+            info.name, info.source_file, info.source_format, info.source_fps, start, n,
+            info.quality, info.support,
         )
         clips = self._h5["clips"]
         c = clips["name"].shape[0]

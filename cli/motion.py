@@ -32,6 +32,9 @@ def inspect_motion(
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write joint trajectories and root path of a clip (PNG)"),
     render: Optional[Path] = typer.Option(None, "--render", help="Render a clip headless to .mp4 or .gif"),
     seconds: Optional[float] = typer.Option(None, "--seconds", help="Render at most this many seconds"),
+    start: float = typer.Option(0.0, "--start", help="Render from this time in the clip (s)"),
+    no_skeleton: bool = typer.Option(False, "--no-skeleton", help="Render without the source stick "
+                                     "figure and support boxes"),
     verify: bool = typer.Option(False, "--verify", help="Read every chunk of every dataset and report OK "
                                 "or what is damaged (exit code 2 if anything is)"),
     no_verify: bool = typer.Option(False, "--no-verify", help="Skip the value checks on open (joint limits, "
@@ -48,6 +51,12 @@ def inspect_motion(
                           "rewrites it with them", highlight=False)
     clips = [lib.clip(clip)] if clip else lib.clips
     rows = [clip_summary(lib, c) for c in clips]
+    for r, c in zip(rows, clips):  # support above the floor (schema 2): retarget/mapping/support.py
+        r["support_boxes"] = c.support
+        flat = lib.flat_ground[c.start:c.stop]
+        r["flat_ground_pct"] = 100 * float(flat.mean())
+        edges = np.flatnonzero(np.diff(np.concatenate([[1], flat.astype(np.int8), [1]])))
+        r["not_flat_frames"] = edges.reshape(-1, 2).tolist()  # [start, stop) library frames
     summary = {
         "path": str(library), "schema_version": lib.schema_version, "fps": lib.fps,
         "robot": lib.robot_name, "robot_fingerprint": lib.fingerprint, "writer": lib.writer,
@@ -59,6 +68,7 @@ def inspect_motion(
         print_json(summary)
     else:
         _print_library_table(lib, library, rows)
+        _print_support(lib, rows)
     target = clips[0].name if clips else None
     out = human_console(as_json)
     if (plot or render) and len(clips) != 1 and not clip:
@@ -71,8 +81,29 @@ def inspect_motion(
         from stubborn.motionlib.render import render_qpos
 
         f = lib.clip_fields(target)
-        qpos = np.concatenate([f["root_pos"], f["root_quat"], f["joint_pos"]], axis=1)
-        out.print(f"render: {render_qpos(qpos, lib.fps, render, max_seconds=seconds)}")
+        first = int(round(start * lib.fps))
+        if not 0 <= first < lib.clip(target).length:
+            raise ValueError(f"--start {start} s is outside clip {target!r} "
+                             f"({lib.clip(target).length / lib.fps:.1f} s)")
+        qpos = np.concatenate([f["root_pos"], f["root_quat"], f["joint_pos"]], axis=1)[first:]
+        # The scaled source skeleton (stick figure) and the support boxes, where stored
+        skeleton = None if no_skeleton else lib.source_keypoints(target)
+        boxes = [] if no_skeleton else lib.clip(target).support
+        path = render_qpos(qpos, lib.fps, render, max_seconds=seconds,
+                           skeleton=None if skeleton is None else skeleton[first:],
+                           skeleton_names=lib.source_keypoint_names, boxes=boxes)
+        out.print(f"render: {path}")
+
+
+def _print_support(lib: MotionLibrary, rows: list[dict]) -> None:
+    for r in rows:
+        if r["support_boxes"]:
+            tops = ", ".join(f"{b['top']:.2f}" for b in r["support_boxes"])
+            console.print(f"{r['name']}: stands above the floor on {len(r['support_boxes'])} "
+                          f"support box(es), tops {tops} m; flat ground "
+                          f"{r['flat_ground_pct']:.0f}% of frames (episodes start only there)")
+            console.print("  not flat: " + ", ".join(f"{a / lib.fps:.1f}-{b / lib.fps:.1f} s"
+                                                      for a, b in r["not_flat_frames"]))
 
 
 # Quality figures shown per clip (every metric is in --json).

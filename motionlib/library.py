@@ -1,6 +1,6 @@
 """The frame-indexed motion library (HDF5): schema, writer and reader.
 
-Layout of a library file (schema version 1)::
+Layout of a library file (schema version 2)::
 
     /                  attrs: schema_version, fps, joint_names, body_names, robot_name,
                               robot_fingerprint, writer, num_frames, runs (JSON list of the
@@ -16,6 +16,15 @@ Layout of a library file (schema version 1)::
     /clips/start       (C,) int64    first global frame
     /clips/length      (C,) int64    frames at the library rate
     /clips/quality     (C,) str      JSON object of per-clip quality metrics
+
+Added in schema version 2 (a version-1 file reads as all frames flat, no boxes, no skeleton)::
+
+    /frames/flat_ground      (N,) bool     False where the source stands on something above the
+                                           floor (a box not in the data): no episode starts there
+    /frames/source_keypoints (N, S, 3) float32 m, world (optional): the scaled source skeleton,
+                                           attr names (JSON list, S); NaN for clips without one
+    /clips/support           (C,) str      JSON list of support boxes {lo, hi (2,) m, top m,
+                                           top_human m, segments [[start, stop] library frames]}
 
 Integrity: every numeric dataset carries HDF5's per-chunk Fletcher-32 checksum, verified by HDF5
 on every read, so a damaged chunk is an error, never wrong numbers. HDF5 cannot filter
@@ -49,9 +58,10 @@ import numpy as np
 from .. import __version__
 from .lock import LockHeld, WriterLock
 from .robot import BatchedFK, RobotConfig, body_names, build_mj_model, load_robot_config
-from .trajectory import FRAME_FIELDS, RobotTrajectory, library_frames
+from .trajectory import FRAME_FIELDS, RobotTrajectory, library_frames, resample_box
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_SCHEMAS = (1, 2)  # version 1: no support boxes / flat_ground / source skeleton
 DEFAULT_FPS = 50.0
 _READ_BLOCK = 65536  # frames per read when loading a library
 _CHUNK_VALUES = 65536  # float32 values per chunk of a frame dataset (256 KiB)
@@ -113,6 +123,7 @@ class ClipInfo:
     start: int
     length: int
     quality: dict = field(default_factory=dict)
+    support: list = field(default_factory=list)  # support boxes (dicts, see the module docstring)
 
     @property
     def stop(self) -> int:
@@ -316,6 +327,7 @@ class LibraryWriter:
         if self._existing is not None and not self._rebuild:
             shutil.copyfile(self.path, self._tmp)
             self._h5 = h5py.File(self._tmp, "r+")
+            _upgrade_to_v2(self._h5)
             return
         self._h5 = h5py.File(self._tmp, "w")
         self._init_file()
@@ -343,6 +355,7 @@ class LibraryWriter:
         clips = h.create_group("clips")
         for key, dtype in _CLIP_COLUMNS.items():
             _create_dataset(clips, key, (), dtype, 256)
+        _init_support(h)
 
     def _copy_good_clips(self, existing: MotionLibrary) -> None:
         """Rewrite the existing library's undamaged clips (and its run log) into the new file."""
@@ -352,7 +365,8 @@ class LibraryWriter:
                 if c.name in self.dropped:
                     continue
                 frames = {k: src[f"frames/{k}"][c.start : c.stop] for k in FRAME_FIELDS}
-                self._append(c, frames)
+                frames.update(_support_frames(src, c))
+                self._append(c, frames, existing.source_keypoint_names)
 
     # -- adding clips --------------------------------------------------------------------------
     def has_clip(self, name: str) -> bool:
@@ -389,6 +403,7 @@ class LibraryWriter:
             0,
             n,
             {k: float(v) for k, v in traj.quality.items()},
+            [resample_box(b, traj.fps, self.fps) for b in traj.support_boxes],
         )
         problem = check_values(
             frames,
@@ -403,11 +418,11 @@ class LibraryWriter:
             raise LibraryError(traj.source_file or self.path, problem[1], clip=traj.name)
         if self._h5 is None:
             self._open_temp()
-        info = self._append(info, frames)
+        info = self._append(info, frames, traj.source_keypoint_names)
         self.clips_added += 1
         return info
 
-    def _append(self, info: ClipInfo, frames: dict[str, np.ndarray]) -> ClipInfo:
+    def _append(self, info: ClipInfo, frames: dict[str, np.ndarray], keypoint_names=()) -> ClipInfo:
         n = frames["root_pos"].shape[0]
         start = int(self._h5.attrs["num_frames"])
         for key in FRAME_FIELDS:
@@ -415,7 +430,8 @@ class LibraryWriter:
             ds.resize(start + n, axis=0)
             ds[start:] = frames[key]
         info = ClipInfo(
-            info.name, info.source_file, info.source_format, info.source_fps, start, n, info.quality
+            info.name, info.source_file, info.source_format, info.source_fps, start, n,
+            info.quality, info.support,
         )
         clips = self._h5["clips"]
         c = clips["name"].shape[0]
@@ -424,6 +440,7 @@ class LibraryWriter:
         row = {**info.__dict__, "quality": json.dumps(info.quality)}
         for key in _CLIP_COLUMNS:
             clips[key][c] = row[key]
+        _write_support(self._h5, frames, start, n, info.support, keypoint_names)
         self._h5.attrs["num_frames"] = start + n
         self._names.add(info.name)
         return info
@@ -734,6 +751,8 @@ class MotionLibrary:
         self.clip_length = self._as_backend(lengths)
         self.body_names: list[str] = []
         self.checksummed = True  # every frame dataset carries a per-chunk checksum
+        self.flat_ground = np.ones(self.num_frames, dtype=bool)  # (N,) start frames allowed
+        self.source_keypoint_names: list[str] = []  # empty: no source skeleton stored
         self.verified = False  # the loaded values passed ValueChecks
 
     @property
@@ -831,11 +850,11 @@ class MotionLibrary:
                 )
         attrs.setdefault("robot_name", "")
         attrs.setdefault("writer", "")
-        if int(attrs["schema_version"]) != SCHEMA_VERSION:
+        if int(attrs["schema_version"]) not in READABLE_SCHEMAS:
             raise LibraryError(
                 path,
                 f"schema version {attrs['schema_version']}, this Stubborn reads "
-                f"version {SCHEMA_VERSION}; rebuild the library with this version",
+                f"versions {READABLE_SCHEMAS}; rebuild the library with this version",
             )
         if expected_fingerprint and attrs["robot_fingerprint"] != expected_fingerprint:
             raise LibraryError(
@@ -860,6 +879,7 @@ class MotionLibrary:
                 raise LibraryError(path, f"missing dataset clips/{key}")
         columns = _read_columns(h)
         clips = _clip_table(columns, path, n)
+        flat_ground, keypoint_names = _read_support(h, path, n, clips)
         if "digest" in attrs and _digest(columns) != _plain(attrs["digest"]):
             raise LibraryError(
                 path,
@@ -938,6 +958,7 @@ class MotionLibrary:
         lib.body_names = [all_bodies[i] for i in body_idx]
         lib.checksummed = checksummed
         lib.verified = verified
+        lib.flat_ground, lib.source_keypoint_names = flat_ground, keypoint_names
         return lib
 
     # -- frame indexing ------------------------------------------------------------------------
@@ -963,6 +984,16 @@ class MotionLibrary:
             rows = torch.index_select(self.packed, 0, global_frame.reshape(-1))
         n = rows.shape[0]
         return {key: rows[:, cols].reshape(n, *shape) for key, (cols, shape) in self.layout.items()}
+
+    def source_keypoints(self, name: str) -> np.ndarray | None:
+        """(L, S, 3) m world scaled source skeleton of a clip (names: source_keypoint_names), read
+        from the file on demand; None if the library stores none or the clip has none (NaN)."""
+        if not self.source_keypoint_names:
+            return None
+        c = self.clip(name)
+        with h5py.File(self.path, "r") as h:
+            kp = h["frames/source_keypoints"][c.start : c.stop]
+        return None if np.isnan(kp).all() else kp
 
     def clip_fields(self, name: str) -> dict:
         c = self.clip(name)
@@ -1153,3 +1184,92 @@ def _clip_table(cols: dict[str, list], path: Path, num_frames: int) -> list[Clip
     if expect != num_frames:
         raise LibraryError(path, f"clip table covers {expect} frames, the file has {num_frames}")
     return clips
+
+
+# -- schema 2: support above the floor and the source skeleton (see the module docstring) -------
+def _init_support(h: h5py.File) -> None:
+    _create_dataset(h["frames"], "flat_ground", (), bool, _CHUNK_VALUES)
+    _create_dataset(h["clips"], "support", (), _STR, 256)
+
+
+def _upgrade_to_v2(h: h5py.File) -> None:
+    """Appending to a version-1 file: every existing frame is flat ground, no clip has boxes."""
+    if int(h.attrs["schema_version"]) >= 2:
+        return
+    n, c = int(h.attrs["num_frames"]), h["clips/name"].shape[0]
+    _init_support(h)
+    h["frames/flat_ground"].resize(n, axis=0)
+    h["frames/flat_ground"][:] = True
+    h["clips/support"].resize(c, axis=0)
+    h["clips/support"][:] = "[]"
+    h.attrs["schema_version"] = SCHEMA_VERSION
+
+
+def _support_frames(src: h5py.File, c: ClipInfo) -> dict[str, np.ndarray]:
+    """A clip's flat_ground and source skeleton rows from a library being rewritten."""
+    out = {}
+    for key in ("flat_ground", "source_keypoints"):
+        if f"frames/{key}" in src:
+            out[key] = src[f"frames/{key}"][c.start : c.stop]
+    return out
+
+
+def _write_support(h: h5py.File, frames: dict, start: int, n: int, boxes: list,
+                   keypoint_names) -> None:
+    """Append a clip's flat_ground (all True if absent), source skeleton (NaN if absent) and
+    support boxes."""
+    flat = frames.get("flat_ground")
+    ds = h["frames/flat_ground"]
+    ds.resize(start + n, axis=0)
+    ds[start:] = True if flat is None else flat
+    kp = frames.get("source_keypoints")
+    if kp is not None and "source_keypoints" not in h["frames"]:
+        # the first clip with a skeleton fixes the names; earlier clips get NaN
+        S = kp.shape[1]
+        ds = _create_dataset(h["frames"], "source_keypoints", (S, 3), np.float32,
+                             max(1, _CHUNK_VALUES // (3 * S)))
+        ds.attrs["names"] = json.dumps(list(keypoint_names))
+        ds.resize(start, axis=0)
+        ds[:] = np.nan
+    if "source_keypoints" in h["frames"]:
+        ds = h["frames/source_keypoints"]
+        names = json.loads(ds.attrs["names"])
+        ds.resize(start + n, axis=0)
+        rows = np.full((n, len(names), 3), np.nan, dtype=np.float32)
+        if kp is not None:
+            have = list(keypoint_names)
+            for i, name in enumerate(names):
+                if name in have:
+                    rows[:, i] = kp[:, have.index(name)]
+        ds[start:] = rows
+    col = h["clips/support"]
+    col.resize(col.shape[0] + 1, axis=0)
+    col[-1] = json.dumps(boxes)
+
+
+def _read_support(h: h5py.File, path: Path, n: int,
+                  clips: list[ClipInfo]) -> tuple[np.ndarray, list[str]]:
+    """flat_ground (N,) bool (all True in a version-1 file) and the source keypoint names ([] if
+    none); sets each clip's support boxes on `clips`."""
+    if int(h.attrs["schema_version"]) < 2:
+        return np.ones(n, dtype=bool), []
+    for key in ("frames/flat_ground", "clips/support"):
+        if key not in h:
+            raise LibraryError(path, f"missing dataset {key} (schema version 2)")
+    flat = h["frames/flat_ground"][...].astype(bool)
+    if flat.shape != (n,):
+        raise LibraryError(path, f"dataset frames/flat_ground has shape {flat.shape}, "
+                           f"expected {(n,)}")
+    support = h["clips/support"].asstr()[...]
+    if len(support) != len(clips):
+        raise LibraryError(path, "clips/support has a different length than the clip table")
+    for c, s in zip(clips, support):
+        c.support = json.loads(s or "[]")
+    names = []
+    if "frames/source_keypoints" in h:
+        ds = h["frames/source_keypoints"]
+        names = json.loads(ds.attrs["names"])
+        if ds.shape != (n, len(names), 3):
+            raise LibraryError(path, f"dataset frames/source_keypoints has shape {ds.shape}, "
+                               f"expected {(n, len(names), 3)}")
+    return flat, names

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 
 import onnx
 import pytest
@@ -89,29 +91,30 @@ def test_cli_sim2sim_prints_json_renders_and_refuses_bad_input(lib, exports, tmp
     _, policy = exports(False)
     cli = CliRunner()
     video = tmp_path / "walk.mp4"
-    result = cli.invoke(
-        app,
-        [
-            "sim2sim",
-            str(policy),
-            "--motions",
-            lib,
-            "--clip",
-            "walk",
-            "-o",
-            str(video),
-            "--width",
-            "160",
-            "--height",
-            "120",
-            "--json",
-        ],
+    # A process of its own: rendering here, in the test process, made test_support's colour
+    # check of a later render fail when the whole suite runs (cause not found).
+    args = [
+        "sim2sim",
+        str(policy),
+        "--motions",
+        lib,
+        "--clip",
+        "walk",
+        "-o",
+        str(video),
+        "--width",
+        "160",
+        "--height",
+        "120",
+        "--json",
+    ]
+    run = subprocess.run(
+        [sys.executable, "-m", "stubborn.cli.main", *args], capture_output=True, text=True
     )
-    assert result.exit_code == 0, result.output
-    data = json.loads(result.output[: result.output.rindex("}") + 1])
-    assert [c["clip"] for c in data["clips"]] == ["walk"] and data[
-        "observation_layout"
-    ] == "proprioceptive"
+    assert run.returncode == 0, run.stdout + run.stderr
+    data = json.loads(run.stdout[: run.stdout.rindex("}") + 1])
+    assert [c["clip"] for c in data["clips"]] == ["walk"]
+    assert data["observation_layout"] == "proprioceptive"
     assert data["clips"][0]["scored_frames"] == 39 and video.stat().st_size > 0
     result = cli.invoke(app, ["sim2sim", str(policy), "--motions", lib])
     assert result.exit_code == 0, result.output

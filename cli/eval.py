@@ -16,14 +16,29 @@ _CHECKPOINT = typer.Argument(..., help="Checkpoint written by `stubborn train` (
 _MOTIONS = typer.Option(None, "--motions", help="Motion library (.h5); default the one the policy was trained on")
 
 
-def _push_test(push, push_time, push_window, push_hold, thresholds, trials, seed):
-    from stubborn.trainer.evaluate import PushTest
+def _tests(push, push_time, push_window, thresholds, trials, seed, fallen, fallen_window, fallen_threshold):
+    from stubborn.trainer.recovery import FallenTest, PushTest
 
-    if push is None:
-        return None
-    test = PushTest(push, push_time, push_window, push_hold, tuple(thresholds or (0.15, 0.25)), trials, seed)
-    test.validate()
-    return test
+    push_test = fallen_test = None
+    if push is not None:
+        push_test = PushTest(push, push_time, push_window, tuple(thresholds or (0.15, 0.25)), trials, seed)
+        push_test.validate()
+    elif push_time is not None or push_window is not None:
+        raise ValueError("--push-time and --push-window need --push SPEED")
+    if fallen is not None:
+        fallen_test = FallenTest(fallen, window_s=fallen_window, threshold=fallen_threshold, seed=seed)
+        fallen_test.validate()
+    return push_test, fallen_test
+
+
+def _check_device(device: str) -> None:
+    if device != "cpu" and not device.startswith("cuda"):
+        raise ValueError(f"--device must be cpu or cuda, got {device!r}")
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError("--device cuda: no CUDA device is available on this machine")
 
 
 @user_errors
@@ -31,100 +46,126 @@ def evaluate(
     checkpoint: Path = _CHECKPOINT,
     motions: Optional[Path] = _MOTIONS,
     clips: Optional[list[str]] = typer.Option(None, "--clip", help="Evaluate only this clip (repeatable)"),
-    num_envs: int = typer.Option(256, "--num-envs", help="Clips simulated in parallel"),
+    num_envs: int = typer.Option(256, "--num-envs", help="Trials simulated in parallel"),
     threads: Optional[int] = typer.Option(None, "--threads", help="Physics threads (default the training run's)"),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda (policy and env tensors; physics runs on "
+                               "the CPU)"),
     success_height: float = typer.Option(0.25, "--success-height",
                                          help="A clip succeeds while its root height error stays below this (m)"),
-    push: Optional[float] = typer.Option(None, "--push", help="Recovery test: push the root by this horizontal "
-                                         "velocity (m/s, random direction), e.g. 5.0"),
-    push_time: float = typer.Option(1.0, "--push-time", help="When to push, seconds after the clip's first frame"),
-    push_window: float = typer.Option(4.0, "--push-window", help="Recovery window after the push (s)"),
-    push_hold: float = typer.Option(0.5, "--push-hold", help="The error must stay below the threshold for the "
-                                    "window's last this many seconds"),
-    thresholds: Optional[list[float]] = typer.Option(None, "--threshold", help="Recovery thresholds on the body "
-                                                     "position error, m (repeatable; default 0.15 and 0.25)"),
+    push: Optional[float] = typer.Option(None, "--push", help="Push-recovery test: push the root by this "
+                                         "horizontal velocity (m/s, random direction; the paper uses 5.0)"),
+    push_time: Optional[float] = typer.Option(None, "--push-time", help="When to push, s after the clip's first "
+                                              "frame (default min(1 s, 25% of the clip))"),
+    push_window: Optional[float] = typer.Option(None, "--push-window", help="Recovery window after the push, s "
+                                                "(default min(4 s, the rest of the clip))"),
+    thresholds: Optional[list[float]] = typer.Option(None, "--threshold", help="Push-recovery thresholds on the "
+                                                     "body position error, m (repeatable; default 0.15 and 0.25)"),
     trials: int = typer.Option(1, "--trials", help="Pushes per clip, each in its own random direction"),
-    seed: int = typer.Option(0, "--seed", help="Seed of the push directions"),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the full report as JSON ('-': stdout)"),
-    csv_out: Optional[Path] = typer.Option(None, "--csv", help="Write one row per clip as CSV ('-': stdout)"),
+    fallen: Optional[int] = typer.Option(None, "--fallen", help="Fallen-start test: this many starts per clip "
+                                         "lying on the back, front or side"),
+    fallen_window: float = typer.Option(10.0, "--fallen-window", help="Seconds to get up in (shortened to the "
+                                        "clip)"),
+    fallen_threshold: float = typer.Option(0.25, "--fallen-threshold", help="Got up once the body position "
+                                           "error falls below this (m)"),
+    seed: int = typer.Option(0, "--seed", help="Seed of the push directions and fallen poses"),
+    json_stdout: bool = typer.Option(False, "--json", help="Print the full report as JSON on stdout (no table)"),
+    json_out: Optional[Path] = typer.Option(None, "--json-out", help="Write the full report as JSON to this file"),
+    csv_out: Optional[Path] = typer.Option(None, "--csv", help="Write one row per clip (nominal rollouts) as CSV "
+                                           "('-': stdout)"),
 ) -> None:
     """Score a policy on every clip of a library: MPBPE, MPJPE, MPJVE, Delta-acc, success rate.
 
     Deterministic policy, nominal physics (no randomization, pushes or noise), every clip from its
-    first frame to its last with no termination: a fall is scored, not cut short. With --push, also
-    the paper's recovery test.
+    first frame to its last with no termination: a fall is scored, not cut short. With --push and
+    --fallen, also the paper's recovery tests, run apart from the nominal rollouts (binomial
+    standard errors given).
     """
     from stubborn.trainer.evaluate import evaluate_checkpoint
 
     if num_envs < 1:
         raise ValueError("--num-envs must be at least 1")
-    test = _push_test(push, push_time, push_window, push_hold, thresholds, trials, seed)
-    report = evaluate_checkpoint(checkpoint, motions, clips=clips, push=test, num_envs=num_envs, threads=threads,
-                                 success_height=success_height)
-    to_stdout = "-" in (str(json_out), str(csv_out))
-    for path, text in ((json_out, report.to_json), (csv_out, report.to_csv)):
-        if path is None:
-            continue
-        if str(path) == "-":
-            sys.stdout.write(text() + ("\n" if path is json_out else ""))
-        else:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(text())
-    if not to_stdout:
+    _check_device(device)
+    push_test, fallen_test = _tests(push, push_time, push_window, thresholds, trials, seed, fallen,
+                                    fallen_window, fallen_threshold)
+    report = evaluate_checkpoint(checkpoint, motions, clips=clips, push=push_test, fallen=fallen_test,
+                                 num_envs=num_envs, threads=threads, device=device, success_height=success_height)
+    if json_out is not None:
+        _write_atomic(json_out, report.to_json())
+    if csv_out is not None and str(csv_out) != "-":
+        _write_atomic(csv_out, report.to_csv())
+    if json_stdout:
+        sys.stdout.write(report.to_json() + "\n")
+    elif csv_out is not None and str(csv_out) == "-":
+        sys.stdout.write(report.to_csv())
+    else:
         print_report(report)
 
 
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _rate(r: dict) -> str:
+    return "n/a" if not r["n"] else f"{100 * r['rate']:.1f}% ± {100 * r['se']:.1f} ({r['k']}/{r['n']})"
+
+
 def print_report(report) -> None:
-    """Per-clip table, overall line(s) and speed of an :class:`EvalReport` on the console."""
-    push = report.push
-    keys = [f"{t:g}" for t in push.thresholds] if push else []
-    caption = ("MPBPE mm, MPJPE 1e-3 rad, MPJVE 1e-3 rad/s, Δacc rad/s², |Δz| = max root height error m"
-               + (", dir = push direction °, rec@θ = steps until the body position error stays below θ m"
-                  if push else ""))
-    table = Table(title=f"{Path(report.checkpoint).name} on {Path(report.library).name}", title_justify="left",
-                  caption=caption, caption_justify="left")
+    """Per-clip table, overall line, recovery summaries and speed of an :class:`EvalReport`."""
+    caption = "MPBPE mm, MPJPE 1e-3 rad, MPJVE 1e-3 rad/s, Δacc rad/s², |Δz| = max root height error m"
+    table = Table(title=f"{Path(report.checkpoint).name} on {Path(report.library).name} (nominal)",
+                  title_justify="left", caption=caption, caption_justify="left")
     for name in ("clip", "frames", "MPBPE", "MPJPE", "MPJVE", "Δacc", "|Δz|", "success"):
         table.add_column(name, justify="left" if name == "clip" else "right")
-    if push:
-        table.add_column("dir", justify="right")
-        for k in keys:
-            table.add_column(f"rec@{k}", justify="right")
-    multi = push is not None and push.trials > 1
     for c in report.clips:
-        row = [c.clip + (f" #{c.trial}" if multi else ""), str(c.frames), f"{c.mpbpe_mm:.1f}", f"{c.mpjpe_mrad:.1f}",
-               f"{c.mpjve_mrad_s:.1f}", f"{c.delta_acc_rad_s2:.2f}", f"{c.max_root_height_error_m:.3f}",
-               "[green]yes[/]" if c.success else ("[red]diverged[/]" if c.diverged else "[red]fell[/]")]
-        if push:
-            row.append(f"{c.push_direction_deg:.0f}")
-            for k in keys:
-                rec = c.recovery_steps
-                row.append("n/a" if rec is None else "[red]no[/]" if rec[k] is None else str(rec[k]))
-        table.add_row(*row)
+        table.add_row(c.clip, str(c.frames), f"{c.mpbpe_mm:.1f}", f"{c.mpjpe_mrad:.1f}", f"{c.mpjve_mrad_s:.1f}",
+                      f"{c.delta_acc_rad_s2:.2f}", f"{c.max_root_height_error_m:.3f}",
+                      "[green]yes[/]" if c.success else ("[red]diverged[/]" if c.diverged else "[red]fell[/]"))
     console.print(table)
+    out = lambda text: console.print(text, highlight=False, soft_wrap=True)  # noqa: E731
     o = report.overall()
-    console.print(
-        f"overall ({o['clips']} {'trials' if multi else 'clips'}, mean ± std over clips): "
+    out(f"overall ({o['clips']} clips, mean ± std over clips): "
         f"MPBPE {o['mpbpe_mm']:.2f} ± {o['mpbpe_mm_std']:.2f} mm, "
         f"MPJPE {o['mpjpe_mrad']:.2f} ± {o['mpjpe_mrad_std']:.2f} 1e-3 rad, "
         f"MPJVE {o['mpjve_mrad_s']:.2f} ± {o['mpjve_mrad_s_std']:.2f} 1e-3 rad/s, "
         f"Δacc {o['delta_acc_rad_s2']:.2f} ± {o['delta_acc_rad_s2_std']:.2f} rad/s², "
-        f"success {100 * o['success_rate']:.1f}% (root height error < {report.success_height_m:g} m)",
-        highlight=False, soft_wrap=True)
-    if push and not o["push_trials"]:
-        console.print(f"recovery: no clip is long enough for the push at {push.time_s:g} s and the {push.window_s:g} s "
-                      "window after it (--push-time, --push-window)", highlight=False, soft_wrap=True)
-    elif push:
-        parts = []
-        for k in keys:
-            steps = o[f"recovery_steps_{k}"]
-            parts.append(f"{k} m: {100 * o[f'recovery_rate_{k}']:.1f}%"
-                         + ("" if math.isnan(steps) else f", {steps:.1f} steps"))
-        console.print(f"recovery after a {push.speed:g} m/s push at {push.time_s:g} s, window {push.window_s:g} s "
-                      f"({o['push_trials']} trials long enough): " + "; ".join(parts), highlight=False,
-                      soft_wrap=True)
-    s = report.speed()
-    console.print(f"{s['scored_frames']} frames in {s['wall_s']:.1f} s: {s['env_steps_per_s']:,.0f} env-steps/s, "
-                  f"{s['clips_per_s']:.2f} clips/s", highlight=False, style="dim")
+        f"success {100 * o['success_rate']:.1f}% (root height error < {report.success_height_m:g} m)")
+    push, s = report.push, report.push_summary()
+    if push is not None:
+        ts = report.push_trials
+        when = sorted({(t.event_time_s, t.window_s) for t in ts})
+        sched = ", ".join(f"at {a:.2f} s, window {b:.2f} s" for a, b in when[:3]) + (" ..." if len(when) > 3 else "")
+        out(f"push recovery, {push.speed:g} m/s ({s['trials']} trials: {push.trials} per clip, {sched}; "
+            f"± binomial s.e.):")
+        for key in (f"{t:g}" for t in push.thresholds):
+            r = s[key]
+            t = r["time_to_recover_s"]
+            out(f"  {key} m: recovered {_rate(r['recovered'])}, never exceeded {_rate(r['never_exceeded'])}, "
+                f"failed {_rate(r['failed'])}; recovered of those that exceeded "
+                f"{_rate(r['recovered_given_exceeded'])}" + ("" if math.isnan(t) else f"; time to recover {t:.2f} s"))
+        p = s["tracking"]
+        out(f"  pushed rollouts (whole clips, not in the table above): MPBPE {p['mpbpe_mm']:.1f} mm, "
+            f"MPJPE {p['mpjpe_mrad']:.1f} 1e-3 rad, success {100 * p['success_rate']:.1f}%"
+            + (f"; {s['diverged']} diverged" if s["diverged"] else ""))
+        if report.skipped.get("push"):
+            out(f"  skipped (too short for the push and its window): {', '.join(report.skipped['push'])}")
+    f = report.fallen_summary()
+    if f is not None:
+        t = f["time_to_get_up_s"]
+        windows = sorted({round(x.window_s, 2) for x in report.fallen_trials})
+        out(f"fallen starts ({f['trials']} trials: {report.fallen.trials} per clip, window "
+            f"{'/'.join(f'{w:g}' for w in windows)} s, got up = body position error < {report.fallen.threshold:g} m): "
+            f"got up {_rate(f['got_up'])}" + ("" if math.isnan(t) else f", time to get up {t:.2f} s")
+            + "; by settled pose " + ", ".join(f"{k} {_rate(v)}" for k, v in f["by_pose"].items())
+            + (f"; {f['not_fallen']['k']} started within the threshold" if f["not_fallen"]["k"] else "")
+            + (f"; {f['diverged']} diverged" if f["diverged"] else ""))
+        if report.skipped.get("fallen"):
+            out(f"  skipped (shorter than the minimum window): {', '.join(report.skipped['fallen'])}")
+    sp = report.speed()
+    console.print(f"{sp['env_steps']:,} env steps in {sp['wall_s']:.1f} s: {sp['env_steps_per_s']:,.0f} env-steps/s",
+                  highlight=False, style="dim")
 
 
 @user_errors
@@ -153,7 +194,8 @@ def play(
     clip: str = typer.Option(..., "--clip", help="Clip to play"),
     out: Path = typer.Option(..., "-o", "--output", help="Video to write (.mp4 or .gif)"),
     push: Optional[float] = typer.Option(None, "--push", help="Push the root by this horizontal velocity (m/s)"),
-    push_time: float = typer.Option(1.0, "--push-time", help="When to push, seconds after the clip's first frame"),
+    push_time: Optional[float] = typer.Option(None, "--push-time", help="When to push, s after the clip's first "
+                                              "frame (default min(1 s, 25% of the clip))"),
     seed: int = typer.Option(0, "--seed", help="Seed of the push direction"),
     ghost_offset: float = typer.Option(0.0, "--ghost-offset", help="Draw the reference this many metres to the "
                                        "robot's left instead of overlaid"),
@@ -168,7 +210,8 @@ def play(
     """
     from stubborn.motionlib.render import render_qpos
     from stubborn.motionlib.robot import load_robot_config
-    from stubborn.trainer.evaluate import PushTest, evaluate_checkpoint, ghost_qpos
+    from stubborn.trainer.evaluate import evaluate_checkpoint, ghost_qpos
+    from stubborn.trainer.recovery import PushTest
 
     if out.suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"{out}: output must end in .mp4 or .gif")

@@ -1,9 +1,12 @@
 """Evaluation, export and playback: metric definitions on kinematic replays with known errors, the
-recovery rule, that the metrics tell a standing robot from a perfect tracker, seeded pushes, ONNX
-parity with the torch policy, the CLI, and refusals of bad input."""
+recovery rules (push: first re-entry after exceeding; fallen start: first step within the
+threshold), scaled push schedules, fallen states, seeded and batching-independent trials, the
+training probe, that the metrics tell a standing robot from a perfect tracker, ONNX parity with
+the torch policy, the CLI, and refusals of bad input."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -20,9 +23,18 @@ from stubborn.cli.main import app
 from stubborn.trainer.backend import MujocoCpuBackend
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
-from stubborn.trainer.evaluate import Evaluator, PushTest, ghost_qpos, inference_policy, read_checkpoint
+from stubborn.trainer.evaluate import Evaluator, RecoveryProbe, ghost_qpos, inference_policy, read_checkpoint
+from stubborn.trainer.recovery import (
+    FallenTest,
+    PushTest,
+    RecoveryProbeCfg,
+    RecoveryTracker,
+    fallen_summary,
+    push_summary,
+    rate,
+)
 from stubborn.trainer.torch_math import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse
-from stubborn.trainer.train import StubbornRunner, load_checkpoint
+from stubborn.trainer.train import StubbornRunner, load_checkpoint, train
 
 from test_env import ROBOT, write_library
 
@@ -59,13 +71,19 @@ class ReplayBackend(MujocoCpuBackend):
     ignore), and a root pitch of ``pitch`` rad on the steps ``pitch_steps`` (a, b) after each clip
     start (a tracking loss of known duration)."""
 
-    def __init__(self, num_envs, dq=0.0, dqd=0.0, yaw=0.0, shift=(0.0, 0.0, 0.0), pitch=0.0, pitch_steps=(0, -1)):
+    def __init__(self, num_envs, dq=0.0, dqd=0.0, yaw=0.0, shift=(0.0, 0.0, 0.0), pitch=0.0, pitch_steps=(0, -1),
+                 real_steps=0):
         super().__init__(ROBOT, num_envs, ROBOT.tracked_bodies, nthread=1)
         self.env: TrackingEnv | None = None
         self.dq, self.dqd, self.yaw, self.shift = dq, dqd, yaw, torch.tensor(shift)
         self.pitch, self.pitch_steps = pitch, pitch_steps
+        self.real_steps = real_steps
+        """The first this many steps are real physics (a fallen start's drop), the rest replay."""
 
     def step(self, joint_targets):
+        if self.real_steps > 0:
+            self.real_steps -= 1
+            return super().step(joint_targets)
         env, n = self.env, self.num_envs
         frame = env.frame + 1  # the env advances its frame after stepping the physics
         ref = env.reference(frame)
@@ -130,19 +148,58 @@ def test_known_errors_give_the_defined_numbers(lib):
     assert all(r.mpbpe_mm < 0.05 for r in shifted.values())
 
 
-def test_recovery_rule_counts_the_steps_until_tracking_holds(lib):
-    """A tracking loss (root pitched 1.5 rad, e_pos far above both thresholds) on steps 6..6+m-1
-    after the clip start, i.e. the m steps right after a push at k = 5: r = m for both thresholds;
-    recovered iff m <= W - H (W = 20, H = 5 steps). The 12-frame clip is too short to take part."""
-    push = PushTest(0.0, time_s=0.1, window_s=0.4, hold_s=0.1)
-    for m, recovered in [(8, True), (15, True), (16, False)]:
-        ev = replay_evaluator(lib, pitch=1.5, pitch_steps=(6, 5 + m))
-        results = by_clip(ev.run(zero_policy, push=push)[0])
-        for name in ("walk", "sway"):
-            r = results[name]
-            assert r.push_peak_error_m > 0.25
-            assert r.recovery_steps == ({"0.15": m, "0.25": m} if recovered else {"0.15": None, "0.25": None})
-        assert results["short"].recovery_steps is None and results["short"].push_peak_error_m is None
+def test_recovery_rule_is_the_first_reentry_after_the_push(lib):
+    """A tracking loss (root pitched 1.5 rad, e_pos far above both thresholds) on steps 6..5+m
+    after the clip start, i.e. the m steps right after a push at k = 5: exceeded at j = 1,
+    recovered at the first step below, j = m + 1, if that lies in the W = 20 step window; without
+    a loss the trial never exceeded (reported apart, not as a recovery). The 12-frame clip is too
+    short for the window and is skipped by name."""
+    push = PushTest(0.0, time_s=0.1, window_s=0.4)
+    dt = 0.02
+    for m, recovered in [(0, None), (8, True), (19, True), (20, False)]:
+        ev = replay_evaluator(lib, pitch=1.5 if m else 0.0, pitch_steps=(6, 5 + m))
+        trials, skipped, _, _, _ = ev.run_push(zero_policy, push)
+        assert skipped == ["short"] and [t.clip for t in trials] == ["walk", "sway"]
+        for t in trials:
+            assert t.event_time_s == pytest.approx(0.1) and t.window_s == pytest.approx(0.4)
+            assert t.start_error_m < 1e-3 and t.tracking["mpbpe_mm"] >= 0
+            if recovered is None:
+                assert t.exceeded_s == {"0.15": None, "0.25": None} and t.peak_error_m < 1e-3
+                continue
+            assert t.peak_error_m > 0.25
+            assert t.exceeded_s == {"0.15": pytest.approx(dt), "0.25": pytest.approx(dt)}
+            expect = pytest.approx((m + 1) * dt) if recovered else None
+            assert t.recovered_s == {"0.15": expect, "0.25": expect}
+        s = push_summary(trials, push.thresholds)["0.15"]
+        assert s["never_exceeded"]["k"] == (2 if recovered is None else 0)
+        assert s["recovered"]["k"] == (2 if recovered else 0)
+        assert s["failed"]["k"] == (2 if recovered is False else 0)
+
+
+def test_recovery_tracker_and_binomial_errors():
+    """Exceedance and re-entry per threshold; a dip before any exceedance is no recovery."""
+    tracker = RecoveryTracker(2, (0.15, 0.25))
+    errors = [[0.10, 0.30], [0.20, 0.20], [0.30, 0.10], [0.12, 0.40], [0.05, 0.05]]
+    for j, e in enumerate(errors, start=1):
+        tracker.update(torch.tensor(e), torch.full((2,), j), torch.tensor([True, j < 5]))
+    assert tracker.exceeded_at.tolist() == [[2, 3], [1, 1]]
+    assert tracker.recovered_at.tolist() == [[4, 4], [3, 2]]  # trial 0 starts below: no recovery at j = 1
+    assert tracker.peak.tolist() == pytest.approx([0.30, 0.40]) and tracker.low.tolist() == pytest.approx([0.05, 0.10])
+    assert rate(3, 4) == {"n": 4, "k": 3, "rate": 0.75, "se": pytest.approx(math.sqrt(0.75 * 0.25 / 4))}
+    assert math.isnan(rate(0, 0)["rate"])
+
+
+def test_push_schedule_scales_to_the_clip():
+    """Default: push at min(1 s, 25% of the clip), window min(4 s, rest), at least 1 s of window;
+    an explicit time and window are taken as given or the clip is skipped."""
+    dt = 0.02
+    assert PushTest(5.0).schedule(199, dt) == (49, 149)  # the bundled 4 s sample
+    assert PushTest(5.0).schedule(1000, dt) == (50, 200)  # paper's t_rec on a long clip
+    assert PushTest(5.0).schedule(60, dt)[1] == -1  # 1.2 s: a 45-step window is under 1 s
+    assert PushTest(5.0, time_s=0.5, window_s=3.0).schedule(176, dt) == (25, 150)
+    assert PushTest(5.0, time_s=0.5, window_s=3.0).schedule(175, dt)[1] == -1
+    assert FallenTest(1).window(199, dt) == 198 and FallenTest(1).window(1000, dt) == 500
+    assert FallenTest(1).window(50, dt) == -1
 
 
 def test_metrics_discriminate_standing_still_from_tracking(lib):
@@ -159,17 +216,87 @@ def test_metrics_discriminate_standing_still_from_tracking(lib):
 
 
 def test_pushes_are_seeded_and_batching_does_not_change_results(lib):
-    push = PushTest(5.0, time_s=0.2, window_s=0.4, hold_s=0.1, trials=2, seed=7)
-    a = Evaluator(TrainCfg().env, lib, 6).run(zero_policy, push=push)[0]
-    b = Evaluator(TrainCfg().env, lib, 2).run(zero_policy, push=push)[0]  # 3 batches, other order
-    assert a == b
-    directions = [r.push_direction_deg for r in a]
-    assert len(set(directions)) == 6 and all(0 <= d < 360 for d in directions)
-    other = Evaluator(TrainCfg().env, lib, 6).run(zero_policy, push=PushTest(5.0, time_s=0.2, window_s=0.4,
-                                                                               hold_s=0.1, trials=2, seed=8))[0]
-    assert [r.push_direction_deg for r in other] != directions
+    push = PushTest(5.0, time_s=0.2, window_s=0.4, trials=2, seed=7)
+    a = Evaluator(TrainCfg().env, lib, 6).run_push(zero_policy, push)[0]
+    b = Evaluator(TrainCfg().env, lib, 3).run_push(zero_policy, push)[0]  # 2 batches, other order
+    assert a == b and len(a) == 4  # "short" cannot hold a 0.4 s window after 0.2 s
+    directions = [r.direction_deg for r in a]
+    assert len(set(directions)) == 4 and all(0 <= d < 360 for d in directions)
+    other = Evaluator(TrainCfg().env, lib, 6).run_push(zero_policy, dataclasses.replace(push, seed=8))[0]
+    assert [r.direction_deg for r in other] != directions
     # A 5 m/s kick knocks the standing robot well off the reference.
-    assert all(r.push_peak_error_m > 0.1 for r in a if r.recovery_steps is not None)
+    assert all(r.peak_error_m > 0.1 for r in a)
+
+
+FALLEN = FallenTest(3, window_s=0.5, settle_s=0.6, seed=3, min_window_s=0.3)
+
+
+def test_fallen_starts_lie_on_the_floor_and_are_seeded(lib):
+    """Dropped from back, front and side poses and settled: pelvis near the floor, far from the
+    reference; the pose-holding policy does not get up; same seed, same trials, whatever the
+    batching; another seed, other poses."""
+    a, skipped, _, _ = Evaluator(TrainCfg().env, lib, 9).run_fallen(zero_policy, FALLEN)
+    assert skipped == ["short"] and [t.clip for t in a] == ["walk"] * 3 + ["sway"] * 3
+    for t in a:
+        assert t.start_height_m < 0.3 and t.start_error_m > 0.25 and t.exceeded_s == {"0.25": 0.0}
+        assert t.kind in ("back", "front", "side") and t.recovered_s == {"0.25": None} and not t.diverged
+        assert t.window_s == pytest.approx(0.5) and t.event_time_s == 0.0
+    assert {t.kind for t in a} >= {"back", "front"}
+    b = Evaluator(TrainCfg().env, lib, 2).run_fallen(zero_policy, FALLEN)[0]
+    assert a == b
+    c = Evaluator(TrainCfg().env, lib, 9).run_fallen(zero_policy, dataclasses.replace(FALLEN, seed=4))[0]
+    assert [t.start_error_m for t in c] != [t.start_error_m for t in a]
+    s = fallen_summary(a, 0.25)
+    assert s["got_up"] == rate(0, 6) and s["not_fallen"]["k"] == 0 and sum(p["n"] for p in s["by_pose"].values()) == 6
+
+
+def test_fallen_robot_that_gets_up_is_scored_at_the_first_step_within_the_threshold(lib):
+    """Real physics for the drop and settling, then kinematic replay of the reference from step
+    k of the window on: the robot 'gets up' at exactly j = k."""
+    settle = round(FALLEN.settle_s / 0.02)
+    for k in (1, 7):
+        backend = ReplayBackend(3, real_steps=settle + k - 1)
+        ev = Evaluator(TrainCfg().env, lib, 3, backend=backend)
+        backend.env = ev.env
+        trials = ev.run_fallen(zero_policy, FALLEN, clip_ids=[0])[0]
+        assert [t.recovered_s["0.25"] for t in trials] == [pytest.approx(k * 0.02)] * 3
+        assert fallen_summary(trials, 0.25)["time_to_get_up_s"] == pytest.approx(k * 0.02)
+
+
+def test_recovery_probe_gives_the_same_scalars_and_leaves_training_state_alone(lib):
+    cfg = RecoveryProbeCfg(interval=1, clips=2, push_trials=2, fallen_trials=1, fallen_window_s=0.4,
+                           min_window_s=0.2, push_speed=3.0)
+    probe = RecoveryProbe(cfg, TrainCfg().env, lib)
+    rng = torch.get_rng_state()
+    first = probe(zero_policy)
+    assert torch.equal(rng, torch.get_rng_state())
+    assert set(first) == {f"recovery/push_{k}_{t}" for k in ("recovered", "never_exceeded") for t in ("0.15", "0.25")} \
+        | {"recovery/push_time_to_recover_s_0.15", "recovery/push_time_to_recover_s_0.25",
+           "recovery/fallen_got_up", "recovery/fallen_time_to_get_up_s"}
+    assert all(0.0 <= first[k] <= 1.0 for k in first if "time" not in k)
+    assert probe._clip_ids == [0, 1]  # the 12-frame clip is too short for the window
+    second = probe(zero_policy)
+    assert first.keys() == second.keys()
+    assert all(first[k] == second[k] or (math.isnan(first[k]) and math.isnan(second[k])) for k in first)
+    with pytest.raises(ValueError, match="recovery probe: no clip"):
+        RecoveryProbe(dataclasses.replace(cfg, min_window_s=5.0), TrainCfg().env, lib)(zero_policy)
+
+
+def test_training_logs_the_recovery_probe(lib, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = TrainCfg(motions=lib, run_dir=str(tmp_path / "run"))
+    cfg.env.num_envs = 4
+    cfg.runner.num_steps_per_env = 8
+    cfg.runner.max_iterations = 2
+    cfg.policy.actor_hidden_dims = cfg.policy.critic_hidden_dims = [16]
+    cfg.recovery_probe = RecoveryProbeCfg(interval=2, clips=1, push_trials=1, fallen_trials=1,
+                                          fallen_window_s=0.3, min_window_s=0.2)
+    train(cfg)
+    events = EventAccumulator(str(tmp_path / "run")).Reload()
+    tags = events.Tags()["scalars"]
+    assert "recovery/push_recovered_0.15" in tags and "recovery/fallen_got_up" in tags
+    assert [e.step for e in events.Scalars("recovery/fallen_got_up")] == [1]  # after iteration 2 only
 
 
 def test_ghost_is_the_reference_moved_to_the_robots_pelvis_and_heading():
@@ -227,19 +354,31 @@ def test_cli_eval_writes_json_and_csv_and_play_renders(ckpt, lib, tmp_path):
     cli = CliRunner()
     report = tmp_path / "report.json"
     table = tmp_path / "clips.csv"
-    result = cli.invoke(app, ["eval", str(ckpt), "--motions", lib, "--json", str(report), "--csv", str(table),
-                              "--push", "5", "--push-time", "0.2", "--push-window", "0.4", "--push-hold", "0.1"])
+    result = cli.invoke(app, ["eval", str(ckpt), "--motions", lib, "--json-out", str(report), "--csv", str(table),
+                              "--push", "5", "--push-time", "0.2", "--push-window", "0.4", "--trials", "2",
+                              "--fallen", "2", "--fallen-window", "1.0", "--device", "cpu"])
     assert result.exit_code == 0, result.output
-    assert "MPBPE" in result.output and "recovery after a 5 m/s push" in result.output
+    assert "MPBPE" in result.output and "push recovery, 5 m/s (4 trials" in result.output
+    assert "fallen starts (2 trials" in result.output and "skipped" in result.output
     data = json.loads(report.read_text())
-    assert [c["clip"] for c in data["clips"]] == ["walk", "sway", "short"]
+    assert [c["clip"] for c in data["clips"]] == ["walk", "sway", "short"]  # the nominal table only
     assert data["overall"]["clips"] == 3 and 0.0 <= data["overall"]["success_rate"] <= 1.0
-    assert data["overall"]["push_trials"] == 2  # "short" cannot hold a 0.4 s window after 0.2 s
+    push = data["push"]
+    assert push["skipped_clips"] == ["short"]  # cannot hold a 0.4 s window after 0.2 s
+    assert [t["clip"] for t in push["trials"]] == ["walk", "walk", "sway", "sway"]
+    s = push["summary"]
+    assert s["trials"] == 4 and s["tracking"]["clips"] == 4
+    for key in ("0.15", "0.25"):
+        parts = [s[key][k]["k"] for k in ("recovered", "never_exceeded", "failed")]
+        assert sum(parts) == 4 and s[key]["recovered"]["n"] == 4
+    fallen = data["fallen"]
+    assert fallen["skipped_clips"] == ["sway", "short"]  # under 1 s
+    assert fallen["summary"]["trials"] == 2 and fallen["summary"]["got_up"]["n"] == 2
     rows = table.read_text().splitlines()
-    assert rows[0].startswith("clip,trial,frames,") and "recovery_steps_0.15" in rows[0] and len(rows) == 4
+    assert rows[0].startswith("clip,trial,frames,") and len(rows) == 4
     assert math.isclose(float(rows[1].split(",")[4]), data["clips"][0]["mpbpe_mm"])
 
-    result = cli.invoke(app, ["eval", str(ckpt), "--motions", lib, "--clip", "short", "--json", "-"])
+    result = cli.invoke(app, ["eval", str(ckpt), "--motions", lib, "--clip", "short", "--json"])
     assert result.exit_code == 0, result.output
     assert [c["clip"] for c in json.loads(result.output)["clips"]] == ["short"]
 
@@ -282,4 +421,12 @@ def test_cli_refuses_bad_input(ckpt, lib, tmp_path):
     refused(["play", str(ckpt), "--motions", lib, "--clip", "moonwalk", "-o", str(tmp_path / "a.mp4")],
             "no clip named 'moonwalk'")
     refused(["play", str(ckpt), "--motions", lib, "--clip", "walk", "-o", str(tmp_path / "a.avi")], ".mp4 or .gif")
-    refused(["eval", str(ckpt), "--motions", lib, "--push", "5", "--push-hold", "9"], "hold < window")
+    refused(["eval", str(ckpt), "--motions", lib, "--push", "-1"], "non-negative")
+    refused(["eval", str(ckpt), "--motions", lib, "--push", "5", "--push-window", "9"],
+            "no clip is long enough for the push test")
+    refused(["eval", str(ckpt), "--motions", lib, "--push", "5", "--clip", "short"], "a clip needs at least")
+    refused(["eval", str(ckpt), "--motions", lib, "--push-time", "1"], "need --push SPEED")
+    refused(["eval", str(ckpt), "--motions", lib, "--fallen", "0"], "trials must be at least 1")
+    refused(["eval", str(ckpt), "--motions", lib, "--fallen", "1", "--clip", "short"],
+            "no clip is long enough for the fallen-start test")
+    refused(["eval", str(ckpt), "--motions", lib, "--device", "tpu"], "--device must be cpu or cuda")

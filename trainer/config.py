@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import yaml
 
+from .recovery import RecoveryProbeCfg
 from .rewards import RewardCfg
 from .sampling import AdaptiveSamplingCfg
 from .termination import TerminationCfg
@@ -185,6 +186,7 @@ class TrainCfg:
     policy: PolicyCfg = field(default_factory=PolicyCfg)
     algorithm: PPOCfg = field(default_factory=PPOCfg)
     runner: RunnerCfg = field(default_factory=RunnerCfg)
+    recovery_probe: RecoveryProbeCfg = field(default_factory=RecoveryProbeCfg)
 
     def validate(self) -> None:
         """Raise ValueError for settings that cannot work together."""

@@ -6,7 +6,8 @@ exceeded it, and for the fallen starts the share that got up; each as percent +-
 error (k/n). Same seed for every checkpoint: the same push directions and fallen poses.
 
 Usage: python benchmarks/recovery_table.py NAME=CKPT [NAME=CKPT ...] --motions LIB.h5
-       [--speeds 0.5 1.0 1.5] [--trials 128] [--fallen 60] [--threshold 0.15] [--seed 1] [--json-out F]
+       [--speeds 0.5 1.0 1.5] [--trials 128] [--fallen 60] [--threshold 0.15] [--seed 1]
+       [--json-out F]
 """
 
 from __future__ import annotations
@@ -21,7 +22,9 @@ from stubborn.trainer.recovery import FallenTest, PushTest
 
 
 def pct(r: dict) -> str:
-    return "n/a" if not r["n"] else f"{100 * r['rate']:.1f} ± {100 * r['se']:.1f} ({r['k']}/{r['n']})"
+    return (
+        "n/a" if not r["n"] else f"{100 * r['rate']:.1f} ± {100 * r['se']:.1f} ({r['k']}/{r['n']})"
+    )
 
 
 def main() -> None:
@@ -31,7 +34,9 @@ def main() -> None:
     ap.add_argument("--speeds", type=float, nargs="+", default=[0.5, 1.0, 1.5])
     ap.add_argument("--trials", type=int, default=128, help="pushes per clip and speed")
     ap.add_argument("--fallen", type=int, default=60, help="fallen starts per clip")
-    ap.add_argument("--threshold", type=float, default=0.15, help="push-recovery threshold shown, m")
+    ap.add_argument(
+        "--threshold", type=float, default=0.15, help="push-recovery threshold shown, m"
+    )
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json-out", default=None)
@@ -44,20 +49,33 @@ def main() -> None:
         fallen = FallenTest(args.fallen, seed=args.seed) if args.fallen else None
         report = evaluate_checkpoint(path, args.motions, fallen=fallen, threads=args.threads)
         cells = [name, f"{report.overall()['mpbpe_mm']:.1f}"]
-        raw[name] = {"checkpoint": path, "nominal": report.overall(), "fallen": report.fallen_summary(), "push": {}}
+        raw[name] = {
+            "checkpoint": path,
+            "nominal": report.overall(),
+            "fallen": report.fallen_summary(),
+            "push": {},
+        }
         for v in args.speeds:
             push = PushTest(v, thresholds=(0.15, 0.25), trials=args.trials, seed=args.seed)
-            s = evaluate_checkpoint(path, args.motions, push=push, threads=args.threads).push_summary()
+            s = evaluate_checkpoint(
+                path, args.motions, push=push, threads=args.threads
+            ).push_summary()
             raw[name]["push"][f"{v:g}"] = s
             cells.append(f"{pct(s[key]['recovered'])}; never {pct(s[key]['never_exceeded'])}")
         if fallen is not None:
             f = report.fallen_summary()
             t = f["time_to_get_up_s"]
             window = max(x.window_s for x in report.fallen_trials)
-            cells.append(pct(f["got_up"]) + ("" if math.isnan(t) else f", {t:.2f} s") + f" (window {window:.2f} s)")
+            cells.append(
+                pct(f["got_up"])
+                + ("" if math.isnan(t) else f", {t:.2f} s")
+                + f" (window {window:.2f} s)"
+            )
         rows.append(cells)
         print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
-    head = ["policy", "nominal MPBPE mm"] + [f"{v:g} m/s: recovered; never exceeded ({key} m)" for v in args.speeds]
+    head = ["policy", "nominal MPBPE mm"] + [
+        f"{v:g} m/s: recovered; never exceeded ({key} m)" for v in args.speeds
+    ]
     head += ["fallen: got up (< 0.25 m within min(10 s, clip))"] if args.fallen else []
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))

@@ -13,20 +13,28 @@ from rich.table import Table
 from stubborn.cli.common import console, user_errors
 
 _CHECKPOINT = typer.Argument(..., help="Checkpoint written by `stubborn train` (model_N.pt)")
-_MOTIONS = typer.Option(None, "--motions", help="Motion library (.h5); default the one the policy was trained on")
+_MOTIONS = typer.Option(
+    None, "--motions", help="Motion library (.h5); default the one the policy was trained on"
+)
 
 
-def _tests(push, push_time, push_window, thresholds, trials, seed, fallen, fallen_window, fallen_threshold):
+def _tests(
+    push, push_time, push_window, thresholds, trials, seed, fallen, fallen_window, fallen_threshold
+):
     from stubborn.trainer.recovery import FallenTest, PushTest
 
     push_test = fallen_test = None
     if push is not None:
-        push_test = PushTest(push, push_time, push_window, tuple(thresholds or (0.15, 0.25)), trials, seed)
+        push_test = PushTest(
+            push, push_time, push_window, tuple(thresholds or (0.15, 0.25)), trials, seed
+        )
         push_test.validate()
     elif push_time is not None or push_window is not None:
         raise ValueError("--push-time and --push-window need --push SPEED")
     if fallen is not None:
-        fallen_test = FallenTest(fallen, window_s=fallen_window, threshold=fallen_threshold, seed=seed)
+        fallen_test = FallenTest(
+            fallen, window_s=fallen_window, threshold=fallen_threshold, seed=seed
+        )
         fallen_test.validate()
     return push_test, fallen_test
 
@@ -45,33 +53,67 @@ def _check_device(device: str) -> None:
 def evaluate(
     checkpoint: Path = _CHECKPOINT,
     motions: Optional[Path] = _MOTIONS,
-    clips: Optional[list[str]] = typer.Option(None, "--clip", help="Evaluate only this clip (repeatable)"),
+    clips: Optional[list[str]] = typer.Option(
+        None, "--clip", help="Evaluate only this clip (repeatable)"
+    ),
     num_envs: int = typer.Option(256, "--num-envs", help="Trials simulated in parallel"),
-    threads: Optional[int] = typer.Option(None, "--threads", help="Physics threads (default the training run's)"),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda (policy and env tensors; physics runs on "
-                               "the CPU)"),
-    success_height: float = typer.Option(0.25, "--success-height",
-                                         help="A clip succeeds while its root height error stays below this (m)"),
-    push: Optional[float] = typer.Option(None, "--push", help="Push-recovery test: push the root by this "
-                                         "horizontal velocity (m/s, random direction; the paper uses 5.0)"),
-    push_time: Optional[float] = typer.Option(None, "--push-time", help="When to push, s after the clip's first "
-                                              "frame (default min(1 s, 25% of the clip))"),
-    push_window: Optional[float] = typer.Option(None, "--push-window", help="Recovery window after the push, s "
-                                                "(default min(4 s, the rest of the clip))"),
-    thresholds: Optional[list[float]] = typer.Option(None, "--threshold", help="Push-recovery thresholds on the "
-                                                     "body position error, m (repeatable; default 0.15 and 0.25)"),
-    trials: int = typer.Option(1, "--trials", help="Pushes per clip, each in its own random direction"),
-    fallen: Optional[int] = typer.Option(None, "--fallen", help="Fallen-start test: this many starts per clip "
-                                         "lying on the back, front or side"),
-    fallen_window: float = typer.Option(10.0, "--fallen-window", help="Seconds to get up in (shortened to the "
-                                        "clip)"),
-    fallen_threshold: float = typer.Option(0.25, "--fallen-threshold", help="Got up once the body position "
-                                           "error falls below this (m)"),
+    threads: Optional[int] = typer.Option(
+        None, "--threads", help="Physics threads (default the training run's)"
+    ),
+    device: str = typer.Option(
+        "cpu", "--device", help="cpu or cuda (policy and env tensors; physics runs on the CPU)"
+    ),
+    success_height: float = typer.Option(
+        0.25,
+        "--success-height",
+        help="A clip succeeds while its root height error stays below this (m)",
+    ),
+    push: Optional[float] = typer.Option(
+        None,
+        "--push",
+        help="Push-recovery test: push the root by this "
+        "horizontal velocity (m/s, random direction; the paper uses 5.0)",
+    ),
+    push_time: Optional[float] = typer.Option(
+        None,
+        "--push-time",
+        help="When to push, s after the clip's first frame (default min(1 s, 25% of the clip))",
+    ),
+    push_window: Optional[float] = typer.Option(
+        None,
+        "--push-window",
+        help="Recovery window after the push, s (default min(4 s, the rest of the clip))",
+    ),
+    thresholds: Optional[list[float]] = typer.Option(
+        None,
+        "--threshold",
+        help="Push-recovery thresholds on the "
+        "body position error, m (repeatable; default 0.15 and 0.25)",
+    ),
+    trials: int = typer.Option(
+        1, "--trials", help="Pushes per clip, each in its own random direction"
+    ),
+    fallen: Optional[int] = typer.Option(
+        None,
+        "--fallen",
+        help="Fallen-start test: this many starts per clip lying on the back, front or side",
+    ),
+    fallen_window: float = typer.Option(
+        10.0, "--fallen-window", help="Seconds to get up in (shortened to the clip)"
+    ),
+    fallen_threshold: float = typer.Option(
+        0.25, "--fallen-threshold", help="Got up once the body position error falls below this (m)"
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the push directions and fallen poses"),
-    json_stdout: bool = typer.Option(False, "--json", help="Print the full report as JSON on stdout (no table)"),
-    json_out: Optional[Path] = typer.Option(None, "--json-out", help="Write the full report as JSON to this file"),
-    csv_out: Optional[Path] = typer.Option(None, "--csv", help="Write one row per clip (nominal rollouts) as CSV "
-                                           "('-': stdout)"),
+    json_stdout: bool = typer.Option(
+        False, "--json", help="Print the full report as JSON on stdout (no table)"
+    ),
+    json_out: Optional[Path] = typer.Option(
+        None, "--json-out", help="Write the full report as JSON to this file"
+    ),
+    csv_out: Optional[Path] = typer.Option(
+        None, "--csv", help="Write one row per clip (nominal rollouts) as CSV ('-': stdout)"
+    ),
 ) -> None:
     """Score a policy on every clip of a library: MPBPE, MPJPE, MPJVE, Delta-acc, success rate.
 
@@ -85,10 +127,28 @@ def evaluate(
     if num_envs < 1:
         raise ValueError("--num-envs must be at least 1")
     _check_device(device)
-    push_test, fallen_test = _tests(push, push_time, push_window, thresholds, trials, seed, fallen,
-                                    fallen_window, fallen_threshold)
-    report = evaluate_checkpoint(checkpoint, motions, clips=clips, push=push_test, fallen=fallen_test,
-                                 num_envs=num_envs, threads=threads, device=device, success_height=success_height)
+    push_test, fallen_test = _tests(
+        push,
+        push_time,
+        push_window,
+        thresholds,
+        trials,
+        seed,
+        fallen,
+        fallen_window,
+        fallen_threshold,
+    )
+    report = evaluate_checkpoint(
+        checkpoint,
+        motions,
+        clips=clips,
+        push=push_test,
+        fallen=fallen_test,
+        num_envs=num_envs,
+        threads=threads,
+        device=device,
+        success_height=success_height,
+    )
     if json_out is not None:
         _write_atomic(json_out, report.to_json())
     if csv_out is not None and str(csv_out) != "-":
@@ -109,70 +169,125 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def _rate(r: dict) -> str:
-    return "n/a" if not r["n"] else f"{100 * r['rate']:.1f}% ± {100 * r['se']:.1f} ({r['k']}/{r['n']})"
+    return (
+        "n/a" if not r["n"] else f"{100 * r['rate']:.1f}% ± {100 * r['se']:.1f} ({r['k']}/{r['n']})"
+    )
 
 
 def print_report(report) -> None:
     """Per-clip table, overall line, recovery summaries and speed of an :class:`EvalReport`."""
-    caption = "MPBPE mm, MPJPE 1e-3 rad, MPJVE 1e-3 rad/s, Δacc rad/s², |Δz| = max root height error m"
-    table = Table(title=f"{Path(report.checkpoint).name} on {Path(report.library).name} (nominal)",
-                  title_justify="left", caption=caption, caption_justify="left")
+    caption = (
+        "MPBPE mm, MPJPE 1e-3 rad, MPJVE 1e-3 rad/s, Δacc rad/s², |Δz| = max root height error m"
+    )
+    table = Table(
+        title=f"{Path(report.checkpoint).name} on {Path(report.library).name} (nominal)",
+        title_justify="left",
+        caption=caption,
+        caption_justify="left",
+    )
     for name in ("clip", "frames", "MPBPE", "MPJPE", "MPJVE", "Δacc", "|Δz|", "success"):
         table.add_column(name, justify="left" if name == "clip" else "right")
     for c in report.clips:
-        table.add_row(c.clip, str(c.frames), f"{c.mpbpe_mm:.1f}", f"{c.mpjpe_mrad:.1f}", f"{c.mpjve_mrad_s:.1f}",
-                      f"{c.delta_acc_rad_s2:.2f}", f"{c.max_root_height_error_m:.3f}",
-                      "[green]yes[/]" if c.success else ("[red]diverged[/]" if c.diverged else "[red]fell[/]"))
+        table.add_row(
+            c.clip,
+            str(c.frames),
+            f"{c.mpbpe_mm:.1f}",
+            f"{c.mpjpe_mrad:.1f}",
+            f"{c.mpjve_mrad_s:.1f}",
+            f"{c.delta_acc_rad_s2:.2f}",
+            f"{c.max_root_height_error_m:.3f}",
+            "[green]yes[/]"
+            if c.success
+            else ("[red]diverged[/]" if c.diverged else "[red]fell[/]"),
+        )
     console.print(table)
     out = lambda text: console.print(text, highlight=False, soft_wrap=True)  # noqa: E731
     o = report.overall()
-    out(f"overall ({o['clips']} clips, mean ± std over clips): "
+    out(
+        f"overall ({o['clips']} clips, mean ± std over clips): "
         f"MPBPE {o['mpbpe_mm']:.2f} ± {o['mpbpe_mm_std']:.2f} mm, "
         f"MPJPE {o['mpjpe_mrad']:.2f} ± {o['mpjpe_mrad_std']:.2f} 1e-3 rad, "
         f"MPJVE {o['mpjve_mrad_s']:.2f} ± {o['mpjve_mrad_s_std']:.2f} 1e-3 rad/s, "
         f"Δacc {o['delta_acc_rad_s2']:.2f} ± {o['delta_acc_rad_s2_std']:.2f} rad/s², "
-        f"success {100 * o['success_rate']:.1f}% (root height error < {report.success_height_m:g} m)")
+        f"success {100 * o['success_rate']:.1f}% "
+        f"(root height error < {report.success_height_m:g} m)"
+    )
     push, s = report.push, report.push_summary()
     if push is not None:
         ts = report.push_trials
         when = sorted({(t.event_time_s, t.window_s) for t in ts})
-        sched = ", ".join(f"at {a:.2f} s, window {b:.2f} s" for a, b in when[:3]) + (" ..." if len(when) > 3 else "")
-        out(f"push recovery, {push.speed:g} m/s ({s['trials']} trials: {push.trials} per clip, {sched}; "
-            f"± binomial s.e.):")
+        sched = ", ".join(f"at {a:.2f} s, window {b:.2f} s" for a, b in when[:3]) + (
+            " ..." if len(when) > 3 else ""
+        )
+        out(
+            f"push recovery, {push.speed:g} m/s ({s['trials']} trials: {push.trials} per clip, "
+            f"{sched}; "
+            f"± binomial s.e.):"
+        )
         for key in (f"{t:g}" for t in push.thresholds):
             r = s[key]
             t = r["time_to_recover_s"]
-            out(f"  {key} m: recovered {_rate(r['recovered'])}, never exceeded {_rate(r['never_exceeded'])}, "
+            out(
+                f"  {key} m: recovered {_rate(r['recovered'])}, "
+                f"never exceeded {_rate(r['never_exceeded'])}, "
                 f"failed {_rate(r['failed'])}; recovered of those that exceeded "
-                f"{_rate(r['recovered_given_exceeded'])}" + ("" if math.isnan(t) else f"; time to recover {t:.2f} s"))
+                f"{_rate(r['recovered_given_exceeded'])}"
+                + ("" if math.isnan(t) else f"; time to recover {t:.2f} s")
+            )
         p = s["tracking"]
-        out(f"  pushed rollouts (whole clips, not in the table above): MPBPE {p['mpbpe_mm']:.1f} mm, "
+        out(
+            "  pushed rollouts (whole clips, not in the table above): "
+            f"MPBPE {p['mpbpe_mm']:.1f} mm, "
             f"MPJPE {p['mpjpe_mrad']:.1f} 1e-3 rad, success {100 * p['success_rate']:.1f}%"
-            + (f"; {s['diverged']} diverged" if s["diverged"] else ""))
+            + (f"; {s['diverged']} diverged" if s["diverged"] else "")
+        )
         if report.skipped.get("push"):
-            out(f"  skipped (too short for the push and its window): {', '.join(report.skipped['push'])}")
+            out(
+                "  skipped (too short for the push and its window): "
+                + ", ".join(report.skipped["push"])
+            )
     f = report.fallen_summary()
     if f is not None:
         t = f["time_to_get_up_s"]
         windows = sorted({round(x.window_s, 2) for x in report.fallen_trials})
-        out(f"fallen starts ({f['trials']} trials: {report.fallen.trials} per clip, window "
-            f"{'/'.join(f'{w:g}' for w in windows)} s, got up = body position error < {report.fallen.threshold:g} m): "
-            f"got up {_rate(f['got_up'])}" + ("" if math.isnan(t) else f", time to get up {t:.2f} s")
-            + "; by settled pose " + ", ".join(f"{k} {_rate(v)}" for k, v in f["by_pose"].items())
-            + (f"; {f['not_fallen']['k']} started within the threshold" if f["not_fallen"]["k"] else "")
-            + (f"; {f['diverged']} diverged" if f["diverged"] else ""))
+        out(
+            f"fallen starts ({f['trials']} trials: {report.fallen.trials} per clip, window "
+            f"{'/'.join(f'{w:g}' for w in windows)} s, "
+            f"got up = body position error < {report.fallen.threshold:g} m): "
+            f"got up {_rate(f['got_up'])}"
+            + ("" if math.isnan(t) else f", time to get up {t:.2f} s")
+            + "; by settled pose "
+            + ", ".join(f"{k} {_rate(v)}" for k, v in f["by_pose"].items())
+            + (
+                f"; {f['not_fallen']['k']} started within the threshold"
+                if f["not_fallen"]["k"]
+                else ""
+            )
+            + (f"; {f['diverged']} diverged" if f["diverged"] else "")
+        )
         if report.skipped.get("fallen"):
-            out(f"  skipped (shorter than the minimum window): {', '.join(report.skipped['fallen'])}")
+            out(
+                "  skipped (shorter than the minimum window): "
+                + ", ".join(report.skipped["fallen"])
+            )
     sp = report.speed()
-    console.print(f"{sp['env_steps']:,} env steps in {sp['wall_s']:.1f} s: {sp['env_steps_per_s']:,.0f} env-steps/s",
-                  highlight=False, style="dim")
+    console.print(
+        f"{sp['env_steps']:,} env steps in {sp['wall_s']:.1f} s: "
+        f"{sp['env_steps_per_s']:,.0f} env-steps/s",
+        highlight=False,
+        style="dim",
+    )
 
 
 @user_errors
 def export(
     checkpoint: Path = _CHECKPOINT,
-    out: Optional[Path] = typer.Option(None, "-o", "--output", help="ONNX file to write (default: the "
-                                       "checkpoint's name with .onnx)"),
+    out: Optional[Path] = typer.Option(
+        None,
+        "-o",
+        "--output",
+        help="ONNX file to write (default: the checkpoint's name with .onnx)",
+    ),
 ) -> None:
     """Export the policy to ONNX (normalizer folded in) with BeyondMimic/mjlab deployment metadata."""
     from stubborn.trainer.export import export_onnx
@@ -180,10 +295,13 @@ def export(
     out = out or checkpoint.with_suffix(".onnx")
     metadata = export_onnx(checkpoint, out)
     dims = metadata["observation_dims"].split(",")
-    console.print(f"wrote {out}: obs ({sum(map(int, dims))}) -> actions "
-                  f"({len(metadata['joint_names'].split(','))}); observation terms "
-                  + ", ".join(f"{n}({d})" for n, d in zip(metadata["observation_names"].split(","), dims)),
-                  highlight=False, soft_wrap=True)
+    console.print(
+        f"wrote {out}: obs ({sum(map(int, dims))}) -> actions "
+        f"({len(metadata['joint_names'].split(','))}); observation terms "
+        + ", ".join(f"{n}({d})" for n, d in zip(metadata["observation_names"].split(","), dims)),
+        highlight=False,
+        soft_wrap=True,
+    )
     console.print("metadata: " + ", ".join(metadata), highlight=False, soft_wrap=True)
 
 
@@ -193,15 +311,25 @@ def play(
     motions: Optional[Path] = _MOTIONS,
     clip: str = typer.Option(..., "--clip", help="Clip to play"),
     out: Path = typer.Option(..., "-o", "--output", help="Video to write (.mp4 or .gif)"),
-    push: Optional[float] = typer.Option(None, "--push", help="Push the root by this horizontal velocity (m/s)"),
-    push_time: Optional[float] = typer.Option(None, "--push-time", help="When to push, s after the clip's first "
-                                              "frame (default min(1 s, 25% of the clip))"),
+    push: Optional[float] = typer.Option(
+        None, "--push", help="Push the root by this horizontal velocity (m/s)"
+    ),
+    push_time: Optional[float] = typer.Option(
+        None,
+        "--push-time",
+        help="When to push, s after the clip's first frame (default min(1 s, 25% of the clip))",
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed of the push direction"),
-    ghost_offset: float = typer.Option(0.0, "--ghost-offset", help="Draw the reference this many metres to the "
-                                       "robot's left instead of overlaid"),
+    ghost_offset: float = typer.Option(
+        0.0,
+        "--ghost-offset",
+        help="Draw the reference this many metres to the robot's left instead of overlaid",
+    ),
     width: int = typer.Option(640, "--width"),
     height: int = typer.Option(480, "--height"),
-    max_seconds: Optional[float] = typer.Option(None, "--max-seconds", help="Render at most this much of the clip"),
+    max_seconds: Optional[float] = typer.Option(
+        None, "--max-seconds", help="Render at most this much of the clip"
+    ),
 ) -> None:
     """Render the simulated robot with a translucent reference ghost (headless) and print the clip's metrics.
 
@@ -216,10 +344,19 @@ def play(
     if out.suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"{out}: output must end in .mp4 or .gif")
     test = None if push is None else PushTest(push, time_s=push_time, seed=seed)
-    report = evaluate_checkpoint(checkpoint, motions, clips=[clip], push=test, num_envs=1, record=True)
+    report = evaluate_checkpoint(
+        checkpoint, motions, clips=[clip], push=test, num_envs=1, record=True
+    )
     robot_q, ref_q = report.trajectories[clip]
     ghost = ghost_qpos(robot_q, ref_q, ghost_offset)
-    path = render_qpos(robot_q.double().numpy(), 1.0 / load_robot_config().policy_dt, out,
-                       ghost_qpos=ghost.double().numpy(), width=width, height=height, max_seconds=max_seconds)
+    path = render_qpos(
+        robot_q.double().numpy(),
+        1.0 / load_robot_config().policy_dt,
+        out,
+        ghost_qpos=ghost.double().numpy(),
+        width=width,
+        height=height,
+        max_seconds=max_seconds,
+    )
     print_report(report)
     console.print(f"wrote {path}", highlight=False)

@@ -23,7 +23,13 @@ from stubborn.cli.main import app
 from stubborn.trainer.backend import MujocoCpuBackend
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
-from stubborn.trainer.evaluate import Evaluator, RecoveryProbe, ghost_qpos, inference_policy, read_checkpoint
+from stubborn.trainer.evaluate import (
+    Evaluator,
+    RecoveryProbe,
+    ghost_qpos,
+    inference_policy,
+    read_checkpoint,
+)
 from stubborn.trainer.recovery import (
     FallenTest,
     PushTest,
@@ -71,8 +77,17 @@ class ReplayBackend(MujocoCpuBackend):
     ignore), and a root pitch of ``pitch`` rad on the steps ``pitch_steps`` (a, b) after each clip
     start (a tracking loss of known duration)."""
 
-    def __init__(self, num_envs, dq=0.0, dqd=0.0, yaw=0.0, shift=(0.0, 0.0, 0.0), pitch=0.0, pitch_steps=(0, -1),
-                 real_steps=0):
+    def __init__(
+        self,
+        num_envs,
+        dq=0.0,
+        dqd=0.0,
+        yaw=0.0,
+        shift=(0.0, 0.0, 0.0),
+        pitch=0.0,
+        pitch_steps=(0, -1),
+        real_steps=0,
+    ):
         super().__init__(ROBOT, num_envs, ROBOT.tracked_bodies, nthread=1)
         self.env: TrackingEnv | None = None
         self.dq, self.dqd, self.yaw, self.shift = dq, dqd, yaw, torch.tensor(shift)
@@ -90,12 +105,19 @@ class ReplayBackend(MujocoCpuBackend):
         k = frame - env.start_frame
         lost = (k >= self.pitch_steps[0]) & (k <= self.pitch_steps[1])
         half = 0.5 * self.pitch * lost.float()
-        tilt = torch.stack([torch.cos(half), 0 * half, torch.sin(half), 0 * half], dim=1)  # about body y
+        tilt = torch.stack(
+            [torch.cos(half), 0 * half, torch.sin(half), 0 * half], dim=1
+        )  # about body y
         turn = quat_from_yaw(torch.full((n,), self.yaw))
         quat = quat_mul(turn, quat_mul(ref.root_quat, tilt))
-        qpos = torch.cat([quat_rotate(turn, ref.root_pos) + self.shift, quat, ref.tracking.joint_pos + self.dq], 1)
+        qpos = torch.cat(
+            [quat_rotate(turn, ref.root_pos) + self.shift, quat, ref.tracking.joint_pos + self.dq],
+            1,
+        )
         ang_b = quat_rotate_inverse(quat, quat_rotate(turn, ref.root_ang_vel))
-        qvel = torch.cat([quat_rotate(turn, ref.root_lin_vel), ang_b, ref.tracking.joint_vel + self.dqd], 1)
+        qvel = torch.cat(
+            [quat_rotate(turn, ref.root_lin_vel), ang_b, ref.tracking.joint_vel + self.dqd], 1
+        )
         self.set_state(torch.arange(n), qpos, qvel)
 
 
@@ -126,7 +148,12 @@ def test_replay_of_the_reference_scores_zero_and_drift_is_ignored(lib):
     assert [r.clip for r in results] == ["walk", "sway", "short"]
     for r, (_, T, _) in zip(results, CLIPS):
         assert r.frames == T and r.scored_frames == T - 1 and r.success and not r.diverged
-        assert r.mpbpe_mm < 0.05 and r.mpjpe_mrad < 1e-3 and r.mpjve_mrad_s < 1e-3 and r.delta_acc_rad_s2 < 1e-3
+        assert (
+            r.mpbpe_mm < 0.05
+            and r.mpjpe_mrad < 1e-3
+            and r.mpjve_mrad_s < 1e-3
+            and r.delta_acc_rad_s2 < 1e-3
+        )
         assert r.max_root_height_error_m < 1e-5
     assert env_steps == 3 * (60 - 1)  # one batch, as long as its longest clip
 
@@ -183,9 +210,19 @@ def test_recovery_tracker_and_binomial_errors():
     for j, e in enumerate(errors, start=1):
         tracker.update(torch.tensor(e), torch.full((2,), j), torch.tensor([True, j < 5]))
     assert tracker.exceeded_at.tolist() == [[2, 3], [1, 1]]
-    assert tracker.recovered_at.tolist() == [[4, 4], [3, 2]]  # trial 0 starts below: no recovery at j = 1
-    assert tracker.peak.tolist() == pytest.approx([0.30, 0.40]) and tracker.low.tolist() == pytest.approx([0.05, 0.10])
-    assert rate(3, 4) == {"n": 4, "k": 3, "rate": 0.75, "se": pytest.approx(math.sqrt(0.75 * 0.25 / 4))}
+    assert tracker.recovered_at.tolist() == [
+        [4, 4],
+        [3, 2],
+    ]  # trial 0 starts below: no recovery at j = 1
+    assert tracker.peak.tolist() == pytest.approx(
+        [0.30, 0.40]
+    ) and tracker.low.tolist() == pytest.approx([0.05, 0.10])
+    assert rate(3, 4) == {
+        "n": 4,
+        "k": 3,
+        "rate": 0.75,
+        "se": pytest.approx(math.sqrt(0.75 * 0.25 / 4)),
+    }
     assert math.isnan(rate(0, 0)["rate"])
 
 
@@ -222,7 +259,9 @@ def test_pushes_are_seeded_and_batching_does_not_change_results(lib):
     assert a == b and len(a) == 4  # "short" cannot hold a 0.4 s window after 0.2 s
     directions = [r.direction_deg for r in a]
     assert len(set(directions)) == 4 and all(0 <= d < 360 for d in directions)
-    other = Evaluator(TrainCfg().env, lib, 6).run_push(zero_policy, dataclasses.replace(push, seed=8))[0]
+    other = Evaluator(TrainCfg().env, lib, 6).run_push(
+        zero_policy, dataclasses.replace(push, seed=8)
+    )[0]
     assert [r.direction_deg for r in other] != directions
     # A 5 m/s kick knocks the standing robot well off the reference.
     assert all(r.peak_error_m > 0.1 for r in a)
@@ -239,15 +278,25 @@ def test_fallen_starts_lie_on_the_floor_and_are_seeded(lib):
     assert skipped == ["short"] and [t.clip for t in a] == ["walk"] * 3 + ["sway"] * 3
     for t in a:
         assert t.start_height_m < 0.3 and t.start_error_m > 0.25 and t.exceeded_s == {"0.25": 0.0}
-        assert t.kind in ("back", "front", "side") and t.recovered_s == {"0.25": None} and not t.diverged
+        assert (
+            t.kind in ("back", "front", "side")
+            and t.recovered_s == {"0.25": None}
+            and not t.diverged
+        )
         assert t.window_s == pytest.approx(0.5) and t.event_time_s == 0.0
     assert {t.kind for t in a} >= {"back", "front"}
     b = Evaluator(TrainCfg().env, lib, 2).run_fallen(zero_policy, FALLEN)[0]
     assert a == b
-    c = Evaluator(TrainCfg().env, lib, 9).run_fallen(zero_policy, dataclasses.replace(FALLEN, seed=4))[0]
+    c = Evaluator(TrainCfg().env, lib, 9).run_fallen(
+        zero_policy, dataclasses.replace(FALLEN, seed=4)
+    )[0]
     assert [t.start_error_m for t in c] != [t.start_error_m for t in a]
     s = fallen_summary(a, 0.25)
-    assert s["got_up"] == rate(0, 6) and s["not_fallen"]["k"] == 0 and sum(p["n"] for p in s["by_pose"].values()) == 6
+    assert (
+        s["got_up"] == rate(0, 6)
+        and s["not_fallen"]["k"] == 0
+        and sum(p["n"] for p in s["by_pose"].values()) == 6
+    )
 
 
 def test_fallen_robot_that_gets_up_is_scored_at_the_first_step_within_the_threshold(lib):
@@ -264,20 +313,34 @@ def test_fallen_robot_that_gets_up_is_scored_at_the_first_step_within_the_thresh
 
 
 def test_recovery_probe_gives_the_same_scalars_and_leaves_training_state_alone(lib):
-    cfg = RecoveryProbeCfg(interval=1, clips=2, push_trials=2, fallen_trials=1, fallen_window_s=0.4,
-                           min_window_s=0.2, push_speed=3.0)
+    cfg = RecoveryProbeCfg(
+        interval=1,
+        clips=2,
+        push_trials=2,
+        fallen_trials=1,
+        fallen_window_s=0.4,
+        min_window_s=0.2,
+        push_speed=3.0,
+    )
     probe = RecoveryProbe(cfg, TrainCfg().env, lib)
     rng = torch.get_rng_state()
     first = probe(zero_policy)
     assert torch.equal(rng, torch.get_rng_state())
-    assert set(first) == {f"recovery/push_{k}_{t}" for k in ("recovered", "never_exceeded") for t in ("0.15", "0.25")} \
-        | {"recovery/push_time_to_recover_s_0.15", "recovery/push_time_to_recover_s_0.25",
-           "recovery/fallen_got_up", "recovery/fallen_time_to_get_up_s"}
+    assert set(first) == {
+        f"recovery/push_{k}_{t}" for k in ("recovered", "never_exceeded") for t in ("0.15", "0.25")
+    } | {
+        "recovery/push_time_to_recover_s_0.15",
+        "recovery/push_time_to_recover_s_0.25",
+        "recovery/fallen_got_up",
+        "recovery/fallen_time_to_get_up_s",
+    }
     assert all(0.0 <= first[k] <= 1.0 for k in first if "time" not in k)
     assert probe._clip_ids == [0, 1]  # the 12-frame clip is too short for the window
     second = probe(zero_policy)
     assert first.keys() == second.keys()
-    assert all(first[k] == second[k] or (math.isnan(first[k]) and math.isnan(second[k])) for k in first)
+    assert all(
+        first[k] == second[k] or (math.isnan(first[k]) and math.isnan(second[k])) for k in first
+    )
     with pytest.raises(ValueError, match="recovery probe: no clip"):
         RecoveryProbe(dataclasses.replace(cfg, min_window_s=5.0), TrainCfg().env, lib)(zero_policy)
 
@@ -290,28 +353,41 @@ def test_training_logs_the_recovery_probe(lib, tmp_path):
     cfg.runner.num_steps_per_env = 8
     cfg.runner.max_iterations = 2
     cfg.policy.actor_hidden_dims = cfg.policy.critic_hidden_dims = [16]
-    cfg.recovery_probe = RecoveryProbeCfg(interval=2, clips=1, push_trials=1, fallen_trials=1,
-                                          fallen_window_s=0.3, min_window_s=0.2)
+    cfg.recovery_probe = RecoveryProbeCfg(
+        interval=2, clips=1, push_trials=1, fallen_trials=1, fallen_window_s=0.3, min_window_s=0.2
+    )
     train(cfg)
     events = EventAccumulator(str(tmp_path / "run")).Reload()
     tags = events.Tags()["scalars"]
     assert "recovery/push_recovered_0.15" in tags and "recovery/fallen_got_up" in tags
-    assert [e.step for e in events.Scalars("recovery/fallen_got_up")] == [1]  # after iteration 2 only
+    assert [e.step for e in events.Scalars("recovery/fallen_got_up")] == [
+        1
+    ]  # after iteration 2 only
 
 
 def test_ghost_is_the_reference_moved_to_the_robots_pelvis_and_heading():
     """A robot that is the reference turned and shifted in the world has the ghost on top of it."""
     gen = torch.Generator().manual_seed(2)
     T = 5
-    ref = torch.cat([torch.randn(T, 3, generator=gen), torch.nn.functional.normalize(torch.randn(T, 4, generator=gen)),
-                     torch.randn(T, 29, generator=gen)], 1)
+    ref = torch.cat(
+        [
+            torch.randn(T, 3, generator=gen),
+            torch.nn.functional.normalize(torch.randn(T, 4, generator=gen)),
+            torch.randn(T, 29, generator=gen),
+        ],
+        1,
+    )
     turn = quat_from_yaw(torch.full((T,), 1.3))
     shift = torch.tensor([2.0, -1.0, 0.0])
-    robot = torch.cat([quat_rotate(turn, ref[:, :3]) + shift, quat_mul(turn, ref[:, 3:7]), ref[:, 7:]], 1)
+    robot = torch.cat(
+        [quat_rotate(turn, ref[:, :3]) + shift, quat_mul(turn, ref[:, 3:7]), ref[:, 7:]], 1
+    )
     ghost = ghost_qpos(robot, ref)
     torch.testing.assert_close(ghost[:, :3], robot[:, :3])
     torch.testing.assert_close(ghost[:, 7:], robot[:, 7:])
-    torch.testing.assert_close((ghost[:, 3:7] * robot[:, 3:7]).sum(-1).abs(), torch.ones(T))  # same rotation
+    torch.testing.assert_close(
+        (ghost[:, 3:7] * robot[:, 3:7]).sum(-1).abs(), torch.ones(T)
+    )  # same rotation
     beside = ghost_qpos(robot, ref, lateral_offset=0.8)
     torch.testing.assert_close((beside[:, :3] - ghost[:, :3]).norm(dim=-1), torch.full((T,), 0.8))
 
@@ -328,11 +404,17 @@ def test_export_cli_writes_onnx_matching_the_torch_policy(ckpt, tmp_path):
     assert {node.op_type for node in model.graph.node} <= {"Gemm", "Elu"}
     meta = {p.key: p.value for p in model.metadata_props}
     assert meta["joint_names"].split(",") == list(ROBOT.joint_names)
-    for key, values in [("joint_stiffness", ROBOT.kp), ("joint_damping", ROBOT.kd),
-                        ("default_joint_pos", ROBOT.default_joint_pos), ("action_scale", ROBOT.action_scale)]:
+    for key, values in [
+        ("joint_stiffness", ROBOT.kp),
+        ("joint_damping", ROBOT.kd),
+        ("default_joint_pos", ROBOT.default_joint_pos),
+        ("action_scale", ROBOT.action_scale),
+    ]:
         np.testing.assert_allclose([float(v) for v in meta[key].split(",")], values, rtol=1e-5)
     state = read_checkpoint(ckpt)
-    assert meta["observation_names"].split(",") == [name for name, _ in state["obs_layout"]["actor"]]
+    assert meta["observation_names"].split(",") == [
+        name for name, _ in state["obs_layout"]["actor"]
+    ]
     assert meta["anchor_body_name"] == "torso_link"
     assert meta["body_names"].split(",") == list(ROBOT.tracked_bodies)
 
@@ -354,9 +436,33 @@ def test_cli_eval_writes_json_and_csv_and_play_renders(ckpt, lib, tmp_path):
     cli = CliRunner()
     report = tmp_path / "report.json"
     table = tmp_path / "clips.csv"
-    result = cli.invoke(app, ["eval", str(ckpt), "--motions", lib, "--json-out", str(report), "--csv", str(table),
-                              "--push", "5", "--push-time", "0.2", "--push-window", "0.4", "--trials", "2",
-                              "--fallen", "2", "--fallen-window", "1.0", "--device", "cpu"])
+    result = cli.invoke(
+        app,
+        [
+            "eval",
+            str(ckpt),
+            "--motions",
+            lib,
+            "--json-out",
+            str(report),
+            "--csv",
+            str(table),
+            "--push",
+            "5",
+            "--push-time",
+            "0.2",
+            "--push-window",
+            "0.4",
+            "--trials",
+            "2",
+            "--fallen",
+            "2",
+            "--fallen-window",
+            "1.0",
+            "--device",
+            "cpu",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert "MPBPE" in result.output and "push recovery, 5 m/s (4 trials" in result.output
     assert "fallen starts (2 trials" in result.output and "skipped" in result.output
@@ -383,8 +489,23 @@ def test_cli_eval_writes_json_and_csv_and_play_renders(ckpt, lib, tmp_path):
     assert [c["clip"] for c in json.loads(result.output)["clips"]] == ["short"]
 
     video = tmp_path / "short.mp4"
-    result = cli.invoke(app, ["play", str(ckpt), "--motions", lib, "--clip", "short", "-o", str(video),
-                              "--width", "160", "--height", "120"])
+    result = cli.invoke(
+        app,
+        [
+            "play",
+            str(ckpt),
+            "--motions",
+            lib,
+            "--clip",
+            "short",
+            "-o",
+            str(video),
+            "--width",
+            "160",
+            "--height",
+            "120",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert video.stat().st_size > 0 and "short" in result.output and "MPBPE" in result.output
 
@@ -411,22 +532,39 @@ def test_cli_refuses_bad_input(ckpt, lib, tmp_path):
     other_obs = tmp_path / "other_obs.pt"
     actor = [("command", 58), ("anchor_pos", 3), ("base_lin_vel", 3)]
     torch.save({**state, "obs_layout": {**state["obs_layout"], "actor": actor}}, other_obs)
-    refused(["eval", str(other_obs), "--motions", lib], "observations command(58), anchor_pos(3), base_lin_vel(3)")
+    refused(
+        ["eval", str(other_obs), "--motions", lib],
+        "observations command(58), anchor_pos(3), base_lin_vel(3)",
+    )
 
     foreign = write_library(tmp_path / "foreign.h5", [("walk", 20, 0.4)])
     with h5py.File(foreign, "r+") as h:  # a library retargeted for another robot
         h.attrs["robot_fingerprint"] = "fedcba9876543210"
     refused(["eval", str(ckpt), "--motions", foreign], "was written for robot fedcba9876543210")
     refused(["eval", str(ckpt), "--motions", lib, "--clip", "moonwalk"], "no clip named 'moonwalk'")
-    refused(["play", str(ckpt), "--motions", lib, "--clip", "moonwalk", "-o", str(tmp_path / "a.mp4")],
-            "no clip named 'moonwalk'")
-    refused(["play", str(ckpt), "--motions", lib, "--clip", "walk", "-o", str(tmp_path / "a.avi")], ".mp4 or .gif")
+    refused(
+        ["play", str(ckpt), "--motions", lib, "--clip", "moonwalk", "-o", str(tmp_path / "a.mp4")],
+        "no clip named 'moonwalk'",
+    )
+    refused(
+        ["play", str(ckpt), "--motions", lib, "--clip", "walk", "-o", str(tmp_path / "a.avi")],
+        ".mp4 or .gif",
+    )
     refused(["eval", str(ckpt), "--motions", lib, "--push", "-1"], "non-negative")
-    refused(["eval", str(ckpt), "--motions", lib, "--push", "5", "--push-window", "9"],
-            "no clip is long enough for the push test")
-    refused(["eval", str(ckpt), "--motions", lib, "--push", "5", "--clip", "short"], "a clip needs at least")
+    refused(
+        ["eval", str(ckpt), "--motions", lib, "--push", "5", "--push-window", "9"],
+        "no clip is long enough for the push test",
+    )
+    refused(
+        ["eval", str(ckpt), "--motions", lib, "--push", "5", "--clip", "short"],
+        "a clip needs at least",
+    )
     refused(["eval", str(ckpt), "--motions", lib, "--push-time", "1"], "need --push SPEED")
     refused(["eval", str(ckpt), "--motions", lib, "--fallen", "0"], "trials must be at least 1")
-    refused(["eval", str(ckpt), "--motions", lib, "--fallen", "1", "--clip", "short"],
-            "no clip is long enough for the fallen-start test")
-    refused(["eval", str(ckpt), "--motions", lib, "--device", "tpu"], "--device must be cpu or cuda")
+    refused(
+        ["eval", str(ckpt), "--motions", lib, "--fallen", "1", "--clip", "short"],
+        "no clip is long enough for the fallen-start test",
+    )
+    refused(
+        ["eval", str(ckpt), "--motions", lib, "--device", "tpu"], "--device must be cpu or cuda"
+    )

@@ -99,16 +99,24 @@ def read_checkpoint(path: str | Path, robot: RobotConfig | None = None) -> dict:
         state = load_checkpoint(path)
     except (ValueError, OSError):
         raise
-    except Exception as exc:  # torch.load on arbitrary bytes raises anything from UnpicklingError to RuntimeError
-        raise CheckpointMismatch(f"{path}: not a Stubborn checkpoint ({type(exc).__name__}: {exc})") from None
+    except (
+        Exception
+    ) as exc:  # torch.load on arbitrary bytes raises anything from UnpicklingError to RuntimeError
+        raise CheckpointMismatch(
+            f"{path}: not a Stubborn checkpoint ({type(exc).__name__}: {exc})"
+        ) from None
     if state["robot_fingerprint"] != robot.fingerprint:
-        raise CheckpointMismatch(f"{path}: trained for robot {state['robot_fingerprint']}, this robot is "
-                                 f"{robot.fingerprint} ({robot.name})")
+        raise CheckpointMismatch(
+            f"{path}: trained for robot {state['robot_fingerprint']}, this robot is "
+            f"{robot.fingerprint} ({robot.name})"
+        )
     saved = [tuple(t) for t in state["obs_layout"]["actor"]]
     expected = obs_layout(robot.num_joints, len(robot.tracked_bodies), 0)["actor"]
     if saved != expected:
-        raise CheckpointMismatch(f"{path}: the policy reads observations {_layout_str(saved)}; this Stubborn "
-                                 f"builds {_layout_str(expected)}")
+        raise CheckpointMismatch(
+            f"{path}: the policy reads observations {_layout_str(saved)}; this Stubborn "
+            f"builds {_layout_str(expected)}"
+        )
     return state
 
 
@@ -123,7 +131,9 @@ def inference_policy(state: dict, device: str | torch.device = "cpu") -> MLPMode
     actor_class, actor_cfg = resolve_class(rsl_rl_config(cfg)["actor"])
     obs_dim = sum(n for _, n in state["obs_layout"]["actor"])
     probe = TensorDict({"actor": torch.zeros(1, obs_dim)}, batch_size=[1])
-    actor = actor_class(probe, {"actor": ["actor"]}, "actor", len(state["joint_names"]), **actor_cfg)
+    actor = actor_class(
+        probe, {"actor": ["actor"]}, "actor", len(state["joint_names"]), **actor_cfg
+    )
     actor.load_state_dict(state["actor_state_dict"])
     return actor.to(device).eval()
 
@@ -182,7 +192,9 @@ class EvalReport:
     fallen_trials: list[RecoveryTrial] = field(default_factory=list)
     skipped: dict[str, list[str]] = field(default_factory=dict)
     """Test ("push", "fallen") -> clips too short to take part."""
-    trajectories: dict[str, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict, repr=False)
+    trajectories: dict[str, tuple[torch.Tensor, torch.Tensor]] = field(
+        default_factory=dict, repr=False
+    )
     """With ``record``: clip name -> (robot qpos (T, 7 + J), reference qpos (T, 7 + J)), world
     frame; of the first push trial when there was a push, else of the nominal rollout."""
 
@@ -200,30 +212,47 @@ class EvalReport:
         return out
 
     def fallen_summary(self) -> dict | None:
-        return None if self.fallen is None else fallen_summary(self.fallen_trials, self.fallen.threshold)
+        return (
+            None
+            if self.fallen is None
+            else fallen_summary(self.fallen_trials, self.fallen.threshold)
+        )
 
     def speed(self) -> dict:
         frames = sum(c.scored_frames for c in self.clips)
-        return {"wall_s": self.wall_s, "env_steps": self.env_steps, "scored_frames": frames,
-                "env_steps_per_s": self.env_steps / self.wall_s, "clips_per_s": len(self.clips) / self.wall_s}
+        return {
+            "wall_s": self.wall_s,
+            "env_steps": self.env_steps,
+            "scored_frames": frames,
+            "env_steps_per_s": self.env_steps / self.wall_s,
+            "clips_per_s": len(self.clips) / self.wall_s,
+        }
 
     def to_dict(self) -> dict:
         out = {
             "checkpoint": self.checkpoint,
             "library": self.library,
-            "settings": {"success_height_m": self.success_height_m,
-                         "push": dataclasses.asdict(self.push) if self.push else None,
-                         "fallen": dataclasses.asdict(self.fallen) if self.fallen else None},
+            "settings": {
+                "success_height_m": self.success_height_m,
+                "push": dataclasses.asdict(self.push) if self.push else None,
+                "fallen": dataclasses.asdict(self.fallen) if self.fallen else None,
+            },
             "overall": self.overall(),
             "clips": [dataclasses.asdict(c) for c in self.clips],
             "speed": self.speed(),
         }
         if self.push is not None:
-            out["push"] = {"summary": self.push_summary(), "skipped_clips": self.skipped.get("push", []),
-                           "trials": [dataclasses.asdict(t) for t in self.push_trials]}
+            out["push"] = {
+                "summary": self.push_summary(),
+                "skipped_clips": self.skipped.get("push", []),
+                "trials": [dataclasses.asdict(t) for t in self.push_trials],
+            }
         if self.fallen is not None:
-            out["fallen"] = {"summary": self.fallen_summary(), "skipped_clips": self.skipped.get("fallen", []),
-                             "trials": [dataclasses.asdict(t) for t in self.fallen_trials]}
+            out["fallen"] = {
+                "summary": self.fallen_summary(),
+                "skipped_clips": self.skipped.get("fallen", []),
+                "trials": [dataclasses.asdict(t) for t in self.fallen_trials],
+            }
         return out
 
     def to_json(self) -> str:
@@ -246,7 +275,9 @@ def _overall(rows: list, metrics: tuple[str, ...]) -> dict:
     get = (lambda r, k: r[k]) if rows and isinstance(rows[0], dict) else getattr
     out: dict = {"clips": len(rows)}
     for key in metrics:
-        vals = torch.tensor([get(r, key) for r in rows if get(r, "scored_frames") > 0], dtype=torch.float64)
+        vals = torch.tensor(
+            [get(r, key) for r in rows if get(r, "scored_frames") > 0], dtype=torch.float64
+        )
         out[key] = float(vals.mean()) if len(vals) else float("nan")
         out[key + "_std"] = float(vals.std(unbiased=False)) if len(vals) else float("nan")
     out["success_rate"] = sum(bool(get(r, "success")) for r in rows) / max(len(rows), 1)
@@ -273,7 +304,7 @@ class _Trials:
     steps: torch.Tensor
     """(n,) long, steps scored: T - 1 for a whole clip."""
     event: torch.Tensor | None = None
-    """(n,) long, the recovery event's step: a push acts from step event + 1; 0 for a fallen start."""
+    """(n,) long, the recovery event's step: a push acts from step event + 1; 0: fallen start."""
     window: torch.Tensor | None = None
     """(n,) long, W: recovery steps watched after the event."""
     push_vel: torch.Tensor | None = None
@@ -292,8 +323,8 @@ class Evaluator:
     frame of its clip, before the caller can read that state. The evaluator scores the last frame
     too, so it tells the env that no frame ends a clip (``env.frames_left``, read only for that
     time-out once the env is built) and restarts, itself, every env that sits on the last frame of
-    its clip: every env's frame index stays inside its clip, and a finished clip's env idles, unscored,
-    until the longest clip of its batch is done.
+    its clip: every env's frame index stays inside its clip, and a finished clip's env idles,
+    unscored, until the longest clip of its batch is done.
 
     Args:
         env_cfg: the training env configuration (made deterministic by :func:`eval_env_cfg`).
@@ -305,11 +336,20 @@ class Evaluator:
         device: torch device of the env's tensors (the policy must take observations there).
     """
 
-    def __init__(self, env_cfg: EnvCfg, motions: str | MotionLibrary, num_envs: int, *,
-                 threads: int | None = None, backend: PhysicsBackend | None = None,
-                 success_height: float = SUCCESS_HEIGHT, device: str | torch.device = "cpu"):
-        self.env = env = TrackingEnv(eval_env_cfg(env_cfg, num_envs, threads), motions, device=device,
-                                     backend=backend)
+    def __init__(
+        self,
+        env_cfg: EnvCfg,
+        motions: str | MotionLibrary,
+        num_envs: int,
+        *,
+        threads: int | None = None,
+        backend: PhysicsBackend | None = None,
+        success_height: float = SUCCESS_HEIGHT,
+        device: str | torch.device = "cpu",
+    ):
+        self.env = env = TrackingEnv(
+            eval_env_cfg(env_cfg, num_envs, threads), motions, device=device, backend=backend
+        )
         self._last_frame = env.frames_left == 0
         env.frames_left = torch.ones_like(env.frames_left)
         self.success_height = success_height
@@ -317,8 +357,9 @@ class Evaluator:
     def _clip_ids(self, clip_ids: list[int] | None) -> list[int]:
         return list(range(len(self.env.clips))) if clip_ids is None else list(clip_ids)
 
-    def run(self, policy: Policy, clip_ids: list[int] | None = None,
-            record: bool = False) -> tuple[list[ClipResult], dict, int, float]:
+    def run(
+        self, policy: Policy, clip_ids: list[int] | None = None, record: bool = False
+    ) -> tuple[list[ClipResult], dict, int, float]:
         """Nominal rollouts of clips ``clip_ids`` (indices into ``env.clips``, default all).
 
         Returns the per-clip results (in clip order), the recorded trajectories (``record``: clip
@@ -328,14 +369,21 @@ class Evaluator:
         env = self.env
         clip_ids = self._clip_ids(clip_ids)
         clips = [env.clips[c] for c in clip_ids]
-        trials = _Trials(torch.tensor([c.start for c in clips]), torch.tensor([c.length - 1 for c in clips]))
+        trials = _Trials(
+            torch.tensor([c.start for c in clips]), torch.tensor([c.length - 1 for c in clips])
+        )
         out, recordings, env_steps, wall = self._batched(policy, trials, record)
         results = [self._clip_result(out, i, c.name, c.length, 0) for i, c in enumerate(clips)]
         trajectories = {c.name: recordings[i] for i, c in enumerate(clips)} if record else {}
         return results, trajectories, env_steps, wall
 
-    def run_push(self, policy: Policy, push: PushTest, clip_ids: list[int] | None = None,
-                 record: bool = False) -> tuple[list[RecoveryTrial], list[str], dict, int, float]:
+    def run_push(
+        self,
+        policy: Policy,
+        push: PushTest,
+        clip_ids: list[int] | None = None,
+        record: bool = False,
+    ) -> tuple[list[RecoveryTrial], list[str], dict, int, float]:
         """``push.trials`` pushed rollouts of each clip long enough for the test (whole clips).
 
         Returns the trials (clip order, then trial), the names of the clips too short to take part,
@@ -351,26 +399,39 @@ class Evaluator:
         if not clips:
             return [], skipped, {}, 0, 0.0
         n, reps = len(clips) * push.trials, push.trials
-        theta = 2 * math.pi * torch.rand(n, generator=torch.Generator().manual_seed(push.seed), dtype=torch.float64)
+        theta = (
+            2
+            * math.pi
+            * torch.rand(n, generator=torch.Generator().manual_seed(push.seed), dtype=torch.float64)
+        )
         theta = theta.float()
         sched_t = torch.tensor(sched).repeat_interleave(reps, dim=0)
-        vel = torch.stack([push.speed * torch.cos(theta), push.speed * torch.sin(theta), torch.zeros(n)], 1)
-        trials = _Trials(torch.tensor([c.start for c in clips]).repeat_interleave(reps),
-                         torch.tensor([c.length - 1 for c in clips]).repeat_interleave(reps),
-                         event=sched_t[:, 0], window=sched_t[:, 1], push_vel=vel)
+        vel = torch.stack(
+            [push.speed * torch.cos(theta), push.speed * torch.sin(theta), torch.zeros(n)], 1
+        )
+        trials = _Trials(
+            torch.tensor([c.start for c in clips]).repeat_interleave(reps),
+            torch.tensor([c.length - 1 for c in clips]).repeat_interleave(reps),
+            event=sched_t[:, 0],
+            window=sched_t[:, 1],
+            push_vel=vel,
+        )
         out, recordings, env_steps, wall = self._batched(policy, trials, record, push.thresholds)
         results = []
         for i in range(n):
             clip = clips[i // reps]
             r = self._recovery_trial(out, i, clip.name, i % reps, "push", push.thresholds)
             r.direction_deg = math.degrees(float(theta[i]))
-            r.tracking = dataclasses.asdict(self._clip_result(out, i, clip.name, clip.length, i % reps))
+            r.tracking = dataclasses.asdict(
+                self._clip_result(out, i, clip.name, clip.length, i % reps)
+            )
             results.append(r)
         traj = {c.name: recordings[i * reps] for i, c in enumerate(clips)} if record else {}
         return results, skipped, traj, env_steps, wall
 
-    def run_fallen(self, policy: Policy, test: FallenTest,
-                   clip_ids: list[int] | None = None) -> tuple[list[RecoveryTrial], list[str], int, float]:
+    def run_fallen(
+        self, policy: Policy, test: FallenTest, clip_ids: list[int] | None = None
+    ) -> tuple[list[RecoveryTrial], list[str], int, float]:
         """``test.trials`` fallen starts per clip (recovery module docstring), the reference
         played from the clip's first frame for the window (shortened to the clip).
 
@@ -389,20 +450,36 @@ class Evaluator:
         start = torch.tensor([c.start for c in clips]).repeat_interleave(reps)
         window = torch.tensor([test.window(c.length, dt) for c in clips]).repeat_interleave(reps)
         root_xy = env.reference(start.to(env.device)).root_pos[:, :2].cpu()
-        drop, poses = fallen_drop_poses(n, env.default_joint_pos.cpu(), env.joint_limits.cpu(), root_xy,
-                                        torch.Generator().manual_seed(test.seed), test)
-        trials = _Trials(start, window, event=torch.zeros(n, dtype=torch.long), window=window, drop_qpos=drop)
+        drop, poses = fallen_drop_poses(
+            n,
+            env.default_joint_pos.cpu(),
+            env.joint_limits.cpu(),
+            root_xy,
+            torch.Generator().manual_seed(test.seed),
+            test,
+        )
+        trials = _Trials(
+            start, window, event=torch.zeros(n, dtype=torch.long), window=window, drop_qpos=drop
+        )
         out, _, env_steps, wall = self._batched(policy, trials, False, (test.threshold,), test)
         results = []
         for i in range(n):
-            r = self._recovery_trial(out, i, clips[i // reps].name, i % reps, out["pose"][i], (test.threshold,))
+            r = self._recovery_trial(
+                out, i, clips[i // reps].name, i % reps, out["pose"][i], (test.threshold,)
+            )
             r.start_height_m = float(out["start_height"][i])
             results.append(r)
         return results, skipped, env_steps, wall
 
     # -- batching ----------------------------------------------------------------------------
-    def _batched(self, policy: Policy, trials: _Trials, record: bool, thresholds: tuple[float, ...] = (),
-                 fallen: FallenTest | None = None) -> tuple[dict, dict, int, float]:
+    def _batched(
+        self,
+        policy: Policy,
+        trials: _Trials,
+        record: bool,
+        thresholds: tuple[float, ...] = (),
+        fallen: FallenTest | None = None,
+    ) -> tuple[dict, dict, int, float]:
         """Run ``trials`` in batches of ``num_envs``, longest first; per-trial outputs (n, ...)."""
         env = self.env
         order = torch.argsort(trials.steps, descending=True, stable=True)
@@ -410,9 +487,15 @@ class Evaluator:
         recordings: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         env_steps, wall = 0, 0.0
         for lo in range(0, len(order), env.num_envs):
-            idx = order[lo:lo + env.num_envs]
-            part = _Trials(**{f.name: None if getattr(trials, f.name) is None else getattr(trials, f.name)[idx]
-                              for f in dataclasses.fields(_Trials)})
+            idx = order[lo : lo + env.num_envs]
+            part = _Trials(
+                **{
+                    f.name: None
+                    if getattr(trials, f.name) is None
+                    else getattr(trials, f.name)[idx]
+                    for f in dataclasses.fields(_Trials)
+                }
+            )
             t0 = time.perf_counter()
             with _single_threaded_torch():
                 chunk = self._run_batch(policy, part, record, thresholds, fallen)
@@ -431,8 +514,14 @@ class Evaluator:
                     out[key][idx] = value.cpu()
         return out, recordings, env_steps, wall
 
-    def _run_batch(self, policy: Policy, trials: _Trials, record: bool, thresholds: tuple[float, ...],
-                   fallen: FallenTest | None) -> dict:
+    def _run_batch(
+        self,
+        policy: Policy,
+        trials: _Trials,
+        record: bool,
+        thresholds: tuple[float, ...],
+        fallen: FallenTest | None,
+    ) -> dict:
         """Roll out n <= N trials from their clip starts (dropped and settled as ``fallen`` says
         where ``trials.drop_qpos`` is given): per-trial sums, flags and recovery steps, (n, ...)
         tensors, and with ``record`` their "recordings", n (robot qpos, reference qpos) (T, nq)."""
@@ -445,7 +534,11 @@ class Evaluator:
             take ``fill``) and are never scored."""
             if x is None:
                 return None
-            rest = x[:1].expand(N - n, *x.shape[1:]) if fill is None else torch.full((N - n, *x.shape[1:]), fill)
+            rest = (
+                x[:1].expand(N - n, *x.shape[1:])
+                if fill is None
+                else torch.full((N - n, *x.shape[1:]), fill)
+            )
             return torch.cat([x, rest.to(x.dtype)]).to(dev)
 
         start, steps = pad(trials.start), pad(trials.steps, 0)
@@ -453,17 +546,26 @@ class Evaluator:
         obs = env.get_observations()
         extra: dict = {}
         if trials.drop_qpos is not None:
-            settled_q, _, bad = drop_and_settle(env.backend, pad(trials.drop_qpos), fallen.clearance,
-                                                round(fallen.settle_s / dt), env.decimation)
+            settled_q, _, bad = drop_and_settle(
+                env.backend,
+                pad(trials.drop_qpos),
+                fallen.clearance,
+                round(fallen.settle_s / dt),
+                env.decimation,
+            )
             obs = env.compute_observations(env.robot_tracking_state(), env.reference(env.frame))
             g = projected_gravity(settled_q[:, 3:7])[:n].cpu()
             axis = g.abs().argmax(-1)
-            extra["pose"] = [("front" if gx > 0 else "back") if a == 0 else "side" if a == 1 else "upright"
-                             for a, gx in zip(axis.tolist(), g[:, 0].tolist())]
+            extra["pose"] = [
+                ("front" if gx > 0 else "back") if a == 0 else "side" if a == 1 else "upright"
+                for a, gx in zip(axis.tolist(), g[:, 0].tolist())
+            ]
             extra["start_height"] = settled_q[:n, 2]
             extra["settle_diverged"] = bad[:n]
 
-        sums = torch.zeros(N, 4, dtype=torch.float64, device=dev)  # e_pos, e_q, e_qd, e_acc summed over steps
+        sums = torch.zeros(
+            N, 4, dtype=torch.float64, device=dev
+        )  # e_pos, e_q, e_qd, e_acc summed over steps
         scored = torch.zeros(N, dtype=torch.long, device=dev)
         max_dz = torch.zeros(N, device=dev)
         diverged_at = torch.full((N,), -1, dtype=torch.long, device=dev)
@@ -496,12 +598,15 @@ class Evaluator:
             robot, ref = env.robot_tracking_state(), env.reference(env.frame)
             e_pos = keypoint_error(robot.body_pos, ref.tracking.body_pos)
             v, v_ref = robot.joint_vel, ref.tracking.joint_vel
-            err = torch.stack([
-                e_pos,
-                (robot.joint_pos - ref.tracking.joint_pos).abs().mean(-1),
-                (v - v_ref).abs().mean(-1),
-                ((v - prev_v) - (v_ref - prev_v_ref)).abs().mean(-1) / dt,
-            ], dim=1)
+            err = torch.stack(
+                [
+                    e_pos,
+                    (robot.joint_pos - ref.tracking.joint_pos).abs().mean(-1),
+                    (v - v_ref).abs().mean(-1),
+                    ((v - prev_v) - (v_ref - prev_v_ref)).abs().mean(-1) / dt,
+                ],
+                dim=1,
+            )
             sums += torch.where(live[:, None], err.double(), 0.0)
             scored += live
             dz = (ref.root_pos[:, 2] - env.backend.qpos[:, 2]).abs()
@@ -521,18 +626,34 @@ class Evaluator:
                 env.reset(r, start_frames=start[r])
                 obs = env.get_observations()
 
-        out = {"sums": sums[:n], "scored": scored[:n], "max_dz": max_dz[:n], "diverged_at": diverged_at[:n], **extra}
+        out = {
+            "sums": sums[:n],
+            "scored": scored[:n],
+            "max_dz": max_dz[:n],
+            "diverged_at": diverged_at[:n],
+            **extra,
+        }
         if watch:
             ended = (diverged_at >= 0) & (diverged_at <= event + window)
             if "settle_diverged" in extra:
                 ended[:n] |= extra.pop("settle_diverged")
-            out.update(event=event[:n], window=window[:n], exceeded_at=tracker.exceeded_at[:n],
-                       recovered_at=tracker.recovered_at[:n], peak=tracker.peak[:n], low=tracker.low[:n],
-                       start_err=start_err[:n], ended=ended[:n])
+            out.update(
+                event=event[:n],
+                window=window[:n],
+                exceeded_at=tracker.exceeded_at[:n],
+                recovered_at=tracker.recovered_at[:n],
+                peak=tracker.peak[:n],
+                low=tracker.low[:n],
+                start_err=start_err[:n],
+                ended=ended[:n],
+            )
             out.pop("settle_diverged", None)
         if record:
             robot_q, ref_q = (torch.stack(x, dim=1).cpu() for x in zip(*frames))
-            out["recordings"] = [(robot_q[i, :T + 1], ref_q[i, :T + 1]) for i, T in enumerate(trials.steps.tolist())]
+            out["recordings"] = [
+                (robot_q[i, : T + 1], ref_q[i, : T + 1])
+                for i, T in enumerate(trials.steps.tolist())
+            ]
         return out
 
     def _qpos_pair(self, ref) -> tuple[torch.Tensor, torch.Tensor]:
@@ -545,13 +666,22 @@ class Evaluator:
         max_dz = float(out["max_dz"][i])
         diverged = int(out["diverged_at"][i]) >= 0
         return ClipResult(
-            clip=name, trial=trial, frames=frames, scored_frames=n, mpbpe_mm=1000 * mean[0],
-            mpjpe_mrad=1000 * mean[1], mpjve_mrad_s=1000 * mean[2], delta_acc_rad_s2=mean[3],
-            max_root_height_error_m=max_dz, success=max_dz < self.success_height and not diverged, diverged=diverged,
+            clip=name,
+            trial=trial,
+            frames=frames,
+            scored_frames=n,
+            mpbpe_mm=1000 * mean[0],
+            mpjpe_mrad=1000 * mean[1],
+            mpjve_mrad_s=1000 * mean[2],
+            delta_acc_rad_s2=mean[3],
+            max_root_height_error_m=max_dz,
+            success=max_dz < self.success_height and not diverged,
+            diverged=diverged,
         )
 
-    def _recovery_trial(self, out: dict, i: int, name: str, trial: int, kind: str,
-                        thresholds: tuple[float, ...]) -> RecoveryTrial:
+    def _recovery_trial(
+        self, out: dict, i: int, name: str, trial: int, kind: str, thresholds: tuple[float, ...]
+    ) -> RecoveryTrial:
         dt = self.env.step_dt
         keys = [f"{t:g}" for t in thresholds]
         ended = bool(out["ended"][i])
@@ -560,11 +690,19 @@ class Evaluator:
             return steps * dt if steps >= 0 and valid else None
 
         return RecoveryTrial(
-            clip=name, trial=trial, kind=kind, event_time_s=int(out["event"][i]) * dt,
-            window_s=int(out["window"][i]) * dt, start_error_m=float(out["start_err"][i]),
-            peak_error_m=float(out["peak"][i]), min_error_m=float(out["low"][i]), diverged=ended,
+            clip=name,
+            trial=trial,
+            kind=kind,
+            event_time_s=int(out["event"][i]) * dt,
+            window_s=int(out["window"][i]) * dt,
+            start_error_m=float(out["start_err"][i]),
+            peak_error_m=float(out["peak"][i]),
+            min_error_m=float(out["low"][i]),
+            diverged=ended,
             exceeded_s={k: seconds(int(out["exceeded_at"][i, j])) for j, k in enumerate(keys)},
-            recovered_s={k: seconds(int(out["recovered_at"][i, j]), not ended) for j, k in enumerate(keys)},
+            recovered_s={
+                k: seconds(int(out["recovered_at"][i, j]), not ended) for j, k in enumerate(keys)
+            },
         )
 
 
@@ -588,40 +726,64 @@ class RecoveryProbe:
     Called with the runner's policy (observations -> deterministic actions, e.g.
     ``runner.alg.get_policy()``), it runs ``cfg.push_trials`` pushes of ``cfg.push_speed`` m/s and
     ``cfg.fallen_trials`` fallen starts on each of ``cfg.clips`` clips (drawn once, seeded, among
-    those long enough for both tests, so every call tests the same trials) in its own deterministic env, and returns scalars named
-    ``recovery/...``: per threshold the recovered, never-exceeded rates and the mean time to
-    recover (s), and the fallen starts' got-up rate and mean time to get up. The training env,
-    its random streams and the global torch generator are left untouched.
+    those long enough for both tests, so every call tests the same trials) in its own
+    deterministic env, and returns scalars named ``recovery/...``: per threshold the recovered
+    and never-exceeded rates and the mean time to recover (s), and the fallen starts' got-up rate
+    and mean time to get up. The training env, its random streams and the global torch generator
+    are left untouched.
     """
 
-    def __init__(self, cfg: RecoveryProbeCfg, env_cfg: EnvCfg, motions: str | MotionLibrary,
-                 device: str | torch.device = "cpu"):
+    def __init__(
+        self,
+        cfg: RecoveryProbeCfg,
+        env_cfg: EnvCfg,
+        motions: str | MotionLibrary,
+        device: str | torch.device = "cpu",
+    ):
         self.cfg, self.env_cfg, self.motions, self.device = cfg, env_cfg, motions, device
         self._evaluator: Evaluator | None = None
         self._clip_ids: list[int] = []
 
     def _tests(self) -> tuple[PushTest, FallenTest]:
         c = self.cfg
-        return (PushTest(c.push_speed, thresholds=tuple(c.thresholds), trials=c.push_trials, seed=c.seed,
-                         min_window_s=c.min_window_s),
-                FallenTest(c.fallen_trials, window_s=c.fallen_window_s, threshold=max(c.thresholds), seed=c.seed,
-                           min_window_s=c.min_window_s))
+        return (
+            PushTest(
+                c.push_speed,
+                thresholds=tuple(c.thresholds),
+                trials=c.push_trials,
+                seed=c.seed,
+                min_window_s=c.min_window_s,
+            ),
+            FallenTest(
+                c.fallen_trials,
+                window_s=c.fallen_window_s,
+                threshold=max(c.thresholds),
+                seed=c.seed,
+                min_window_s=c.min_window_s,
+            ),
+        )
 
     def _setup(self) -> Evaluator:
         c = self.cfg
         n = max(c.push_trials, c.fallen_trials) * c.clips
-        self._evaluator = ev = Evaluator(self.env_cfg, self.motions, max(n, 1), threads=c.threads or None,
-                                         device=self.device)
+        self._evaluator = ev = Evaluator(
+            self.env_cfg, self.motions, max(n, 1), threads=c.threads or None, device=self.device
+        )
         push, fallen = self._tests()
         dt = ev.env.step_dt
-        eligible = [i for i, clip in enumerate(ev.env.clips)
-                    if push.schedule(clip.length, dt)[1] >= 0 and fallen.window(clip.length, dt) >= 0]
+        eligible = [
+            i
+            for i, clip in enumerate(ev.env.clips)
+            if push.schedule(clip.length, dt)[1] >= 0 and fallen.window(clip.length, dt) >= 0
+        ]
         if not eligible:
-            raise ValueError(f"recovery probe: no clip of {ev.env.library_path} is long enough ("
-                             f"{push.requirement(dt)}); lower recovery_probe.min_window_s or set "
-                             "recovery_probe.interval=0")
+            raise ValueError(
+                f"recovery probe: no clip of {ev.env.library_path} is long enough ("
+                f"{push.requirement(dt)}); lower recovery_probe.min_window_s or set "
+                "recovery_probe.interval=0"
+            )
         perm = torch.randperm(len(eligible), generator=torch.Generator().manual_seed(c.seed))
-        self._clip_ids = sorted(eligible[i] for i in perm[:c.clips].tolist())
+        self._clip_ids = sorted(eligible[i] for i in perm[: c.clips].tolist())
         return ev
 
     def __call__(self, policy: Policy) -> dict[str, float]:
@@ -638,7 +800,9 @@ class RecoveryProbe:
                 scalars[f"recovery/push_never_exceeded_{key}"] = s["never_exceeded"]["rate"]
                 scalars[f"recovery/push_time_to_recover_s_{key}"] = s["time_to_recover_s"]
         if c.fallen_trials > 0:
-            summary = fallen_summary(ev.run_fallen(policy, fallen, self._clip_ids)[0], fallen.threshold)
+            summary = fallen_summary(
+                ev.run_fallen(policy, fallen, self._clip_ids)[0], fallen.threshold
+            )
             scalars["recovery/fallen_got_up"] = summary["got_up"]["rate"]
             scalars["recovery/fallen_time_to_get_up_s"] = summary["time_to_get_up_s"]
         return scalars
@@ -666,42 +830,73 @@ def evaluate_checkpoint(
     if motions is None:
         motions = Path(state["library_path"])
         if not motions.exists():
-            raise FileNotFoundError(f"{checkpoint} was trained on {motions}, which is not there: pass --motions")
+            raise FileNotFoundError(
+                f"{checkpoint} was trained on {motions}, which is not there: pass --motions"
+            )
     motions = Path(motions)
     header = MotionLibrary.open(motions, fields=())
     if header.fingerprint != state["library_fingerprint"]:
-        raise LibraryError(motions, f"was written for robot {header.fingerprint}; the policy {checkpoint} was "
-                           f"trained on motions of robot {state['library_fingerprint']}")
+        raise LibraryError(
+            motions,
+            f"was written for robot {header.fingerprint}; the policy {checkpoint} was "
+            f"trained on motions of robot {state['library_fingerprint']}",
+        )
     names = [c.name for c in header.clips]
     clip_ids = None if not clips else [names.index(header.clip(name).name) for name in clips]
     n_clips = len(header.clips) if clip_ids is None else len(clip_ids)
     n_trials = n_clips * max(1, push.trials if push else 1, fallen.trials if fallen else 1)
     cfg = from_dict(TrainCfg, state["config"])
-    evaluator = Evaluator(cfg.env, str(motions), max(1, min(num_envs, n_trials)), threads=threads,
-                          success_height=success_height, device=device)
+    evaluator = Evaluator(
+        cfg.env,
+        str(motions),
+        max(1, min(num_envs, n_trials)),
+        threads=threads,
+        success_height=success_height,
+        device=device,
+    )
     check_compatible(state, evaluator.env, checkpoint, same_library=False)
     policy = inference_policy(state, device)
-    results, trajectories, env_steps, wall = evaluator.run(policy, clip_ids, record=record and push is None)
-    report = EvalReport(str(checkpoint), str(motions), results, push, success_height, wall, env_steps,
-                        fallen=fallen, trajectories=trajectories)
+    results, trajectories, env_steps, wall = evaluator.run(
+        policy, clip_ids, record=record and push is None
+    )
+    report = EvalReport(
+        str(checkpoint),
+        str(motions),
+        results,
+        push,
+        success_height,
+        wall,
+        env_steps,
+        fallen=fallen,
+        trajectories=trajectories,
+    )
     if push is not None:
-        trials, skipped, traj, steps, secs = evaluator.run_push(policy, push, clip_ids, record=record)
+        trials, skipped, traj, steps, secs = evaluator.run_push(
+            policy, push, clip_ids, record=record
+        )
         if not trials:
-            raise ValueError(f"{motions}: no clip is long enough for the push test ({', '.join(skipped)}); "
-                             f"a clip needs {push.requirement(evaluator.env.step_dt)}")
+            raise ValueError(
+                f"{motions}: no clip is long enough for the push test ({', '.join(skipped)}); "
+                f"a clip needs {push.requirement(evaluator.env.step_dt)}"
+            )
         report.push_trials, report.skipped["push"], report.trajectories = trials, skipped, traj
         report.env_steps, report.wall_s = report.env_steps + steps, report.wall_s + secs
     if fallen is not None:
         trials, skipped, steps, secs = evaluator.run_fallen(policy, fallen, clip_ids)
         if not trials:
-            raise ValueError(f"{motions}: no clip is long enough for the fallen-start test ({', '.join(skipped)}); "
-                             f"a clip needs at least {fallen.min_window_s + evaluator.env.step_dt:g} s")
+            raise ValueError(
+                f"{motions}: no clip is long enough for the fallen-start test "
+                f"({', '.join(skipped)}); "
+                f"a clip needs at least {fallen.min_window_s + evaluator.env.step_dt:g} s"
+            )
         report.fallen_trials, report.skipped["fallen"] = trials, skipped
         report.env_steps, report.wall_s = report.env_steps + steps, report.wall_s + secs
     return report
 
 
-def ghost_qpos(robot_qpos: torch.Tensor, ref_qpos: torch.Tensor, lateral_offset: float = 0.0) -> torch.Tensor:
+def ghost_qpos(
+    robot_qpos: torch.Tensor, ref_qpos: torch.Tensor, lateral_offset: float = 0.0
+) -> torch.Tensor:
     """The reference as the policy tracks it, for drawing: (T, nq) qpos of the reference moved to
     the robot's pelvis (x, y) and heading (yaw), keeping its own height, tilt and joints, then
     ``lateral_offset`` m to the robot's left. Its bodies in the yaw-aligned root frame are the

@@ -127,13 +127,21 @@ class FallenTest:
 
 def _check_thresholds(thresholds) -> None:
     if not thresholds or not all(t > 0 for t in thresholds):
-        raise ValueError(f"recovery thresholds must be positive distances in metres, got {thresholds}")
+        raise ValueError(
+            f"recovery thresholds must be positive distances in metres, got {thresholds}"
+        )
 
 
 # ------------------------------------------------------------------------------ fallen poses
-def fallen_drop_poses(n: int, default_joint_pos: torch.Tensor, joint_limits: torch.Tensor,
-                      root_xy: torch.Tensor, generator: torch.Generator, test: FallenTest,
-                      first: int = 0) -> tuple[torch.Tensor, list[str]]:
+def fallen_drop_poses(
+    n: int,
+    default_joint_pos: torch.Tensor,
+    joint_limits: torch.Tensor,
+    root_xy: torch.Tensor,
+    generator: torch.Generator,
+    test: FallenTest,
+    first: int = 0,
+) -> tuple[torch.Tensor, list[str]]:
     """Randomised lying poses to drop the robot from: qpos (n, 7 + J) (root height 0: the drop
     lifts it) and the pose name of each ("back", "front", "side"; trial ``first + i`` takes
     ``FALLEN_POSES[(first + i) % 3]``).
@@ -155,8 +163,10 @@ def fallen_drop_poses(n: int, default_joint_pos: torch.Tensor, joint_limits: tor
     pose = torch.where((kind == 0)[:, None], ry * torch.tensor([1.0, 0, -1, 0]), ry)
     pose = torch.where((kind == 2)[:, None], rx, pose)
     roll, pitch = (2 * u[:, 1] - 1) * test.tilt_noise, (2 * u[:, 2] - 1) * test.tilt_noise
-    noise = quat_mul(torch.stack([torch.cos(roll / 2), torch.sin(roll / 2), zero, zero], -1),
-                     torch.stack([torch.cos(pitch / 2), zero, torch.sin(pitch / 2), zero], -1))
+    noise = quat_mul(
+        torch.stack([torch.cos(roll / 2), torch.sin(roll / 2), zero, zero], -1),
+        torch.stack([torch.cos(pitch / 2), zero, torch.sin(pitch / 2), zero], -1),
+    )
     quat = quat_mul(quat_from_yaw(2 * math.pi * u[:, 0]), quat_mul(pose, noise))
     joints = default_joint_pos + (2 * u[:, 4:] - 1) * test.joint_noise
     joints = joints.clamp(joint_limits[:, 0], joint_limits[:, 1])
@@ -237,7 +247,11 @@ def push_summary(trials: list[RecoveryTrial], thresholds: tuple[float, ...]) -> 
     for key in (f"{t:g}" for t in thresholds):
         n = len(trials)
         exceeded = [t for t in trials if t.exceeded_s[key] is not None]
-        times = [t.recovered_s[key] for t in exceeded if t.recovered_s[key] is not None and not t.diverged]
+        times = [
+            t.recovered_s[key]
+            for t in exceeded
+            if t.recovered_s[key] is not None and not t.diverged
+        ]
         out[key] = {
             "recovered": rate(len(times), n),
             "never_exceeded": rate(n - len(exceeded), n),
@@ -254,7 +268,11 @@ def fallen_summary(trials: list[RecoveryTrial], threshold: float) -> dict:
     key = f"{threshold:g}"
 
     def got_up(ts):
-        return [t for t in ts if t.exceeded_s[key] == 0 and t.recovered_s[key] is not None and not t.diverged]
+        return [
+            t
+            for t in ts
+            if t.exceeded_s[key] == 0 and t.recovered_s[key] is not None and not t.diverged
+        ]
 
     up = got_up(trials)
     out = {

@@ -82,7 +82,7 @@ class StubbornRunner(OnPolicyRunner):
         self.episode_reward = torch.zeros(env.num_envs, device=self.device)
         self.episode_length = torch.zeros(env.num_envs, device=self.device)
         self.recovery_probe = None
-        """Called every ``recovery_probe.interval`` iterations with the policy; scalars to TensorBoard."""
+        """Called every ``recovery_probe.interval`` iterations with the policy -> scalars to log."""
         self._record_learning_rates()
 
     def _record_learning_rates(self) -> None:
@@ -161,14 +161,14 @@ class StubbornRunner(OnPolicyRunner):
                 self._log(it, total_it, logs, loss, t_collect - t_start, env_time, t_end - t_collect)
                 if self.run_dir is not None and (it + 1) % self.cfg["save_interval"] == 0:
                     self.save(self.run_dir / f"model_{it + 1}.pt")
-                probe_every = self.train_cfg.recovery_probe.interval
-                if self.recovery_probe is not None and probe_every > 0 and (it + 1) % probe_every == 0:
+                every = self.train_cfg.recovery_probe.interval
+                if self.recovery_probe is not None and every > 0 and (it + 1) % every == 0:
                     scalars = self.recovery_probe(self.alg.get_policy())
                     for key, value in scalars.items():
                         if self.writer is not None:
                             self.writer.add_scalar(key, value, it)
-                    console.print("  " + "  ".join(f"{k.split('/')[-1]} {v:.2f}" for k, v in scalars.items()),
-                                  highlight=False, soft_wrap=True)
+                    line = "  ".join(f"{k.split('/')[-1]} {v:.2f}" for k, v in scalars.items())
+                    console.print("  " + line, highlight=False, soft_wrap=True)
                 if time.monotonic() >= deadline:
                     console.print(f"time budget of {budget:g} min spent after {it + 1} iterations")
                     break
@@ -324,7 +324,8 @@ def train(cfg: TrainCfg, resume: str | os.PathLike | None = None) -> StubbornRun
     if cfg.recovery_probe.interval > 0:
         from .evaluate import RecoveryProbe  # evaluate imports this module
 
-        runner.recovery_probe = RecoveryProbe(cfg.recovery_probe, cfg.env, cfg.motions, device=cfg.runner.device)
+        runner.recovery_probe = RecoveryProbe(cfg.recovery_probe, cfg.env, cfg.motions,
+                                              device=cfg.runner.device)
     if resume is not None:
         runner.load(resume)
         console.print(f"resumed {resume} at iteration {runner.current_learning_iteration}")

@@ -395,7 +395,11 @@ class Evaluator:
         for c in self._clip_ids(clip_ids):
             clip = env.clips[c]
             k, w = push.schedule(clip.length, dt)
-            (skipped.append(clip.name) if w < 0 else (clips.append(clip), sched.append((k, w))))
+            if w < 0:
+                skipped.append(clip.name)
+            else:
+                clips.append(clip)
+                sched.append((k, w))
         if not clips:
             return [], skipped, {}, 0, 0.0
         n, reps = len(clips) * push.trials, push.trials
@@ -443,7 +447,8 @@ class Evaluator:
         clips, skipped = [], []
         for c in self._clip_ids(clip_ids):
             clip = env.clips[c]
-            (skipped.append(clip.name) if test.window(clip.length, dt) < 0 else clips.append(clip))
+            (skipped if test.window(clip.length, dt) < 0 else clips).append(clip)
+        skipped = [clip.name for clip in skipped]
         if not clips:
             return [], skipped, 0, 0.0
         reps, n = test.trials, len(clips) * test.trials
@@ -468,6 +473,7 @@ class Evaluator:
                 out, i, clips[i // reps].name, i % reps, out["pose"][i], (test.threshold,)
             )
             r.start_height_m = float(out["start_height"][i])
+            r.drop_pose = poses[i]
             results.append(r)
         return results, skipped, env_steps, wall
 

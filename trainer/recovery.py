@@ -236,6 +236,8 @@ class RecoveryTrial:
     """Push direction in the world xy plane."""
     start_height_m: float | None = None
     """Pelvis height of the settled fallen state."""
+    drop_pose: str | None = None
+    """The lying pose the robot was dropped in ("back", "front", "side"), before it settled."""
     tracking: dict = field(default_factory=dict)
     """Pushed rollouts: MPBPE etc. over the whole clip, kept apart from the nominal table."""
 

@@ -8,7 +8,7 @@ checkpoint: the same push directions and fallen poses.
 
 Usage: python benchmarks/recovery_table.py NAME=CKPT [NAME=CKPT ...] --motions LIB.h5
        [--speeds 0.5 1.0 1.5] [--trials 128] [--fallen 60] [--thresholds 0.15 0.25] [--seed 1]
-       [--json-out F]
+       [--push-time S] [--push-window S] [--json-out F]
 """
 
 from __future__ import annotations
@@ -38,6 +38,10 @@ def main() -> None:
     ap.add_argument(
         "--thresholds", type=float, nargs="+", default=[0.15, 0.25], help="m; one table each"
     )
+    ap.add_argument("--push-time", type=float, default=None, help="s (default: scaled to the clip)")
+    ap.add_argument(
+        "--push-window", type=float, default=None, help="s (default: scaled to the clip)"
+    )
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json-out", default=None)
@@ -60,7 +64,7 @@ def main() -> None:
         cells = {k: [name, f"{nominal['mpbpe_mm']:.1f}"] for k in keys}
         for v in args.speeds:
             push = PushTest(
-                v, thresholds=tuple(args.thresholds), trials=args.trials, seed=args.seed
+                v, args.push_time, args.push_window, tuple(args.thresholds), args.trials, args.seed
             )
             s = evaluate_checkpoint(
                 path, args.motions, push=push, threads=args.threads

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import torch
 from env_speed import synthetic_library
+
 from stubborn.trainer.backend import resolve_backend
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
@@ -88,7 +89,10 @@ def measure(cfg: TrainCfg, num_envs: int, steps: int, iterations: int, train: bo
 
     env.reset(torch.arange(num_envs, device=device))
     gen = torch.Generator(device=device).manual_seed(0)
-    actions = lambda: torch.randn(num_envs, env.num_actions, generator=gen, device=device)
+
+    def actions():
+        return torch.randn(num_envs, env.num_actions, generator=gen, device=device)
+
     for _ in range(3):
         env.step(actions())
     with torch.inference_mode():
@@ -111,7 +115,6 @@ def measure(cfg: TrainCfg, num_envs: int, steps: int, iterations: int, train: bo
             f"(env.step {med['env']:.2f} s), update {med['update']:.2f} s{memory(device)}",
             flush=True,
         )
-
 
 
 def main() -> None:

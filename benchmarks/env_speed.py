@@ -63,7 +63,16 @@ def measure(num_envs: int, motions: Path, steps: int, threads: int, repeats: int
                 # the same random policy: target = default + action_scale * N(0, 1), held 4 substeps
                 a = rng.standard_normal((num_envs, 1, env.num_actions))
                 ctrl[:] = be.robot.default_joint_pos + be.robot.action_scale * a
-                pool.rollout(be.models, datas, state, ctrl, skip_checks=True, nstep=S, state=out, sensordata=sens)
+                pool.rollout(
+                    be.models,
+                    datas,
+                    state,
+                    ctrl,
+                    skip_checks=True,
+                    nstep=S,
+                    state=out,
+                    sensordata=sens,
+                )
                 state = np.ascontiguousarray(out[:, -1])
             raw.append(num_envs * steps / (time.perf_counter() - t0))
             t0 = time.perf_counter()
@@ -71,13 +80,22 @@ def measure(num_envs: int, motions: Path, steps: int, threads: int, repeats: int
                 env.step(act())
             full.append(num_envs * steps / (time.perf_counter() - t0))
             ratio.append(full[-1] / raw[-1])
-            state = be._state.copy()  # raw physics follows the env's states (standing, falling, fallen)
-    return {"num_envs": num_envs, "raw": statistics.median(raw), "env": statistics.median(full),
-            "ratio": statistics.median(ratio), "substeps": S}
+            state = (
+                be._state.copy()
+            )  # raw physics follows the env's states (standing, falling, fallen)
+    return {
+        "num_envs": num_envs,
+        "raw": statistics.median(raw),
+        "env": statistics.median(full),
+        "ratio": statistics.median(ratio),
+        "substeps": S,
+    }
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--motions", type=Path)
     parser.add_argument("--num-envs", type=int, nargs="+", default=[64, 256])
     parser.add_argument("--steps", type=int, default=8, help="steps per timed chunk")
@@ -92,9 +110,11 @@ def main() -> None:
             synthetic_library(motions)
         for n in args.num_envs:
             m = measure(n, motions, args.steps, args.threads, args.repeats)
-            print(f"{n:5d} envs, {args.threads} threads: raw physics {m['raw']:8,.0f} env-steps/s "
-                  f"({m['raw'] * m['substeps']:,.0f} substeps/s), env {m['env']:8,.0f} env-steps/s, "
-                  f"env/raw {100 * m['ratio']:.0f}%")
+            print(
+                f"{n:5d} envs, {args.threads} threads: raw physics {m['raw']:8,.0f} env-steps/s "
+                f"({m['raw'] * m['substeps']:,.0f} substeps/s), env {m['env']:8,.0f} env-steps/s, "
+                f"env/raw {100 * m['ratio']:.0f}%"
+            )
 
 
 if __name__ == "__main__":

@@ -56,7 +56,9 @@ def main() -> None:
         cfg.env.num_envs = 2
         ckpt = Path(tmp) / "model_0.pt"
         StubbornRunner(TrackingEnv(cfg.env, str(lib)), cfg, None).save(ckpt)
-        print(f"{args.clips} clips, {args.seconds / 2:g}-{args.seconds:g} s each, {args.threads} physics threads")
+        print(
+            f"{args.clips} clips, {args.seconds / 2:g}-{args.seconds:g} s each, {args.threads} physics threads"
+        )
         for n in args.num_envs:
             n = min(n, args.clips)  # as evaluate_checkpoint: no more envs than clips
             report = evaluate_checkpoint(ckpt, lib, num_envs=n, threads=args.threads)
@@ -71,9 +73,11 @@ def main() -> None:
                 env.step(zero)
             bare = steps * n / (time.perf_counter() - t0)
             torch.set_num_threads(threads)
-            print(f"num_envs {n:4d}: eval {s['env_steps_per_s']:7,.0f} env-steps/s ({s['clips_per_s']:.2f} clips/s, "
-                  f"{s['scored_frames'] / s['wall_s']:,.0f} scored frames/s, {s['wall_s']:.1f} s); "
-                  f"bare env.step {bare:7,.0f} env-steps/s")
+            print(
+                f"num_envs {n:4d}: eval {s['env_steps_per_s']:7,.0f} env-steps/s ({s['clips_per_s']:.2f} clips/s, "
+                f"{s['scored_frames'] / s['wall_s']:,.0f} scored frames/s, {s['wall_s']:.1f} s); "
+                f"bare env.step {bare:7,.0f} env-steps/s"
+            )
 
 
 if __name__ == "__main__":

@@ -33,7 +33,9 @@ def synthetic_clip(name: str, frames: int, rng: np.random.Generator) -> RobotTra
     t = np.arange(frames) / 50.0
     root_pos = np.stack([0.8 * t, 0.1 * np.sin(t), 0.76 + 0.02 * np.sin(4 * t)], axis=1)
     root_quat = Q.from_yaw(0.3 * np.sin(0.5 * t))
-    joint_pos = cfg.default_joint_pos + 0.3 * np.sin(t[:, None] * rng.uniform(1, 4, 29) + rng.uniform(0, 6, 29))
+    joint_pos = cfg.default_joint_pos + 0.3 * np.sin(
+        t[:, None] * rng.uniform(1, 4, 29) + rng.uniform(0, 6, 29)
+    )
     return RobotTrajectory(name, 50.0, root_pos, root_quat, joint_pos)
 
 
@@ -70,8 +72,10 @@ def main() -> None:
             w.add(c)
     t2 = time.perf_counter()
     n = per_clip * args.clips
-    print(f"write: {n:,} frames in {t2 - t1:.1f} s = {n / (t2 - t1):,.0f} frames/s "
-          f"(+{t1 - t0:.1f} s model build), file {os.path.getsize(args.out) / 2**20:,.0f} MiB")
+    print(
+        f"write: {n:,} frames in {t2 - t1:.1f} s = {n / (t2 - t1):,.0f} frames/s "
+        f"(+{t1 - t0:.1f} s model build), file {os.path.getsize(args.out) / 2**20:,.0f} MiB"
+    )
 
     del clips, w
     # Open and gather in a fresh process, as a user or the trainer would.
@@ -84,8 +88,10 @@ def main() -> None:
     summed = args.out.replace(".h5", "") + ".checksum.h5"
     w_plain = min(rewrite(args.out, plain, checksum=False) for _ in range(2))
     w_sum = min(rewrite(args.out, summed, checksum=True) for _ in range(2))
-    print(f"HDF5 write of the frame datasets: {w_sum:.2f} s with checksums, {w_plain:.2f} s without "
-          f"({100 * (w_sum / w_plain - 1):+.1f}%, best of 2); the writer's whole time was {t2 - t1:.1f} s")
+    print(
+        f"HDF5 write of the frame datasets: {w_sum:.2f} s with checksums, {w_plain:.2f} s without "
+        f"({100 * (w_sum / w_plain - 1):+.1f}%, best of 2); the writer's whole time was {t2 - t1:.1f} s"
+    )
     proc = ctx.Process(target=integrity_side, args=(args.out, plain))
     proc.start()
     proc.join()
@@ -104,16 +110,27 @@ def rewrite(src: str, dst: str, checksum: bool) -> float:
             g = b.create_group(group)
             for name, ds in a[group].items():
                 if group == "clips":
-                    g.create_dataset(name, data=ds[...], maxshape=(None,), chunks=ds.chunks,
-                                     fletcher32=checksum and ds.dtype.kind != "O")
+                    g.create_dataset(
+                        name,
+                        data=ds[...],
+                        maxshape=(None,),
+                        chunks=ds.chunks,
+                        fletcher32=checksum and ds.dtype.kind != "O",
+                    )
                     continue
-                out = g.create_dataset(name, shape=ds.shape, maxshape=(None, *ds.shape[1:]), dtype=ds.dtype,
-                                       chunks=ds.chunks, fletcher32=checksum)
+                out = g.create_dataset(
+                    name,
+                    shape=ds.shape,
+                    maxshape=(None, *ds.shape[1:]),
+                    dtype=ds.dtype,
+                    chunks=ds.chunks,
+                    fletcher32=checksum,
+                )
                 block = ds.chunks[0] * max(1, 65536 // ds.chunks[0])
                 for lo in range(0, ds.shape[0], block):
-                    data = ds[lo:lo + block]
+                    data = ds[lo : lo + block]
                     t0 = time.perf_counter()
-                    out[lo:lo + len(data)] = data
+                    out[lo : lo + len(data)] = data
                     spent += time.perf_counter() - t0
         t0 = time.perf_counter()
         b.flush()
@@ -137,17 +154,25 @@ def integrity_side(path: str, plain: str) -> None:
             while f.read(1 << 24):
                 pass
     # Alternating repeats, best of 3: the machine may be shared.
-    runs = [(timed_open(path, verify=False), timed_open(plain, verify=False), timed_open(path))
-            for _ in range(3)]
+    runs = [
+        (timed_open(path, verify=False), timed_open(plain, verify=False), timed_open(path))
+        for _ in range(3)
+    ]
     t_sum, t_plain, t_checked = (min(r[i] for r in runs) for i in range(3))
-    print(f"open, all fields, no value checks: {t_sum:.2f} s with checksums, {t_plain:.2f} s without "
-          f"({100 * (t_sum / t_plain - 1):+.1f}%) (best of 3)")
-    print(f"open, all fields, with value checks (the default): {t_checked:.2f} s "
-          f"(value checks {t_checked - t_sum:+.2f} s); --no-verify saves that")
+    print(
+        f"open, all fields, no value checks: {t_sum:.2f} s with checksums, {t_plain:.2f} s without "
+        f"({100 * (t_sum / t_plain - 1):+.1f}%) (best of 3)"
+    )
+    print(
+        f"open, all fields, with value checks (the default): {t_checked:.2f} s "
+        f"(value checks {t_checked - t_sum:+.2f} s); --no-verify saves that"
+    )
     t0 = time.perf_counter()
     report = verify_library(path)
-    print(f"inspect-motion --verify (every chunk, then the checked open): {time.perf_counter() - t0:.2f} s, "
-          f"{'OK' if report.ok else 'DAMAGED'}")
+    print(
+        f"inspect-motion --verify (every chunk, then the checked open): {time.perf_counter() - t0:.2f} s, "
+        f"{'OK' if report.ok else 'DAMAGED'}"
+    )
 
 
 def time_gather(lib: MotionLibrary, idx, reps: int = 200) -> float:
@@ -166,26 +191,35 @@ def read_side(path: str) -> None:
     lib = MotionLibrary.open(path)
     t1 = time.perf_counter()
     raw = lib.packed.nbytes / 2**20
-    print(f"open (all fields, numpy, fresh process): {t1 - t0:.2f} s, raw arrays {raw:,.0f} MiB, "
-          f"RSS grew by {rss_mb() - base:,.0f} MiB (peak RSS {peak_rss_mb():,.0f} MiB, "
-          f"{base:,.0f} MiB before opening)")
+    print(
+        f"open (all fields, numpy, fresh process): {t1 - t0:.2f} s, raw arrays {raw:,.0f} MiB, "
+        f"RSS grew by {rss_mb() - base:,.0f} MiB (peak RSS {peak_rss_mb():,.0f} MiB, "
+        f"{base:,.0f} MiB before opening)"
+    )
     rng = np.random.default_rng(1)
     idx = rng.integers(0, lib.num_frames, 4096)
     out = lib.gather(idx)
-    print(f"gather all fields, all 39 bodies, 4096 frames, numpy: {time_gather(lib, idx):,.0f} us "
-          f"({sum(v.nbytes for v in out.values()) / 2**20:.1f} MiB)")
+    print(
+        f"gather all fields, all 39 bodies, 4096 frames, numpy: {time_gather(lib, idx):,.0f} us "
+        f"({sum(v.nbytes for v in out.values()) / 2**20:.1f} MiB)"
+    )
     del lib
     lib_t = MotionLibrary.open(path, device="cpu")
-    print(f"gather all fields, all 39 bodies, 4096 frames, torch cpu: {time_gather(lib_t, torch.as_tensor(idx)):,.0f} us")
+    print(
+        f"gather all fields, all 39 bodies, 4096 frames, torch cpu: {time_gather(lib_t, torch.as_tensor(idx)):,.0f} us"
+    )
     del lib_t
     cfg = load_robot_config()
     t0 = time.perf_counter()
     lib_s = MotionLibrary.open(path, device="cpu", bodies=list(cfg.tracked_bodies))
     t1 = time.perf_counter()
     out = lib_s.gather(torch.as_tensor(idx))
-    print(f"open, 14 tracked bodies (trainer layout): {t1 - t0:.2f} s, {lib_s.packed.nbytes / 2**20:,.0f} MiB; "
-          f"gather all fields 4096 frames, torch cpu: {time_gather(lib_s, torch.as_tensor(idx)):,.0f} us "
-          f"({sum(v.nbytes for v in out.values()) / 2**20:.1f} MiB)")
+    print(
+        f"open, 14 tracked bodies (trainer layout): {t1 - t0:.2f} s, {lib_s.packed.nbytes / 2**20:,.0f} MiB; "
+        f"gather all fields 4096 frames, torch cpu: {time_gather(lib_s, torch.as_tensor(idx)):,.0f} us "
+        f"({sum(v.nbytes for v in out.values()) / 2**20:.1f} MiB)"
+    )
+
 
 if __name__ == "__main__":
     main()

@@ -35,9 +35,13 @@ def measure(model: mujoco.MjModel, label: str, steps: int) -> None:
     for _ in range(steps):
         mujoco.mj_step(model, data)
     dt = time.perf_counter() - t0
-    bodies_on_floor = {model.body(model.geom_bodyid[c.geom[1]]).name for c in data.contact[: data.ncon]}
-    print(f"mj_step, robot on the floor, {label}, 1 thread: {steps / dt:,.0f} steps/s, "
-          f"{data.ncon} contacts, pelvis z {data.qpos[2]:.3f} m, bodies touching: {len(bodies_on_floor)}")
+    bodies_on_floor = {
+        model.body(model.geom_bodyid[c.geom[1]]).name for c in data.contact[: data.ncon]
+    }
+    print(
+        f"mj_step, robot on the floor, {label}, 1 thread: {steps / dt:,.0f} steps/s, "
+        f"{data.ncon} contacts, pelvis z {data.qpos[2]:.3f} m, bodies touching: {len(bodies_on_floor)}"
+    )
 
 
 if __name__ == "__main__":

@@ -20,12 +20,19 @@ from stubborn.retarget.io.bvh import to_human_motion
 from stubborn.retarget.pipeline import RetargetConfig, Retargeter
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/fixtures: the synthetic clips
-from tests.fixtures.synthetic import make_lafan1_walk  # noqa: E402
-from tests.fixtures.synthetic_variants import make_varied_clip  # noqa: E402
+from tests.fixtures.synthetic import make_lafan1_walk
+from tests.fixtures.synthetic_variants import make_varied_clip
 
 FIGURES = (
-    "keypoint_err_mean_mm", "keypoint_err_p95_mm", "joint_limit_violations", "floor_penetration_max_mm",
-    "foot_slide_mean_cm_s", "foot_float_max_mm", "self_collision_pct", "joint_speed_ratio_max", "jerk_mean",
+    "keypoint_err_mean_mm",
+    "keypoint_err_p95_mm",
+    "joint_limit_violations",
+    "floor_penetration_max_mm",
+    "foot_slide_mean_cm_s",
+    "foot_float_max_mm",
+    "self_collision_pct",
+    "joint_speed_ratio_max",
+    "jerk_mean",
 )
 
 
@@ -35,15 +42,21 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=30.0)
     args = parser.parse_args()
     humans = [
-        to_human_motion(make_lafan1_walk(args.seconds, 30.0, seed=i + 1) if i % 2 == 0
-                        else make_varied_clip(args.seconds, 30.0, seed=i), name=f"clip{i}")
+        to_human_motion(
+            make_lafan1_walk(args.seconds, 30.0, seed=i + 1)
+            if i % 2 == 0
+            else make_varied_clip(args.seconds, 30.0, seed=i),
+            name=f"clip{i}",
+        )
         for i in range(args.clips)
     ]
     frames = sum(h.num_frames for h in humans)
     rows = {}
     for solver in ("mink", "placo"):
         retargeter = Retargeter(RetargetConfig(solver=solver))
-        retargeter.retarget(humans[0])  # builds the backend (placo loads the URDF) outside the timing
+        retargeter.retarget(
+            humans[0]
+        )  # builds the backend (placo loads the URDF) outside the timing
         times, quality = {}, []
         for human in humans:
             traj, t = retargeter.retarget(human)
@@ -51,12 +64,20 @@ def main() -> None:
             for k, v in t.items():
                 times[k] = times.get(k, 0.0) + v
         rows[solver] = (times, quality)
-    print(f"{args.clips} clips, {frames:,} frames at 30 fps (walks and walks with a fast upper body)\n")
+    print(
+        f"{args.clips} clips, {frames:,} frames at 30 fps (walks and walks with a fast upper body)\n"
+    )
     print(f"{'':34s} {'mink':>12s} {'placo':>12s}")
     for stage in ("ik", "targets", "cleanup", "quality"):
-        print(f"{stage + ' (ms/frame)':34s} " + " ".join(f"{1e3 * rows[s][0][stage] / frames:12.3f}" for s in rows))
+        print(
+            f"{stage + ' (ms/frame)':34s} "
+            + " ".join(f"{1e3 * rows[s][0][stage] / frames:12.3f}" for s in rows)
+        )
     total = {s: sum(rows[s][0].values()) for s in rows}
-    print(f"{'frames/s (one core, no I/O)':34s} " + " ".join(f"{frames / total[s]:12,.0f}" for s in rows))
+    print(
+        f"{'frames/s (one core, no I/O)':34s} "
+        + " ".join(f"{frames / total[s]:12,.0f}" for s in rows)
+    )
     for key in FIGURES:
         cells = []
         for s in rows:

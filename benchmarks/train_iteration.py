@@ -13,15 +13,17 @@ import statistics
 import tempfile
 from pathlib import Path
 
+from env_speed import synthetic_library
+
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
 from stubborn.trainer.train import StubbornRunner
 
-from env_speed import synthetic_library
-
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--motions", type=Path)
     parser.add_argument("--num-envs", type=int, default=128)
     parser.add_argument("--iterations", type=int, default=4)
@@ -44,12 +46,18 @@ def main() -> None:
         med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
         samples = args.num_envs * cfg.runner.num_steps_per_env
         total = med["collect"] + med["update"]
-        print(f"{args.num_envs} envs x {cfg.runner.num_steps_per_env} steps = {samples} samples/iteration "
-              f"(median of {len(rows)} iterations, device {args.device}):")
-        print(f"  collection {med['collect']:.2f} s ({samples / med['collect']:,.0f} env-steps/s), of which "
-              f"env.step {med['env']:.2f} s and policy/storage {med['collect'] - med['env']:.2f} s")
-        print(f"  PPO update {med['update']:.2f} s;  iteration {total:.2f} s = {samples / total:,.0f} env-steps/s "
-              f"end to end; collection {100 * med['collect'] / total:.0f}%")
+        print(
+            f"{args.num_envs} envs x {cfg.runner.num_steps_per_env} steps = {samples} samples/iteration "
+            f"(median of {len(rows)} iterations, device {args.device}):"
+        )
+        print(
+            f"  collection {med['collect']:.2f} s ({samples / med['collect']:,.0f} env-steps/s), of which "
+            f"env.step {med['env']:.2f} s and policy/storage {med['collect'] - med['env']:.2f} s"
+        )
+        print(
+            f"  PPO update {med['update']:.2f} s;  iteration {total:.2f} s = {samples / total:,.0f} env-steps/s "
+            f"end to end; collection {100 * med['collect'] / total:.0f}%"
+        )
 
 
 if __name__ == "__main__":

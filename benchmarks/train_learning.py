@@ -16,11 +16,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
+import matplotlib.pyplot as plt
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from stubborn.trainer.config import TrainCfg, apply_overrides  # noqa: E402
-from stubborn.trainer.train import train  # noqa: E402
+from stubborn.trainer.config import TrainCfg, apply_overrides
+from stubborn.trainer.train import train
 
 CURVES = [
     ("train/mean_episode_length", "episode length (steps)"),
@@ -32,14 +32,23 @@ CURVES = [
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--motions", type=Path, required=True)
     parser.add_argument("--run-dir", type=Path, required=True)
     parser.add_argument("--minutes", type=float, default=20.0)
     parser.add_argument("--num-envs", type=int, default=128)
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        help="configuration override, as for `stubborn train --set`")
-    parser.add_argument("--plot-only", action="store_true", help="only redraw the curves of RUN_DIR")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        help="configuration override, as for `stubborn train --set`",
+    )
+    parser.add_argument(
+        "--plot-only", action="store_true", help="only redraw the curves of RUN_DIR"
+    )
     args = parser.parse_args()
     if args.plot_only:
         plot_curves(args.run_dir, f"{args.run_dir.name}")
@@ -49,8 +58,11 @@ def main() -> None:
     cfg.runner.max_minutes = args.minutes
     runner = train(apply_overrides(cfg, args.overrides))
 
-    plot_curves(args.run_dir, f"{args.motions.name}: {args.num_envs} envs, "
-                f"{runner.current_learning_iteration} iterations, {args.minutes:g} min on {runner.train_cfg.runner.device}")
+    plot_curves(
+        args.run_dir,
+        f"{args.motions.name}: {args.num_envs} envs, "
+        f"{runner.current_learning_iteration} iterations, {args.minutes:g} min on {runner.train_cfg.runner.device}",
+    )
 
 
 def plot_curves(run_dir: Path, title: str) -> None:

@@ -52,14 +52,14 @@ def require_library(library) -> None:
     its header and clip table only); the LibraryError becomes one message and exit code 2 under
     :func:`user_errors`. None (the command's default library) is checked where it is resolved."""
     if library is not None:
-        from stubborn.motionlib.library import MotionLibrary
+        from ..motionlib.library import MotionLibrary
 
         MotionLibrary.open(library, fields=())
 
 
 def verify_or_fail(library, out: Console | None = None) -> None:
     """`--verify`: read every chunk of a motion library; print OK or what is damaged (exit 2)."""
-    from stubborn.motionlib.library import verify_library
+    from ..motionlib.library import verify_library
 
     report = verify_library(library)
     for line in report.lines():

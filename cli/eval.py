@@ -5,12 +5,11 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
 
-from stubborn.cli.common import console, print_table, require_library, user_errors
+from .common import console, print_table, require_library, user_errors
 
 _CHECKPOINT = typer.Argument(..., help="Checkpoint written by `stubborn train` (model_N.pt)")
 _MOTIONS = typer.Option(
@@ -21,7 +20,7 @@ _MOTIONS = typer.Option(
 def _tests(
     push, push_time, push_window, thresholds, trials, seed, fallen, fallen_window, fallen_threshold
 ):
-    from stubborn.trainer.recovery import FallenTest, PushTest
+    from ..trainer.recovery import FallenTest, PushTest
 
     push_test = fallen_test = None
     if push is not None:
@@ -52,12 +51,12 @@ def _check_device(device: str) -> None:
 @user_errors
 def evaluate(
     checkpoint: Path = _CHECKPOINT,
-    motions: Optional[Path] = _MOTIONS,
-    clips: Optional[list[str]] = typer.Option(
+    motions: Path | None = _MOTIONS,
+    clips: list[str] | None = typer.Option(
         None, "--clip", help="Evaluate only this clip (repeatable)"
     ),
     num_envs: int = typer.Option(256, "--num-envs", help="Trials simulated in parallel"),
-    threads: Optional[int] = typer.Option(
+    threads: int | None = typer.Option(
         None, "--threads", help="Physics threads (default the training run's)"
     ),
     device: str = typer.Option(
@@ -68,23 +67,23 @@ def evaluate(
         "--success-height",
         help="A clip succeeds while its root height error stays below this (m)",
     ),
-    push: Optional[float] = typer.Option(
+    push: float | None = typer.Option(
         None,
         "--push",
         help="Push-recovery test: push the root by this "
         "horizontal velocity (m/s, random direction; the paper uses 5.0)",
     ),
-    push_time: Optional[float] = typer.Option(
+    push_time: float | None = typer.Option(
         None,
         "--push-time",
         help="When to push, s after the clip's first frame (default min(1 s, 25% of the clip))",
     ),
-    push_window: Optional[float] = typer.Option(
+    push_window: float | None = typer.Option(
         None,
         "--push-window",
         help="Recovery window after the push, s (default min(4 s, the rest of the clip))",
     ),
-    thresholds: Optional[list[float]] = typer.Option(
+    thresholds: list[float] | None = typer.Option(
         None,
         "--threshold",
         help="Push-recovery thresholds on the "
@@ -93,7 +92,7 @@ def evaluate(
     trials: int = typer.Option(
         1, "--trials", help="Pushes per clip, each in its own random direction"
     ),
-    fallen: Optional[int] = typer.Option(
+    fallen: int | None = typer.Option(
         None,
         "--fallen",
         help="Fallen-start test: this many starts per clip lying on the back, front or side",
@@ -108,10 +107,10 @@ def evaluate(
     json_stdout: bool = typer.Option(
         False, "--json", help="Print the full report as JSON on stdout (no table)"
     ),
-    json_out: Optional[Path] = typer.Option(
+    json_out: Path | None = typer.Option(
         None, "--json-out", help="Write the full report as JSON to this file"
     ),
-    csv_out: Optional[Path] = typer.Option(
+    csv_out: Path | None = typer.Option(
         None, "--csv", help="Write one row per clip (nominal rollouts) as CSV ('-': stdout)"
     ),
 ) -> None:
@@ -122,7 +121,7 @@ def evaluate(
     --fallen, also the paper's recovery tests, run apart from the nominal rollouts (binomial
     standard errors given).
     """
-    from stubborn.trainer.evaluate import evaluate_checkpoint
+    from ..trainer.evaluate import evaluate_checkpoint
 
     require_library(motions)
     if num_envs < 1:
@@ -283,7 +282,7 @@ def print_report(report) -> None:
 @user_errors
 def export(
     checkpoint: Path = _CHECKPOINT,
-    out: Optional[Path] = typer.Option(
+    out: Path | None = typer.Option(
         None,
         "-o",
         "--output",
@@ -291,7 +290,7 @@ def export(
     ),
 ) -> None:
     """Export the policy to ONNX (normalizer folded in) with BeyondMimic/mjlab deployment metadata."""
-    from stubborn.trainer.export import export_onnx
+    from ..trainer.export import export_onnx
 
     out = out or checkpoint.with_suffix(".onnx")
     metadata = export_onnx(checkpoint, out)
@@ -309,13 +308,13 @@ def export(
 @user_errors
 def play(
     checkpoint: Path = _CHECKPOINT,
-    motions: Optional[Path] = _MOTIONS,
+    motions: Path | None = _MOTIONS,
     clip: str = typer.Option(..., "--clip", help="Clip to play"),
     out: Path = typer.Option(..., "-o", "--output", help="Video to write (.mp4 or .gif)"),
-    push: Optional[float] = typer.Option(
+    push: float | None = typer.Option(
         None, "--push", help="Push the root by this horizontal velocity (m/s)"
     ),
-    push_time: Optional[float] = typer.Option(
+    push_time: float | None = typer.Option(
         None,
         "--push-time",
         help="When to push, s after the clip's first frame (default min(1 s, 25% of the clip))",
@@ -328,7 +327,7 @@ def play(
     ),
     width: int = typer.Option(640, "--width"),
     height: int = typer.Option(480, "--height"),
-    max_seconds: Optional[float] = typer.Option(
+    max_seconds: float | None = typer.Option(
         None, "--max-seconds", help="Render at most this much of the clip"
     ),
 ) -> None:
@@ -337,10 +336,10 @@ def play(
     The ghost is the reference as the policy tracks it: placed at the robot's pelvis position and
     heading, with its own height, tilt and joints (so the gap you see is what MPBPE measures).
     """
-    from stubborn.motionlib.render import render_qpos
-    from stubborn.motionlib.robot import load_robot_config
-    from stubborn.trainer.evaluate import evaluate_checkpoint, ghost_qpos
-    from stubborn.trainer.recovery import PushTest
+    from ..motionlib.render import render_qpos
+    from ..motionlib.robot import load_robot_config
+    from ..trainer.evaluate import evaluate_checkpoint, ghost_qpos
+    from ..trainer.recovery import PushTest
 
     require_library(motions)
     if out.suffix.lower() not in (".mp4", ".gif"):

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import typer
 from rich.table import Table
 
-from stubborn.cli.common import (
+from ..motionlib.library import LibraryWriter, MotionLibrary
+from ..motionlib.stats import clip_summary
+from .common import (
     JSON_HELP,
     console,
     err_console,
@@ -20,25 +21,38 @@ from stubborn.cli.common import (
     user_errors,
     verify_or_fail,
 )
-from stubborn.motionlib.library import LibraryWriter, MotionLibrary
-from stubborn.motionlib.stats import clip_summary
 
 
 @user_errors
 def inspect_motion(
     library: Path = typer.Argument(..., help="Motion library (.h5)"),
-    clip: Optional[str] = typer.Option(None, "--clip", help="Show one clip only"),
+    clip: str | None = typer.Option(None, "--clip", help="Show one clip only"),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Write joint trajectories and root path of a clip (PNG)"),
-    render: Optional[Path] = typer.Option(None, "--render", help="Render a clip headless to .mp4 or .gif"),
-    seconds: Optional[float] = typer.Option(None, "--seconds", help="Render at most this many seconds"),
+    plot: Path | None = typer.Option(
+        None, "--plot", help="Write joint trajectories and root path of a clip (PNG)"
+    ),
+    render: Path | None = typer.Option(
+        None, "--render", help="Render a clip headless to .mp4 or .gif"
+    ),
+    seconds: float | None = typer.Option(
+        None, "--seconds", help="Render at most this many seconds"
+    ),
     start: float = typer.Option(0.0, "--start", help="Render from this time in the clip (s)"),
-    no_skeleton: bool = typer.Option(False, "--no-skeleton", help="Render without the source stick "
-                                     "figure and support boxes"),
-    verify: bool = typer.Option(False, "--verify", help="Read every chunk of every dataset and report OK "
-                                "or what is damaged (exit code 2 if anything is)"),
-    no_verify: bool = typer.Option(False, "--no-verify", help="Skip the value checks on open (joint limits, "
-                                   "unit quaternions, velocities); checksums are always verified"),
+    no_skeleton: bool = typer.Option(
+        False, "--no-skeleton", help="Render without the source stick figure and support boxes"
+    ),
+    verify: bool = typer.Option(
+        False,
+        "--verify",
+        help="Read every chunk of every dataset and report OK "
+        "or what is damaged (exit code 2 if anything is)",
+    ),
+    no_verify: bool = typer.Option(
+        False,
+        "--no-verify",
+        help="Skip the value checks on open (joint limits, "
+        "unit quaternions, velocities); checksums are always verified",
+    ),
 ) -> None:
     """Summarise a motion library: clips, frames, robot, per-clip statistics and quality metrics."""
     if verify:
@@ -46,23 +60,35 @@ def inspect_motion(
     lib = MotionLibrary.open(library, verify=not no_verify)
     if not lib.checksummed:
         by = lib.writer or "an older Stubborn"
-        err_console.print(f"note: {library} was written without checksums (by {by}): damage in it cannot "
-                          "be detected; the next `retarget --resume` or `import-motion --append` on it "
-                          "rewrites it with them", highlight=False)
+        err_console.print(
+            f"note: {library} was written without checksums (by {by}): damage in it cannot "
+            "be detected; the next `retarget --resume` or `import-motion --append` on it "
+            "rewrites it with them",
+            highlight=False,
+        )
     clips = [lib.clip(clip)] if clip else lib.clips
     rows = [clip_summary(lib, c) for c in clips]
     for r, c in zip(rows, clips):  # support above the floor (schema 2): retarget/mapping/support.py
         r["support_boxes"] = c.support
-        flat = lib.flat_ground[c.start:c.stop]
+        flat = lib.flat_ground[c.start : c.stop]
         r["flat_ground_pct"] = 100 * float(flat.mean())
         edges = np.flatnonzero(np.diff(np.concatenate([[1], flat.astype(np.int8), [1]])))
         r["not_flat_frames"] = edges.reshape(-1, 2).tolist()  # [start, stop) library frames
     summary = {
-        "path": str(library), "schema_version": lib.schema_version, "fps": lib.fps,
-        "robot": lib.robot_name, "robot_fingerprint": lib.fingerprint, "writer": lib.writer,
+        "path": str(library),
+        "schema_version": lib.schema_version,
+        "fps": lib.fps,
+        "robot": lib.robot_name,
+        "robot_fingerprint": lib.fingerprint,
+        "writer": lib.writer,
         "checksums": lib.checksummed,
-        "num_clips": len(lib.clips), "num_frames": lib.num_frames, "duration_s": lib.duration,
-        "num_joints": len(lib.joint_names), "num_bodies": len(lib.body_names), "runs": lib.runs, "clips": rows,
+        "num_clips": len(lib.clips),
+        "num_frames": lib.num_frames,
+        "duration_s": lib.duration,
+        "num_joints": len(lib.joint_names),
+        "num_bodies": len(lib.body_names),
+        "runs": lib.runs,
+        "clips": rows,
     }
     if as_json:
         print_json(summary)
@@ -74,24 +100,32 @@ def inspect_motion(
     if (plot or render) and len(clips) != 1 and not clip:
         out.print(f"(plotting/rendering the first clip, {target!r}; choose one with --clip)")
     if plot:
-        from stubborn.motionlib.plots import plot_clip
+        from ..motionlib.plots import plot_clip
 
         out.print(f"plot: {plot_clip(lib, target, plot)}")
     if render:
-        from stubborn.motionlib.render import render_qpos
+        from ..motionlib.render import render_qpos
 
         f = lib.clip_fields(target)
         first = int(round(start * lib.fps))
         if not 0 <= first < lib.clip(target).length:
-            raise ValueError(f"--start {start} s is outside clip {target!r} "
-                             f"({lib.clip(target).length / lib.fps:.1f} s)")
+            raise ValueError(
+                f"--start {start} s is outside clip {target!r} "
+                f"({lib.clip(target).length / lib.fps:.1f} s)"
+            )
         qpos = np.concatenate([f["root_pos"], f["root_quat"], f["joint_pos"]], axis=1)[first:]
         # The scaled source skeleton (stick figure) and the support boxes, where stored
         skeleton = None if no_skeleton else lib.source_keypoints(target)
         boxes = [] if no_skeleton else lib.clip(target).support
-        path = render_qpos(qpos, lib.fps, render, max_seconds=seconds,
-                           skeleton=None if skeleton is None else skeleton[first:],
-                           skeleton_names=lib.source_keypoint_names, boxes=boxes)
+        path = render_qpos(
+            qpos,
+            lib.fps,
+            render,
+            max_seconds=seconds,
+            skeleton=None if skeleton is None else skeleton[first:],
+            skeleton_names=lib.source_keypoint_names,
+            boxes=boxes,
+        )
         out.print(f"render: {path}")
 
 
@@ -99,11 +133,17 @@ def _print_support(lib: MotionLibrary, rows: list[dict]) -> None:
     for r in rows:
         if r["support_boxes"]:
             tops = ", ".join(f"{b['top']:.2f}" for b in r["support_boxes"])
-            console.print(f"{r['name']}: stands above the floor on {len(r['support_boxes'])} "
-                          f"support box(es), tops {tops} m; flat ground "
-                          f"{r['flat_ground_pct']:.0f}% of frames (episodes start only there)")
-            console.print("  not flat: " + ", ".join(f"{a / lib.fps:.1f}-{b / lib.fps:.1f} s"
-                                                      for a, b in r["not_flat_frames"]))
+            console.print(
+                f"{r['name']}: stands above the floor on {len(r['support_boxes'])} "
+                f"support box(es), tops {tops} m; flat ground "
+                f"{r['flat_ground_pct']:.0f}% of frames (episodes start only there)"
+            )
+            console.print(
+                "  not flat: "
+                + ", ".join(
+                    f"{a / lib.fps:.1f}-{b / lib.fps:.1f} s" for a, b in r["not_flat_frames"]
+                )
+            )
 
 
 # Quality figures shown per clip (every metric is in --json).
@@ -117,9 +157,11 @@ _QUALITY_COLUMNS = {
 
 
 def _print_library_table(lib: MotionLibrary, library: Path, rows: list[dict]) -> None:
-    console.print(f"[bold]{library}[/]: {len(lib.clips)} clips, {lib.num_frames:,} frames, "
-                  f"{lib.duration / 60:.1f} min at {lib.fps:g} Hz; robot {lib.robot_name} "
-                  f"({lib.fingerprint}); schema v{lib.schema_version}; written by {lib.writer}")
+    console.print(
+        f"[bold]{library}[/]: {len(lib.clips)} clips, {lib.num_frames:,} frames, "
+        f"{lib.duration / 60:.1f} min at {lib.fps:g} Hz; robot {lib.robot_name} "
+        f"({lib.fingerprint}); schema v{lib.schema_version}; written by {lib.writer}"
+    )
     quality = [k for k in _QUALITY_COLUMNS if any(k in r["quality"] for r in rows)]
     table = Table()
     table.add_column("clip", no_wrap=True)
@@ -133,10 +175,15 @@ def _print_library_table(lib: MotionLibrary, library: Path, rows: list[dict]) ->
 
     for r in rows:
         q = r["quality"]
-        table.add_row(r["name"], str(r["frames"]), f"{r['duration_s']:.1f}", f"{r['root_travel_m']:.2f}",
-                      f"{r['max_joint_speed']:.2f} {short(r['max_joint_speed_joint'])}",
-                      f"{r['min_limit_margin']:.3f} {short(r['min_limit_margin_joint'])}",
-                      *(f"{q[k]:.2f}" if k in q else "-" for k in quality))
+        table.add_row(
+            r["name"],
+            str(r["frames"]),
+            f"{r['duration_s']:.1f}",
+            f"{r['root_travel_m']:.2f}",
+            f"{r['max_joint_speed']:.2f} {short(r['max_joint_speed_joint'])}",
+            f"{r['min_limit_margin']:.3f} {short(r['min_limit_margin_joint'])}",
+            *(f"{q[k]:.2f}" if k in q else "-" for k in quality),
+        )
     print_table(table)
 
 
@@ -144,13 +191,18 @@ def _print_library_table(lib: MotionLibrary, library: Path, rows: list[dict]) ->
 def import_motion(
     paths: list[Path] = typer.Argument(..., help="Unitree CSV, GMR .pkl or motion .npz files"),
     output: Path = typer.Option(..., "-o", "--output", help="Library to write (.h5)"),
-    fmt: Optional[str] = typer.Option(
-        None, "--format", help="unitree-csv | gmr-pkl | motion-npz (default: by extension)"),
-    layout: Optional[str] = typer.Option(
-        None, "--layout",
+    fmt: str | None = typer.Option(
+        None, "--format", help="unitree-csv | gmr-pkl | motion-npz (default: by extension)"
+    ),
+    layout: str | None = typer.Option(
+        None,
+        "--layout",
         help="Body/joint layout of .npz files without body_names: mjlab | beyondmimic | stubborn "
-             "(default: detected from the body count and the kinematics)"),
-    fps: Optional[float] = typer.Option(None, "--fps", help="Source frame rate override (CSV default 30)"),
+        "(default: detected from the body count and the kinematics)",
+    ),
+    fps: float | None = typer.Option(
+        None, "--fps", help="Source frame rate override (CSV default 30)"
+    ),
     library_fps: float = typer.Option(50.0, "--library-fps", help="Library rate (Hz)"),
     append: bool = typer.Option(False, "--append", help="Add to an existing library"),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing library"),
@@ -161,7 +213,7 @@ def import_motion(
     Reads Unitree's LAFAN1 CSV, GMR pickles, and motion npz files in mjlab's or BeyondMimic's
     layout (as `stubborn export-motion` writes them, or as their own csv_to_npz.py does).
     """
-    from stubborn.motionlib.interop import read_trajectory
+    from ..motionlib.interop import read_trajectory
 
     out = human_console(as_json)
     # Read and validate everything before writing, so a bad file leaves nothing written.
@@ -173,16 +225,33 @@ def import_motion(
     writer = LibraryWriter(output, fps=library_fps, append=append, overwrite=overwrite)
     for note in writer.notes():
         err_console.print(note, highlight=False, soft_wrap=True)
-    writer.record_run("import-motion", {"paths": [str(p) for p in paths], "format": fmt,
-                                        "layout": layout, "fps": fps, "library_fps": library_fps})
+    writer.record_run(
+        "import-motion",
+        {
+            "paths": [str(p) for p in paths],
+            "format": fmt,
+            "layout": layout,
+            "fps": fps,
+            "library_fps": library_fps,
+        },
+    )
     done = []
     try:
         for t in trajs:
             info = writer.add(t)
-            done.append({"name": info.name, "frames": info.length, "source_file": t.source_file,
-                         "source_format": t.source_format, "source_fps": t.fps})
-            out.print(f"{t.source_file} ({t.source_format}): clip {info.name!r}, {info.length} frames",
-                      highlight=False)
+            done.append(
+                {
+                    "name": info.name,
+                    "frames": info.length,
+                    "source_file": t.source_file,
+                    "source_format": t.source_format,
+                    "source_fps": t.fps,
+                }
+            )
+            out.print(
+                f"{t.source_file} ({t.source_format}): clip {info.name!r}, {info.length} frames",
+                highlight=False,
+            )
     except BaseException:
         writer.abort()
         raise
@@ -198,11 +267,15 @@ def export_motion(
     clip: str = typer.Option(..., "--clip", help="Clip to export"),
     output: Path = typer.Option(..., "-o", "--output", help="Motion .npz to write"),
     layout: str = typer.Option(
-        "mjlab", "--format",
+        "mjlab",
+        "--format",
         help="Whose trainer reads the file: mjlab (its G1: 30 bodies in MJCF order, Unitree joint "
-             "order) | beyondmimic (Isaac Lab's articulation: 30 bodies and 29 joints "
-             "breadth-first). Default: mjlab"),
-    fps: Optional[float] = typer.Option(None, "--fps", help="Output rate (default: the format's, 50 Hz)"),
+        "order) | beyondmimic (Isaac Lab's articulation: 30 bodies and 29 joints "
+        "breadth-first). Default: mjlab",
+    ),
+    fps: float | None = typer.Option(
+        None, "--fps", help="Output rate (default: the format's, 50 Hz)"
+    ),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
     no_verify: bool = typer.Option(False, "--no-verify", help="Skip the value checks on open"),
 ) -> None:
@@ -212,7 +285,11 @@ def export_motion(
     body_ang_vel_w, with the bodies and joints in that trainer's order and count (plus
     joint_names and body_names, which `stubborn import-motion` reads back).
     """
-    from stubborn.motionlib.interop import EXPORT_LAYOUTS, export_motion as write_npz, motion_layouts
+    from ..motionlib.interop import (
+        EXPORT_LAYOUTS,
+        motion_layouts,
+    )
+    from ..motionlib.interop import export_motion as write_npz
 
     if layout not in EXPORT_LAYOUTS:
         fail(f"--format must be one of {', '.join(EXPORT_LAYOUTS)}, got {layout!r}")
@@ -224,7 +301,18 @@ def export_motion(
         rate = float(d["fps"][0])
     human_console(as_json).print(
         f"wrote {path}: clip {clip!r}, {frames} frames at {rate:g} Hz, {len(lay.body_names)} bodies "
-        f"and {len(lay.joint_names)} joints in {layout}'s order", highlight=False)
+        f"and {len(lay.joint_names)} joints in {layout}'s order",
+        highlight=False,
+    )
     if as_json:
-        print_json({"output": str(path), "format": layout, "clip": clip, "frames": frames, "fps": rate,
-                    "body_names": list(lay.body_names), "joint_names": list(lay.joint_names)})
+        print_json(
+            {
+                "output": str(path),
+                "format": layout,
+                "clip": clip,
+                "frames": frames,
+                "fps": rate,
+                "body_names": list(lay.body_names),
+                "joint_names": list(lay.joint_names),
+            }
+        )

@@ -7,15 +7,29 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 
-from stubborn.cli.common import (
-    JSON_HELP, err_console, fail, human_console, is_tty, print_json, print_table, user_errors)
+from .common import (
+    JSON_HELP,
+    err_console,
+    fail,
+    human_console,
+    is_tty,
+    print_json,
+    print_table,
+    user_errors,
+)
 
 # Figures shown per clip (the full report goes to the library and to --report).
 _COLUMNS = {
@@ -32,23 +46,32 @@ _COLUMNS = {
 
 @user_errors
 def retarget(
-    paths: Optional[list[Path]] = typer.Argument(
-        None, help="BVH/npz files or folders (searched recursively); default: the bundled sample walk"
+    paths: list[Path] | None = typer.Argument(
+        None,
+        help="BVH/npz files or folders (searched recursively); default: the bundled sample walk",
     ),
     output: Path = typer.Option(..., "-o", "--output", help="Motion library to write (.h5)"),
     jobs: int = typer.Option(0, "--jobs", "-j", help="Worker processes (default: all cores)"),
     fps: float = typer.Option(50.0, "--fps", help="Library frame rate (Hz)"),
-    resume: bool = typer.Option(False, "--resume", help="Keep the clips already in the output and skip them"),
+    resume: bool = typer.Option(
+        False, "--resume", help="Keep the clips already in the output and skip them"
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output library"),
-    report: Optional[Path] = typer.Option(None, "--report", help="Write the per-clip report (JSON) to this file"),
+    report: Path | None = typer.Option(
+        None, "--report", help="Write the per-clip report (JSON) to this file"
+    ),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP + ": the per-clip report"),
     solver: str = typer.Option("mink", "--solver", help="IK backend: mink | placo"),
-    fmt: Optional[str] = typer.Option(None, "--format", help="Force the input format: bvh | amass"),
-    body_map: Optional[str] = typer.Option(None, "--body-map", help="Body map toml (default: by format)"),
-    body_model: Optional[Path] = typer.Option(None, "--body-model",
-                                              help="SMPL+H/SMPL-X model for AMASS shapes (needs the smplx extra)"),
-    self_collision: bool = typer.Option(True, "--self-collision/--no-self-collision",
-                                        help="Self-collision avoidance in the IK"),
+    fmt: str | None = typer.Option(None, "--format", help="Force the input format: bvh | amass"),
+    body_map: str | None = typer.Option(
+        None, "--body-map", help="Body map toml (default: by format)"
+    ),
+    body_model: Path | None = typer.Option(
+        None, "--body-model", help="SMPL+H/SMPL-X model for AMASS shapes (needs the smplx extra)"
+    ),
+    self_collision: bool = typer.Option(
+        True, "--self-collision/--no-self-collision", help="Self-collision avoidance in the IK"
+    ),
 ) -> None:
     """Retarget human motion to the Unitree G1 and write a motion library.
 
@@ -59,12 +82,13 @@ def retarget(
     """
     from dataclasses import replace
 
-    from stubborn.motionlib.library import LibraryWriter
-    from stubborn.motionlib.robot import data_path
-    from stubborn.retarget.batch import ClipJob
-    from stubborn.retarget.ik import IKParams
-    from stubborn.retarget.pipeline import SOLVERS, RetargetConfig
-    from stubborn.retarget.io import SOURCE_FORMATS as FORMATS, clip_name, find_motion_files
+    from ..motionlib.library import LibraryWriter
+    from ..motionlib.robot import data_path
+    from ..retarget.batch import ClipJob
+    from ..retarget.ik import IKParams
+    from ..retarget.io import SOURCE_FORMATS as FORMATS
+    from ..retarget.io import clip_name, find_motion_files
+    from ..retarget.pipeline import SOLVERS, RetargetConfig
 
     console = human_console(as_json)
 
@@ -90,32 +114,48 @@ def retarget(
     files = find_motion_files(list(paths), fmt)
     if not files:
         fail("no motion files (.bvh, .npz) found in " + ", ".join(map(str, paths)))
-    config = RetargetConfig(solver=solver, body_map=body_map, ik=replace(IKParams(), collision=self_collision))
+    config = RetargetConfig(
+        solver=solver, body_map=body_map, ik=replace(IKParams(), collision=self_collision)
+    )
     workers = jobs or os.cpu_count() or 1
 
     results = []
     t_start = time.perf_counter()
     try:
         # A KeyboardInterrupt leaving this block commits the clips written so far.
-        with LibraryWriter(output, fps=fps, append=resume and output.exists(), overwrite=overwrite) as writer:
+        with LibraryWriter(
+            output, fps=fps, append=resume and output.exists(), overwrite=overwrite
+        ) as writer:
             for note in writer.notes():
                 console.print(note, highlight=False, soft_wrap=True)
             all_jobs = [ClipJob(f, clip_name(f, root), fmt, body_model) for f, root in files]
             todo = [j for j in all_jobs if not writer.has_clip(j.name)]
             if len(todo) < len(all_jobs):
-                console.print(f"resume: {len(all_jobs) - len(todo)} clip(s) already in {output}, skipped")
+                console.print(
+                    f"resume: {len(all_jobs) - len(todo)} clip(s) already in {output}, skipped"
+                )
             names = [j.name for j in todo]
             dupes = sorted({n for n in names if names.count(n) > 1})
             if dupes:
                 fail(f"several files give the same clip name: {', '.join(dupes)}")
-            writer.record_run("retarget", {**dataclasses.asdict(config), "fps": fps, "workers": workers,
-                                           "sources": [str(p) for p in paths], "format": fmt,
-                                           "body_model": str(body_model) if body_model else None})
+            writer.record_run(
+                "retarget",
+                {
+                    **dataclasses.asdict(config),
+                    "fps": fps,
+                    "workers": workers,
+                    "sources": [str(p) for p in paths],
+                    "format": fmt,
+                    "body_model": str(body_model) if body_model else None,
+                },
+            )
             frames_done = _run(todo, config, fps, workers, writer, results, t_start, console)
     except KeyboardInterrupt:
         done = sum(r.status == "ok" for r in results)
-        err_console.print(f"interrupted: {done} clip(s) written to {output}, the library is valid; "
-                          "rerun with --resume to finish")
+        err_console.print(
+            f"interrupted: {done} clip(s) written to {output}, the library is valid; "
+            "rerun with --resume to finish"
+        )
         raise typer.Exit(130) from None
     elapsed = time.perf_counter() - t_start
     _print_summary(results, frames_done, elapsed, workers, output, console)
@@ -129,15 +169,24 @@ def retarget(
         raise typer.Exit(1)
 
 
-def _run(todo, config, fps: float, workers: int, writer, results: list, t_start: float, console) -> int:
+def _run(
+    todo, config, fps: float, workers: int, writer, results: list, t_start: float, console
+) -> int:
     """Retarget `todo`, append each good clip to `writer`, report the others; returns source frames."""
-    from stubborn.retarget.batch import retarget_jobs
+    from ..retarget.batch import retarget_jobs
 
     frames_done = 0
     progress = Progress(
-        TextColumn("[bold]retarget"), BarColumn(), MofNCompleteColumn(), TextColumn("clips"),
-        TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-        console=err_console, disable=not is_tty(),
+        TextColumn("[bold]retarget"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("clips"),
+        TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        console=err_console,
+        disable=not is_tty(),
     )
     with progress:
         task = progress.add_task("retarget", total=len(todo), rate="")
@@ -147,15 +196,21 @@ def _run(todo, config, fps: float, workers: int, writer, results: list, t_start:
             if res.status == "ok":
                 writer.add_frames(res.traj, res.frames)
             elif res.status == "failed":
-                err_console.print(f"[red]failed[/] {res.job.name}: {res.error}", highlight=False, soft_wrap=True)
+                err_console.print(
+                    f"[red]failed[/] {res.job.name}: {res.error}", highlight=False, soft_wrap=True
+                )
             else:
-                console.print(f"skipped {res.job.path}: {res.error}", highlight=False, soft_wrap=True)
+                console.print(
+                    f"skipped {res.job.path}: {res.error}", highlight=False, soft_wrap=True
+                )
             rate = frames_done / max(time.perf_counter() - t_start, 1e-9)
             progress.update(task, advance=1, rate=f"{rate:,.0f} frames/s")
     return frames_done
 
 
-def _print_summary(results, frames: int, elapsed: float, workers: int, output: Path, console) -> None:
+def _print_summary(
+    results, frames: int, elapsed: float, workers: int, output: Path, console
+) -> None:
     ok = [r for r in results if r.status == "ok"]
     if ok:
         table = Table(title="quality per clip", title_justify="left")
@@ -169,15 +224,22 @@ def _print_summary(results, frames: int, elapsed: float, workers: int, output: P
         print_table(table, console)
     failed = sum(r.status == "failed" for r in results)
     skipped = sum(r.status == "skipped" for r in results)
-    console.print(f"{len(ok)} clip(s) written to {output}, {failed} failed, {skipped} skipped; "
-                  f"{frames:,} source frames in {elapsed:.1f} s ({frames / max(elapsed, 1e-9):,.0f} frames/s, "
-                  f"{workers} worker(s))")
+    console.print(
+        f"{len(ok)} clip(s) written to {output}, {failed} failed, {skipped} skipped; "
+        f"{frames:,} source frames in {elapsed:.1f} s ({frames / max(elapsed, 1e-9):,.0f} frames/s, "
+        f"{workers} worker(s))"
+    )
 
 
 def _report(results, output: Path, elapsed: float, workers: int) -> dict:
     clips = []
     for r in results:
-        row = {"name": r.job.name, "file": str(r.job.path), "status": r.status, "source_frames": r.source_frames}
+        row = {
+            "name": r.job.name,
+            "file": str(r.job.path),
+            "status": r.status,
+            "source_frames": r.source_frames,
+        }
         if r.status == "ok":
             row["quality"] = r.traj.quality
             row["support_boxes"] = r.traj.support_boxes  # source frames
@@ -192,4 +254,10 @@ def _report(results, output: Path, elapsed: float, workers: int) -> dict:
         for key in ok[0]:
             values = np.array([q[key] for q in ok])
             summary[key] = {"mean": float(values.mean()), "max": float(values.max())}
-    return {"output": str(output), "elapsed_s": elapsed, "workers": workers, "summary": summary, "clips": clips}
+    return {
+        "output": str(output),
+        "elapsed_s": elapsed,
+        "workers": workers,
+        "summary": summary,
+        "clips": clips,
+    }

@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from stubborn.motionlib import quat as Q
-from stubborn.motionlib.library import LibraryError, MotionLibrary
-from stubborn.motionlib.robot import data_path, load_robot_config
-from stubborn.motionlib.trajectory import RobotTrajectory, resample
+from . import quat as Q
+from .library import LibraryError, MotionLibrary
+from .robot import data_path, load_robot_config
+from .trajectory import RobotTrajectory, resample
 
 FORMATS = ("unitree-csv", "gmr-pkl", "motion-npz")  # motion-npz: mjlab or BeyondMimic layout
 EXPORT_LAYOUTS = ("mjlab", "beyondmimic")
@@ -340,8 +340,8 @@ def export_motion(
     the layout's rate. A library at another rate is resampled through the writer's own pipeline so
     every field stays consistent. Written atomically.
     """
-    from stubborn.motionlib.robot import BatchedFK, build_mj_model
-    from stubborn.motionlib.trajectory import library_frames
+    from .robot import BatchedFK, build_mj_model
+    from .trajectory import library_frames
 
     if layout not in EXPORT_LAYOUTS:
         raise ValueError(

@@ -430,8 +430,14 @@ class LibraryWriter:
             ds.resize(start + n, axis=0)
             ds[start:] = frames[key]
         info = ClipInfo(
-            info.name, info.source_file, info.source_format, info.source_fps, start, n,
-            info.quality, info.support,
+            info.name,
+            info.source_file,
+            info.source_format,
+            info.source_fps,
+            start,
+            n,
+            info.quality,
+            info.support,
         )
         clips = self._h5["clips"]
         c = clips["name"].shape[0]
@@ -1214,8 +1220,9 @@ def _support_frames(src: h5py.File, c: ClipInfo) -> dict[str, np.ndarray]:
     return out
 
 
-def _write_support(h: h5py.File, frames: dict, start: int, n: int, boxes: list,
-                   keypoint_names) -> None:
+def _write_support(
+    h: h5py.File, frames: dict, start: int, n: int, boxes: list, keypoint_names
+) -> None:
     """Append a clip's flat_ground (all True if absent), source skeleton (NaN if absent) and
     support boxes."""
     flat = frames.get("flat_ground")
@@ -1226,8 +1233,9 @@ def _write_support(h: h5py.File, frames: dict, start: int, n: int, boxes: list,
     if kp is not None and "source_keypoints" not in h["frames"]:
         # the first clip with a skeleton fixes the names; earlier clips get NaN
         S = kp.shape[1]
-        ds = _create_dataset(h["frames"], "source_keypoints", (S, 3), np.float32,
-                             max(1, _CHUNK_VALUES // (3 * S)))
+        ds = _create_dataset(
+            h["frames"], "source_keypoints", (S, 3), np.float32, max(1, _CHUNK_VALUES // (3 * S))
+        )
         ds.attrs["names"] = json.dumps(list(keypoint_names))
         ds.resize(start, axis=0)
         ds[:] = np.nan
@@ -1247,8 +1255,9 @@ def _write_support(h: h5py.File, frames: dict, start: int, n: int, boxes: list,
     col[-1] = json.dumps(boxes)
 
 
-def _read_support(h: h5py.File, path: Path, n: int,
-                  clips: list[ClipInfo]) -> tuple[np.ndarray, list[str]]:
+def _read_support(
+    h: h5py.File, path: Path, n: int, clips: list[ClipInfo]
+) -> tuple[np.ndarray, list[str]]:
     """flat_ground (N,) bool (all True in a version-1 file) and the source keypoint names ([] if
     none); sets each clip's support boxes on `clips`."""
     if int(h.attrs["schema_version"]) < 2:
@@ -1258,8 +1267,9 @@ def _read_support(h: h5py.File, path: Path, n: int,
             raise LibraryError(path, f"missing dataset {key} (schema version 2)")
     flat = h["frames/flat_ground"][...].astype(bool)
     if flat.shape != (n,):
-        raise LibraryError(path, f"dataset frames/flat_ground has shape {flat.shape}, "
-                           f"expected {(n,)}")
+        raise LibraryError(
+            path, f"dataset frames/flat_ground has shape {flat.shape}, expected {(n,)}"
+        )
     support = h["clips/support"].asstr()[...]
     if len(support) != len(clips):
         raise LibraryError(path, "clips/support has a different length than the clip table")
@@ -1270,6 +1280,9 @@ def _read_support(h: h5py.File, path: Path, n: int,
         ds = h["frames/source_keypoints"]
         names = json.loads(ds.attrs["names"])
         if ds.shape != (n, len(names), 3):
-            raise LibraryError(path, f"dataset frames/source_keypoints has shape {ds.shape}, "
-                               f"expected {(n, len(names), 3)}")
+            raise LibraryError(
+                path,
+                f"dataset frames/source_keypoints has shape {ds.shape}, "
+                f"expected {(n, len(names), 3)}",
+            )
     return flat, names

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stubborn.motionlib.library import MotionLibrary
+from .library import MotionLibrary
 
 
 def plot_clip(lib: MotionLibrary, clip: str, out: str | os.PathLike) -> Path:
@@ -16,10 +16,17 @@ def plot_clip(lib: MotionLibrary, clip: str, out: str | os.PathLike) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    f = {k: np.asarray(v.cpu() if hasattr(v, "cpu") else v) for k, v in lib.clip_fields(clip).items()}
+    f = {
+        k: np.asarray(v.cpu() if hasattr(v, "cpu") else v) for k, v in lib.clip_fields(clip).items()
+    }
     t = np.arange(f["joint_pos"].shape[0]) / lib.fps
-    groups = {"left leg": slice(0, 6), "right leg": slice(6, 12), "waist": slice(12, 15),
-              "left arm": slice(15, 22), "right arm": slice(22, 29)}
+    groups = {
+        "left leg": slice(0, 6),
+        "right leg": slice(6, 12),
+        "waist": slice(12, 15),
+        "left arm": slice(15, 22),
+        "right arm": slice(22, 29),
+    }
     fig, axes = plt.subplots(3, 2, figsize=(14, 10))
     for ax, (title, sl) in zip(axes.flat, groups.items()):
         for j in range(sl.start, sl.stop):
@@ -33,7 +40,9 @@ def plot_clip(lib: MotionLibrary, clip: str, out: str | os.PathLike) -> Path:
     ax.plot(f["root_pos"][0, 0], f["root_pos"][0, 1], "go", label="start")
     ax.plot(f["root_pos"][-1, 0], f["root_pos"][-1, 1], "rs", label="end")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(f"root path (height {f['root_pos'][:, 2].min():.2f}-{f['root_pos'][:, 2].max():.2f} m)")
+    ax.set_title(
+        f"root path (height {f['root_pos'][:, 2].min():.2f}-{f['root_pos'][:, 2].max():.2f} m)"
+    )
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.legend(fontsize=8)

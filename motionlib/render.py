@@ -13,7 +13,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from stubborn.motionlib.robot import build_mj_spec
+from .robot import build_mj_spec
 
 
 def render_qpos(
@@ -35,7 +35,8 @@ def render_qpos(
     """Render a qpos trajectory (T, nq) played at `fps` to `out` (.mp4 or .gif) with a tracking camera.
 
     ghost_qpos (T, nq), if given, is drawn in the same scene as a translucent second robot (e.g. the
-    reference motion beside the simulated one). The camera follows `track_body` at 3 m, three-quarter view from the front left.
+    reference motion beside the simulated one). The camera follows `track_body` at 3 m,
+    three-quarter view from the front left.
     skeleton (T, S, 3) m world, if given, is drawn over the robot as a stick figure (the scaled
     source skeleton, keypoints named by skeleton_names: robot body names and "<side>_toe"; see
     `skeleton_bones`), and boxes (dicts lo, hi (2,) m, top m) as translucent boxes on the floor:
@@ -74,7 +75,9 @@ def render_qpos(
                 ghost.qpos[:] = ghost_qpos[t]
                 mujoco.mj_kinematics(model, ghost)
                 first = renderer.scene.ngeom
-                mujoco.mjv_addGeoms(model, ghost, vopt, pert, mujoco.mjtCatBit.mjCAT_DYNAMIC, renderer.scene)
+                mujoco.mjv_addGeoms(
+                    model, ghost, vopt, pert, mujoco.mjtCatBit.mjCAT_DYNAMIC, renderer.scene
+                )
                 for i in range(first, renderer.scene.ngeom):
                     renderer.scene.geoms[i].rgba[:] = ghost_rgba
             _add_boxes(renderer.scene, boxes)
@@ -88,8 +91,14 @@ def render_qpos(
         iio.imwrite(tmp, np.stack(frames_out), duration=1000.0 / (fps / step), loop=0)
     else:
         # imageio's FFMPEG plugin (imageio-ffmpeg ships its own ffmpeg binary)
-        iio.imwrite(tmp, np.stack(frames_out), fps=fps / step, plugin="FFMPEG", codec="libx264",
-                    macro_block_size=8)
+        iio.imwrite(
+            tmp,
+            np.stack(frames_out),
+            fps=fps / step,
+            plugin="FFMPEG",
+            codec="libx264",
+            macro_block_size=8,
+        )
     os.replace(tmp, out)
     return out
 
@@ -98,8 +107,9 @@ _BONE_RGBA = np.array([1.0, 0.35, 0.1, 0.9], dtype=np.float32)
 _BOX_RGBA = np.array([0.55, 0.45, 0.3, 0.6], dtype=np.float32)
 
 
-def skeleton_bones(model: mujoco.MjModel, names: list[str] | tuple[str, ...]
-                   ) -> list[tuple[int, int]]:
+def skeleton_bones(
+    model: mujoco.MjModel, names: list[str] | tuple[str, ...]
+) -> list[tuple[int, int]]:
     """Bones (i, j) between keypoints named by robot bodies: each keypoint joins its nearest
     ancestor body in the robot's tree that is also a keypoint; "<side>_toe" joins that side's
     ankle (the keypoint whose body name starts with "<side>_ankle")."""
@@ -140,23 +150,26 @@ def _new_geom(scene: mujoco.MjvScene):
     return geom
 
 
-def _add_stick_figure(scene: mujoco.MjvScene, points: np.ndarray,
-                      bones: list[tuple[int, int]]) -> None:
+def _add_stick_figure(
+    scene: mujoco.MjvScene, points: np.ndarray, bones: list[tuple[int, int]]
+) -> None:
     """Capsules between keypoints (S, 3) m and spheres at them, as scene user geoms."""
     eye = np.eye(3).flatten()
     for a, b in bones:
         geom = _new_geom(scene)
         if geom is None:
             return
-        mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), eye,
-                            _BONE_RGBA)
+        mujoco.mjv_initGeom(
+            geom, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), eye, _BONE_RGBA
+        )
         mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, 0.012, points[a], points[b])
     for p in points:
         geom = _new_geom(scene)
         if geom is None:
             return
-        mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_SPHERE, np.full(3, 0.022), p, eye,
-                            _BONE_RGBA)
+        mujoco.mjv_initGeom(
+            geom, mujoco.mjtGeom.mjGEOM_SPHERE, np.full(3, 0.022), p, eye, _BONE_RGBA
+        )
 
 
 def _add_boxes(scene: mujoco.MjvScene, boxes) -> None:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from stubborn.motionlib.library import ClipInfo, MotionLibrary
-from stubborn.motionlib.robot import build_mj_model, joint_qpos_indices
+from .library import ClipInfo, MotionLibrary
+from .robot import build_mj_model, joint_qpos_indices
 
 
 def joint_limits() -> np.ndarray:

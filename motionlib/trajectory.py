@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stubborn.motionlib import quat as Q
-from stubborn.motionlib.robot import BatchedFK
+from . import quat as Q
+from .robot import BatchedFK
 
 FRAME_FIELDS = (
     "root_pos",  # (N, 3) m, world
@@ -67,13 +67,19 @@ class RobotTrajectory:
         for key, shape in expect.items():
             arr = getattr(self, key)
             if arr.shape != shape:
-                raise ValueError(f"clip {self.name!r}: {key} has shape {arr.shape}, expected {shape}")
+                raise ValueError(
+                    f"clip {self.name!r}: {key} has shape {arr.shape}, expected {shape}"
+                )
             bad = ~np.isfinite(arr).all(axis=tuple(range(1, arr.ndim)))
             if bad.any():
-                raise ValueError(f"clip {self.name!r}, frame {int(np.argmax(bad))}: {key} is NaN or Inf")
+                raise ValueError(
+                    f"clip {self.name!r}, frame {int(np.argmax(bad))}: {key} is NaN or Inf"
+                )
         norms = np.linalg.norm(self.root_quat, axis=1)
         if (norms < 1e-6).any():
-            raise ValueError(f"clip {self.name!r}, frame {int(np.argmax(norms < 1e-6))}: root_quat is zero")
+            raise ValueError(
+                f"clip {self.name!r}, frame {int(np.argmax(norms < 1e-6))}: root_quat is zero"
+            )
 
 
 def resample(traj: RobotTrajectory, fps: float) -> RobotTrajectory:
@@ -102,9 +108,12 @@ def resample(traj: RobotTrajectory, fps: float) -> RobotTrajectory:
         source_format=traj.source_format,
         quality=dict(traj.quality),
         # a library frame is flat only if both source frames around it are
-        flat_ground=None if traj.flat_ground is None else traj.flat_ground[i0] & traj.flat_ground[i1],
+        flat_ground=None
+        if traj.flat_ground is None
+        else traj.flat_ground[i0] & traj.flat_ground[i1],
         support_boxes=[resample_box(b, traj.fps, fps) for b in traj.support_boxes],
-        source_keypoints=None if traj.source_keypoints is None
+        source_keypoints=None
+        if traj.source_keypoints is None
         else _lerp_points(traj.source_keypoints, i0, i1, a),
         source_keypoint_names=traj.source_keypoint_names,
     )

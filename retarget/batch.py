@@ -70,13 +70,24 @@ class _Worker:
             t2 = time.perf_counter()
             frames = library_frames(traj, self.library_fps, self.fk)
         except MotionFileError as exc:
-            return RetargetResult(job, "failed", error=str(exc), frame=exc.frame, source_frames=human.num_frames)
-        except Exception as exc:  # one clip's bug must not stop the others: report it with its cause
+            return RetargetResult(
+                job, "failed", error=str(exc), frame=exc.frame, source_frames=human.num_frames
+            )
+        except (
+            Exception
+        ) as exc:  # one clip's bug must not stop the others: report it with its cause
             where = traceback.extract_tb(exc.__traceback__)[-1]
-            return RetargetResult(job, "failed", error=f"{job.path}: {type(exc).__name__}: {exc} "
-                              f"({Path(where.filename).name}:{where.lineno})", source_frames=human.num_frames)
+            return RetargetResult(
+                job,
+                "failed",
+                error=f"{job.path}: {type(exc).__name__}: {exc} "
+                f"({Path(where.filename).name}:{where.lineno})",
+                source_frames=human.num_frames,
+            )
         times = {"read": t1 - t0, **times, "resample_fk": time.perf_counter() - t2}
-        return RetargetResult(job, "ok", traj=traj, frames=frames, times=times, source_frames=human.num_frames)
+        return RetargetResult(
+            job, "ok", traj=traj, frames=frames, times=times, source_frames=human.num_frames
+        )
 
 
 _worker: _Worker | None = None
@@ -92,7 +103,9 @@ def _run(job: ClipJob) -> RetargetResult:
     return _worker(job)
 
 
-def retarget_jobs(jobs: list[ClipJob], config: RetargetConfig, library_fps: float, workers: int = 1) -> Iterator[RetargetResult]:
+def retarget_jobs(
+    jobs: list[ClipJob], config: RetargetConfig, library_fps: float, workers: int = 1
+) -> Iterator[RetargetResult]:
     """Results of `jobs` in order; `workers` > 1 uses that many processes."""
     if workers <= 1 or len(jobs) <= 1:
         worker = _Worker(config, library_fps)

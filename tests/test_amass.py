@@ -89,8 +89,12 @@ def test_zero_pose_with_amass_upright_root_stands_upright_facing_minus_y():
 
 def test_root_orient_facing_x_gives_identity_joint_frames():
     # R_C^T is 120 deg about (1, 1, 1), the same as +90 deg about x followed by +90 deg about z.
-    np.testing.assert_allclose(ROOT_ORIENT_FACING_X, np.full(3, 2 * np.pi / 3 / np.sqrt(3)), atol=1e-12)
-    np.testing.assert_allclose(ROOT_ORIENT_FACING_X, _yawed(ROOT_ORIENT_Z_UP, np.pi / 2), atol=1e-12)
+    np.testing.assert_allclose(
+        ROOT_ORIENT_FACING_X, np.full(3, 2 * np.pi / 3 / np.sqrt(3)), atol=1e-12
+    )
+    np.testing.assert_allclose(
+        ROOT_ORIENT_FACING_X, _yawed(ROOT_ORIENT_Z_UP, np.pi / 2), atol=1e-12
+    )
     pos, q = _zero_pose(ROOT_ORIENT_FACING_X)
     _assert_same_rotations(q, np.tile([1.0, 0, 0, 0], (22, 1)))
     forward, left, up = _body_axes(pos)
@@ -120,7 +124,9 @@ def test_extra_root_yaw_turns_the_body_counterclockwise(base, facing_after, left
 def test_root_rotates_about_the_pelvis_joint():
     rng = np.random.default_rng(0)
     trans = rng.uniform(-2, 2, (50, 3))
-    pos, _ = smpl_forward_kinematics(trans, rng.uniform(-3, 3, (50, 3)), rng.uniform(-1, 1, (50, 63)))
+    pos, _ = smpl_forward_kinematics(
+        trans, rng.uniform(-3, 3, (50, 3)), rng.uniform(-1, 1, (50, 63))
+    )
     np.testing.assert_allclose(pos[:, 0], trans + PELVIS_REST_C, atol=1e-12)
 
 
@@ -129,7 +135,7 @@ def test_upright_pelvis_is_0_03_above_trans_and_feet_0_92_below_it():
     pos, _ = _zero_pose(ROOT_ORIENT_Z_UP)
     drop = pos[J["Pelvis"], 2] - pos[[J["L_Foot"], J["R_Foot"]], 2]
     np.testing.assert_allclose(pos[J["Pelvis"], 2], PELVIS_REST_C[2])
-    assert np.all((0.9 < drop) & (drop < 0.94))
+    assert np.all((drop > 0.9) & (drop < 0.94))
 
 
 # --- the reader -------------------------------------------------------------------------------------
@@ -158,7 +164,11 @@ def test_reader_properties_on_random_motions_of_both_layouts(motion):
         }
     for fmt, m in read.items():
         assert m.source_format == fmt and m.fps == fps and m.num_frames == len(trans)
-        assert m.joint_pos_w.shape == (len(trans), 22, 3) and m.joint_quat_w.shape == (len(trans), 22, 4)
+        assert m.joint_pos_w.shape == (len(trans), 22, 3) and m.joint_quat_w.shape == (
+            len(trans),
+            22,
+            4,
+        )
         np.testing.assert_allclose(np.linalg.norm(m.joint_quat_w, axis=-1), 1.0, atol=1e-12)
         np.testing.assert_allclose(m.joint_pos_w[:, 0], trans + PELVIS_REST_C, atol=1e-12)
         p, j = SMPL_PARENTS[1:], np.arange(1, 22)
@@ -167,8 +177,12 @@ def test_reader_properties_on_random_motions_of_both_layouts(motion):
         np.testing.assert_allclose(m.joint_pos_w[:, j], expected, atol=1e-9)
         # ... and is rotated from its parent by its own pose, seen in robot axes (R_C^T pose).
         relative = quat.mul(quat.conj(m.joint_quat_w[:, p]), m.joint_quat_w[:, j])
-        _assert_same_rotations(relative, quat.from_axis_angle(pose_body.reshape(-1, 21, 3) @ R_C), atol=1e-7)
-    np.testing.assert_allclose(read["amass-smplh"].joint_pos_w, read["amass-smplx"].joint_pos_w, atol=1e-12)
+        _assert_same_rotations(
+            relative, quat.from_axis_angle(pose_body.reshape(-1, 21, 3) @ R_C), atol=1e-7
+        )
+    np.testing.assert_allclose(
+        read["amass-smplh"].joint_pos_w, read["amass-smplx"].joint_pos_w, atol=1e-12
+    )
     _assert_same_rotations(read["amass-smplh"].joint_quat_w, read["amass-smplx"].joint_quat_w)
 
 
@@ -185,7 +199,9 @@ def test_motion_fields_name_and_skeleton(tmp_path):
     assert m.joint_names == SMPL_JOINT_NAMES and m.parents.tolist() == SMPL_PARENTS.tolist()
     assert m.meta["gender"] == "female"
     np.testing.assert_allclose(m.meta["betas"], np.arange(16) / 10)
-    np.testing.assert_allclose(m.rest_offsets[J["L_Knee"]], [-0.0045, 0.0343, -0.3752])  # SMPL mean shape
+    np.testing.assert_allclose(
+        m.rest_offsets[J["L_Knee"]], [-0.0045, 0.0343, -0.3752]
+    )  # SMPL mean shape
 
 
 def test_fps_from_both_spellings(tmp_path):
@@ -193,8 +209,12 @@ def test_fps_from_both_spellings(tmp_path):
     assert read_amass(write_smplh_npz(tmp_path / "h.npz", *walk, fps=120.0)).fps == 120.0
     assert read_amass(write_smplx_npz(tmp_path / "x.npz", *walk, fps=59.94)).fps == 59.94
     # The other layout's spelling is accepted too.
-    poses = np.concatenate([walk.root_orient, walk.pose_body, np.zeros((len(walk.trans), 90))], axis=1)
-    swapped = _write(tmp_path / "s.npz", poses=poses, trans=walk.trans, mocap_frame_rate=np.array(50.0))
+    poses = np.concatenate(
+        [walk.root_orient, walk.pose_body, np.zeros((len(walk.trans), 90))], axis=1
+    )
+    swapped = _write(
+        tmp_path / "s.npz", poses=poses, trans=walk.trans, mocap_frame_rate=np.array(50.0)
+    )
     assert read_amass(swapped).fps == 50.0
 
 
@@ -245,7 +265,10 @@ def _with_bad(key: str, frame: int, value: float, base: dict | None = None) -> d
 
 BAD_NPZ = {
     "missing trans": (_smplh(trans=None), "trans"),
-    "missing pose_body": ({"root_orient": np.zeros((4, 3)), "trans": np.zeros((4, 3))}, "pose_body"),
+    "missing pose_body": (
+        {"root_orient": np.zeros((4, 3)), "trans": np.zeros((4, 3))},
+        "pose_body",
+    ),
     "missing frame rate": (_smplh(mocap_framerate=None), "mocap_framerate"),
     "frame rate 0": (_smplh(mocap_framerate=np.array(0.0)), "mocap_framerate"),
     "frame rate nan": (_smplh(mocap_framerate=np.array(np.nan)), "mocap_framerate"),
@@ -253,7 +276,11 @@ BAD_NPZ = {
     "frame rate text": (_smplh(mocap_framerate=np.array("fast")), "mocap_framerate"),
     "pose width 72": (_smplh(poses=np.zeros((10, 72))), "width 72"),
     "pose_body width 60": (
-        {"root_orient": np.zeros((4, 3)), "pose_body": np.zeros((4, 60)), "trans": np.zeros((4, 3))},
+        {
+            "root_orient": np.zeros((4, 3)),
+            "pose_body": np.zeros((4, 60)),
+            "trans": np.zeros((4, 3)),
+        },
         "pose_body",
     ),
     "poses 1-d": (_smplh(poses=np.zeros(156)), "poses"),
@@ -264,8 +291,12 @@ BAD_NPZ = {
         "frame 2: NaN or Inf in trans",
     ),
     "nan pose_body": (
-        {"root_orient": np.zeros((4, 3)), "pose_body": np.full((4, 63), np.nan), "trans": np.zeros((4, 3)),
-         "mocap_frame_rate": np.array(30.0)},
+        {
+            "root_orient": np.zeros((4, 3)),
+            "pose_body": np.full((4, 63), np.nan),
+            "trans": np.zeros((4, 3)),
+            "mocap_frame_rate": np.array(30.0),
+        },
         "frame 0: NaN or Inf in pose_body",
     ),
     "zero frames": (_smplh(poses=np.zeros((0, 156)), trans=np.zeros((0, 3))), "no frames"),
@@ -294,10 +325,15 @@ def _truncated_zip(path: Path) -> None:
     path.write_bytes(path.read_bytes()[:200])
 
 
+def _write_npy(p):
+    with open(p, "wb") as f:  # np.save(path) would append ".npy" to the name
+        np.save(f, np.zeros(3))
+
+
 NOT_NPZ = {
     "text": lambda p: p.write_text("this is not an npz\n"),
     "empty": lambda p: p.write_bytes(b""),
-    "npy": lambda p: np.save(open(p, "wb"), np.zeros(3)),
+    "npy": _write_npy,
     "truncated zip": _truncated_zip,
     "zip of other files": lambda p: zipfile.ZipFile(p, "w").close(),
 }
@@ -318,7 +354,9 @@ def test_missing_file_raises_naming_it(tmp_path):
         read_amass(tmp_path / "missing.npz")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("smplx") is not None, reason="smplx here, but no body model")
+@pytest.mark.skipif(
+    importlib.util.find_spec("smplx") is not None, reason="smplx here, but no body model"
+)
 def test_body_model_path_needs_smplx(tmp_path):
     path = write_smplh_npz(tmp_path / "m.npz", *make_amass_walk(0.2, 30.0), fps=30.0)
     with pytest.raises(ImportError, match="smplx"):
@@ -338,7 +376,7 @@ def test_synthetic_walk_keeps_feet_on_the_ground_and_walks_forward(tmp_path, hea
     np.testing.assert_allclose(lower, FOOT_JOINT_HEIGHT, atol=1e-9)  # one foot down every frame
     assert feet[:, :, 2].max() > 0.1  # and the other one swings clear
     pelvis_z = m.joint_pos_w[:, J["Pelvis"], 2]
-    assert 0.85 < pelvis_z.min() and pelvis_z.max() < 1.0
+    assert pelvis_z.min() > 0.85 and pelvis_z.max() < 1.0
     direction = np.array([np.cos(heading), np.sin(heading)])
     travelled = (m.joint_pos_w[-1, 0, :2] - m.joint_pos_w[0, 0, :2]) @ direction
     assert 0.8 < travelled / seconds < 1.3
@@ -346,5 +384,7 @@ def test_synthetic_walk_keeps_feet_on_the_ground_and_walks_forward(tmp_path, hea
     np.testing.assert_allclose(forward[:2], direction, atol=0.1)
     # The foot on the ground does not slide (mean horizontal speed, m/s).
     down = feet[:, :, 2].argmin(axis=1)[:-1]
-    slide = np.linalg.norm(np.diff(feet[:, :, :2], axis=0)[np.arange(len(down)), down], axis=-1) * fps
+    slide = (
+        np.linalg.norm(np.diff(feet[:, :, :2], axis=0)[np.arange(len(down)), down], axis=-1) * fps
+    )
     assert slide.mean() < 0.05

@@ -6,10 +6,11 @@ import subprocess
 import sys
 
 import pytest
+from typer.testing import CliRunner
+
 from stubborn.cli.main import app
 from stubborn.trainer.backend import available_cores, resolve_backend
 from stubborn.trainer.config import TrainCfg
-from typer.testing import CliRunner
 
 
 def test_auto_is_cpu_off_cuda_and_names_are_checked(monkeypatch):
@@ -21,7 +22,7 @@ def test_auto_is_cpu_off_cuda_and_names_are_checked(monkeypatch):
     monkeypatch.setitem(sys.modules, "mujoco_warp", None)  # the CPU install
     with pytest.warns(UserWarning, match="gpu"):
         assert resolve_backend("auto", "cuda") == "cpu"
-    assert 1 <= available_cores()
+    assert available_cores() >= 1
 
 
 def test_config_and_cli_refuse_unknown_backends(tmp_path):
@@ -45,7 +46,9 @@ def test_the_package_imports_without_mujoco_warp():
         "except ImportError as exc:\n"
         "    print(exc)\n"
     )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=False
+    )
     assert result.returncode == 0, result.stderr
     assert result.stdout.startswith("imported")
     assert 'pip install -e ".[gpu]"' in result.stdout  # the backend says how to get MuJoCo Warp

@@ -16,11 +16,12 @@ from typer.testing import CliRunner
 
 pytest.importorskip("mujoco_warp", reason="MuJoCo Warp is the optional gpu extra")
 
+from test_env import write_library
+
 from stubborn.cli.main import app
 from stubborn.motionlib.robot import load_robot_config
 from stubborn.trainer.backend import MujocoCpuBackend, PhysicsParams
 from stubborn.trainer.backend_warp import MujocoWarpBackend
-from test_env import write_library
 
 ROBOT = load_robot_config()
 DEVICE = os.environ.get("STUBBORN_WARP_DEVICE", "cpu")
@@ -122,16 +123,21 @@ def test_randomized_params_match_mj_setconst_and_divergence_rolls_back(backends)
     cpu, warp = backends
     J, L = ROBOT.num_joints, len(cpu.link_names)
     g = torch.Generator().manual_seed(0)
-    u = lambda lo, hi, *s: lo + (hi - lo) * torch.rand(*s, generator=g)
-    draw = lambda n: PhysicsParams(
-        friction=u(0.6, 1.0, n),
-        kp_scale=u(0.8, 1.2, n, J),
-        kd_scale=u(0.8, 1.2, n, J),
-        armature_scale=u(0.8, 1.2, n, J),
-        link_mass_scale=u(0.8, 1.2, n, L),
-        base_mass_add=u(-5.0, 5.0, n),
-        base_com_add=u(-0.05, 0.05, n, 3),
-    )
+
+    def u(lo, hi, *s):
+        return lo + (hi - lo) * torch.rand(*s, generator=g)
+
+    def draw(n):
+        return PhysicsParams(
+            friction=u(0.6, 1.0, n),
+            kp_scale=u(0.8, 1.2, n, J),
+            kd_scale=u(0.8, 1.2, n, J),
+            armature_scale=u(0.8, 1.2, n, J),
+            link_mass_scale=u(0.8, 1.2, n, L),
+            base_mass_add=u(-5.0, 5.0, n),
+            base_com_add=u(-0.05, 0.05, n, 3),
+        )
+
     ids = torch.arange(N)
     try:
         # set_const runs eagerly, is captured, then replayed from its graph: all three must match.

@@ -113,15 +113,21 @@ def test_fk_hand_computed_chain():
     # Frame 1: b's channels are X then Z: R = Rx(90) Rz(90) maps b's x axis to +z (intrinsic order).
     np.testing.assert_allclose(pos[1], [[1, 2, 3], [11, 2, 3], [16, 2, 3]], atol=1e-12)
     np.testing.assert_allclose(Q.rotate(quat[1, 2], np.array([1.0, 0, 0])), [0, 0, 1], atol=1e-12)
-    np.testing.assert_allclose(Q.to_matrix(quat[0, 1]), _elementary("Z", 90) @ _elementary("Y", 90), atol=1e-12)
+    np.testing.assert_allclose(
+        Q.to_matrix(quat[0, 1]), _elementary("Z", 90) @ _elementary("Y", 90), atol=1e-12
+    )
 
 
 def test_root_offset_is_replaced_not_added():
     clip = parse_bvh_text(CHAIN)
     pos, _ = bvh_fk(clip)
-    np.testing.assert_allclose(pos[:, 0], clip.motion[:, :3])  # the OFFSET (100, 100, 100) is not added
+    np.testing.assert_allclose(
+        pos[:, 0], clip.motion[:, :3]
+    )  # the OFFSET (100, 100, 100) is not added
     walk = make_lafan1_walk(seconds=1.0)
-    np.testing.assert_allclose(bvh_fk(walk)[0][0, 0], walk.offsets[0], atol=1e-9)  # LAFAN1: OFFSET = frame 0
+    np.testing.assert_allclose(
+        bvh_fk(walk)[0][0, 0], walk.offsets[0], atol=1e-9
+    )  # LAFAN1: OFFSET = frame 0
 
 
 def test_end_site_and_channels_parsed():
@@ -154,7 +160,15 @@ def test_round_trip_file(tmp_path):
 def test_write_rejects_joints_out_of_depth_first_order(tmp_path):
     with pytest.raises(ValueError, match="depth-first"):
         # c's parent a is neither b (j-1) nor an ancestor of b: the text order would differ.
-        write_bvh(tmp_path / "x.bvh", list("rabc"), [-1, 0, 0, 1], np.zeros((4, 3)), [()] * 4, 0.1, np.zeros((1, 0)))
+        write_bvh(
+            tmp_path / "x.bvh",
+            list("rabc"),
+            [-1, 0, 0, 1],
+            np.zeros((4, 3)),
+            [()] * 4,
+            0.1,
+            np.zeros((1, 0)),
+        )
 
 
 @st.composite
@@ -175,7 +189,13 @@ def skeletons(draw):
         if draw(st.booleans()):
             channels.append(tuple(draw(st.permutations(ALL_CHANNELS))))
         else:
-            channels.append(tuple(draw(st.lists(st.sampled_from(ALL_CHANNELS), min_size=3, max_size=3, unique=True))))
+            channels.append(
+                tuple(
+                    draw(
+                        st.lists(st.sampled_from(ALL_CHANNELS), min_size=3, max_size=3, unique=True)
+                    )
+                )
+            )
     milli = st.integers(-360_000, 360_000)  # values with 3 decimals survive "%.6f" exactly
     offsets = np.array(draw(st.lists(milli, min_size=3 * J, max_size=3 * J))).reshape(J, 3) / 1000.0
     T = draw(st.integers(1, 4))
@@ -234,7 +254,11 @@ def test_to_human_motion_conversion():
     pos, _ = bvh_fk(clip)
     np.testing.assert_allclose(hm.joint_pos_w, pos @ Y_UP_TO_Z_UP.T / 100.0)
     assert hm.source_format == "lafan1-bvh" and hm.fps == 30.0 and hm.name == "walk"
-    assert hm.joint_pos_w.shape == (clip.num_frames, 22, 3) and hm.joint_quat_w.shape == (clip.num_frames, 22, 4)
+    assert hm.joint_pos_w.shape == (clip.num_frames, 22, 3) and hm.joint_quat_w.shape == (
+        clip.num_frames,
+        22,
+        4,
+    )
     head, toe = hm.index("Head"), hm.index("LeftToe")
     assert 1.55 < hm.joint_pos_w[0, head, 2] < 1.65  # Z is up, metres
     assert hm.joint_pos_w[:, toe, 2].min() == pytest.approx(TOE_HEIGHT / 100.0, abs=2e-3)
@@ -286,12 +310,37 @@ BAD_INPUTS = {
     "row too long": (_with(L, ROW0, L[ROW0] + " 7"), "13 numbers", 0, ROW0 + 1),
     "row too short": (_with(L, ROW0, L[ROW0][:-2]), "11 numbers", 0, ROW0 + 1),
     "nan": (_with(L, ROW0 + 1, L[ROW0 + 1].replace("90 90", "90 nan")), "non-finite", 1, ROW0 + 2),
-    "inf": (_with(L, ROW0, "1 2 3 inf 0 0 0 90 0 0 0 0"), "non-finite value inf in root Zrotation", 0, ROW0 + 1),
-    "not a number": (_with(L, ROW0 + 1, L[ROW0 + 1].replace("90 90", "90 abc")), "'abc' is not a number", 1, ROW0 + 2),
-    "zero frames": ("\n".join(L[: ROW0 - 2] + ["Frames: 0", "Frame Time: 0.033333"]), "zero frames", None, ROW0 - 1),
-    "unknown channel": (_with(L, 8, "CHANNELS 3 Zrotation Wrotation Xrotation"), "unknown channel 'Wrot", None, 9),
+    "inf": (
+        _with(L, ROW0, "1 2 3 inf 0 0 0 90 0 0 0 0"),
+        "non-finite value inf in root Zrotation",
+        0,
+        ROW0 + 1,
+    ),
+    "not a number": (
+        _with(L, ROW0 + 1, L[ROW0 + 1].replace("90 90", "90 abc")),
+        "'abc' is not a number",
+        1,
+        ROW0 + 2,
+    ),
+    "zero frames": (
+        "\n".join(L[: ROW0 - 2] + ["Frames: 0", "Frame Time: 0.033333"]),
+        "zero frames",
+        None,
+        ROW0 - 1,
+    ),
+    "unknown channel": (
+        _with(L, 8, "CHANNELS 3 Zrotation Wrotation Xrotation"),
+        "unknown channel 'Wrot",
+        None,
+        9,
+    ),
     "missing brace": (_with(L, L.index("MOTION") - 1, None), "unbalanced braces", None, None),
-    "extra brace": (_with(L, L.index("MOTION"), "}\nMOTION"), "unbalanced braces", None, L.index("MOTION") + 1),
+    "extra brace": (
+        _with(L, L.index("MOTION"), "}\nMOTION"),
+        "unbalanced braces",
+        None,
+        L.index("MOTION") + 1,
+    ),
     "bad frame time": (_with(L, ROW0 - 1, "Frame Time: 0"), "positive", None, ROW0),
 }
 
@@ -325,14 +374,19 @@ def test_crlf_and_tabs_parse_like_lf():
 def test_parse_lafan1_sized_clip():
     """About 15k frames x 69 floats (the longest LAFAN1 clips) parse whole; speed is in benchmarks/."""
     walk = make_lafan1_walk(seconds=4.0)
-    text = format_bvh(walk.joint_names, walk.parents, walk.offsets, walk.channels, walk.frame_time, walk.motion)
+    text = format_bvh(
+        walk.joint_names, walk.parents, walk.offsets, walk.channels, walk.frame_time, walk.motion
+    )
     header, rows = text.split("MOTION\n")
     data = rows.split("\n", 2)[2]  # drop the Frames: and Frame Time: lines
     repeats = 125  # 120 frames each: 15,000 frames
-    text = f"{header}MOTION\nFrames: {walk.num_frames * repeats}\nFrame Time: 0.033333\n" + data * repeats
+    text = (
+        f"{header}MOTION\nFrames: {walk.num_frames * repeats}\nFrame Time: 0.033333\n"
+        + data * repeats
+    )
     clip = parse_bvh_text(text)
     assert clip.motion.shape == (15_000, 69)
-    np.testing.assert_allclose(clip.motion[-walk.num_frames:], walk.motion, atol=1e-6)
+    np.testing.assert_allclose(clip.motion[-walk.num_frames :], walk.motion, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------------------
@@ -353,10 +407,23 @@ def _joint(walk: BvhClip, name: str) -> int:
 def test_walk_shape_and_skeleton(walk_fk):
     walk, _, _ = walk_fk
     assert walk.joint_names == list(LAFAN1_JOINT_NAMES) and walk.motion.shape == (120, 69)
-    assert walk.channels[0] == ("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation")
+    assert walk.channels[0] == (
+        "Xposition",
+        "Yposition",
+        "Zposition",
+        "Zrotation",
+        "Yrotation",
+        "Xrotation",
+    )
     assert all(c == ("Zrotation", "Yrotation", "Xrotation") for c in walk.channels[1:])
     # LAFAN1's bone lengths (docs/REFERENCES.md, LAFAN1).
-    expected = {"LeftLeg": 43.5, "LeftFoot": 42.37, "LeftToe": 17.3, "LeftForeArm": 33.0, "LeftHand": 25.2}
+    expected = {
+        "LeftLeg": 43.5,
+        "LeftFoot": 42.37,
+        "LeftToe": 17.3,
+        "LeftForeArm": 33.0,
+        "LeftHand": 25.2,
+    }
     lengths = {name: np.linalg.norm(walk.offsets[_joint(walk, name)]) for name in expected}
     assert lengths == pytest.approx(expected)
     assert all(np.all(o == 0) for o in walk.end_sites.values())
@@ -370,9 +437,13 @@ def test_walk_is_upright_with_head_at_1_6_m(walk_fk):
     assert 155.0 < y[0, head] < 165.0
     assert np.all(y[:, head] > y[:, neck]) and np.all(y[:, neck] > y[:, hips] + 50.0)
     trunk = pos[:, head] - pos[:, hips]
-    assert np.all(trunk[:, 1] / np.linalg.norm(trunk, axis=1) > 0.98)  # spine within ~11 deg of vertical
+    assert np.all(
+        trunk[:, 1] / np.linalg.norm(trunk, axis=1) > 0.98
+    )  # spine within ~11 deg of vertical
     for side in ("Left", "Right"):
-        assert np.all(y[:, _joint(walk, side + "Arm")] > y[:, _joint(walk, side + "Hand")] + 40.0)  # arms hang
+        assert np.all(
+            y[:, _joint(walk, side + "Arm")] > y[:, _joint(walk, side + "Hand")] + 40.0
+        )  # arms hang
 
 
 def test_walk_feet_on_the_floor_without_sliding(walk_fk):
@@ -412,7 +483,9 @@ def test_walk_other_seeds_are_valid(seed):
 def test_committed_sample_matches_the_generator():
     sample = parse_bvh(SAMPLE)
     walk = make_lafan1_walk(seconds=4.0, fps=30.0, seed=0)
-    np.testing.assert_allclose(sample.motion, walk.motion, atol=2e-6)  # 6 decimals, allowing last-digit drift
+    np.testing.assert_allclose(
+        sample.motion, walk.motion, atol=2e-6
+    )  # 6 decimals, allowing last-digit drift
     np.testing.assert_allclose(bvh_fk(sample)[0], bvh_fk(walk)[0], atol=1e-4)
 
 

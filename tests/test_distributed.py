@@ -7,9 +7,10 @@ import socket
 
 import torch
 import torch.multiprocessing as mp
-from stubborn.trainer.distributed import Rank, rank_device
 from test_env import write_library
 from test_train import tiny_cfg
+
+from stubborn.trainer.distributed import Rank, rank_device
 
 
 def _free_port() -> int:

@@ -24,8 +24,17 @@ def write_unitree_csv(path, tr):
 
 def write_gmr(path, tr):
     with open(path, "wb") as f:
-        pickle.dump({"fps": tr.fps, "root_pos": tr.root_pos, "root_rot": Q.wxyz_to_xyzw(tr.root_quat),
-                     "dof_pos": tr.joint_pos, "local_body_pos": None, "link_body_list": None}, f)
+        pickle.dump(
+            {
+                "fps": tr.fps,
+                "root_pos": tr.root_pos,
+                "root_rot": Q.wxyz_to_xyzw(tr.root_quat),
+                "dof_pos": tr.joint_pos,
+                "local_body_pos": None,
+                "link_body_list": None,
+            },
+            f,
+        )
 
 
 @pytest.fixture()
@@ -49,8 +58,16 @@ def test_read_formats_convert_quaternions(sources):
 def library(sources):
     d, _ = sources
     lib_path = d / "lib.h5"
-    r = runner.invoke(app, ["import-motion", str(d / "dance1_subject1.csv"), str(d / "walk_gmr.pkl"),
-                            "-o", str(lib_path)])
+    r = runner.invoke(
+        app,
+        [
+            "import-motion",
+            str(d / "dance1_subject1.csv"),
+            str(d / "walk_gmr.pkl"),
+            "-o",
+            str(lib_path),
+        ],
+    )
     assert r.exit_code == 0, r.output
     return lib_path
 
@@ -65,7 +82,9 @@ def test_import_two_formats(library):
 def test_export_in_the_consumers_order_and_back(library, tmp_path, layout):
     out = tmp_path / f"{layout}.npz"
     args = ["export-motion", str(library), "--clip", "walk_gmr", "-o", str(out), "--json"]
-    r = runner.invoke(app, args + ([] if layout == "mjlab" else ["--format", layout]))  # mjlab: default
+    r = runner.invoke(
+        app, args + ([] if layout == "mjlab" else ["--format", layout])
+    )  # mjlab: default
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["format"] == layout
     lay = motion_layouts()[layout]
@@ -80,8 +99,12 @@ def test_export_in_the_consumers_order_and_back(library, tmp_path, layout):
         for key in ("body_pos_w", "body_quat_w", "body_lin_vel_w", "body_ang_vel_w"):
             np.testing.assert_array_equal(bm[key][:, i], c[key][:, b])
     for i, name in enumerate(lay.joint_names):
-        np.testing.assert_array_equal(bm["joint_pos"][:, i], c["joint_pos"][:, lib.joint_names.index(name)])
-        np.testing.assert_array_equal(bm["joint_vel"][:, i], c["joint_vel"][:, lib.joint_names.index(name)])
+        np.testing.assert_array_equal(
+            bm["joint_pos"][:, i], c["joint_pos"][:, lib.joint_names.index(name)]
+        )
+        np.testing.assert_array_equal(
+            bm["joint_vel"][:, i], c["joint_vel"][:, lib.joint_names.index(name)]
+        )
 
     # Read back: with the names the file carries, and without them (as the consumers' own
     # converters write files), where the layout is detected; or named by a flag.
@@ -94,16 +117,31 @@ def test_export_in_the_consumers_order_and_back(library, tmp_path, layout):
         np.testing.assert_allclose(back.root_pos, c["root_pos"], atol=1e-6)
         np.testing.assert_allclose(back.root_quat, c["root_quat"], atol=1e-6)
     other = "beyondmimic" if layout == "mjlab" else "mjlab"
-    with pytest.raises(TrajectoryFileError, match="not the 'beyondmimic' layout|not the 'mjlab' layout"):
+    with pytest.raises(
+        TrajectoryFileError, match="not the 'beyondmimic' layout|not the 'mjlab' layout"
+    ):
         read_trajectory(out, layout=other)
-    r = runner.invoke(app, ["import-motion", str(unnamed), "-o", str(tmp_path / "back.h5"), "--json"])
+    r = runner.invoke(
+        app, ["import-motion", str(unnamed), "-o", str(tmp_path / "back.h5"), "--json"]
+    )
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["clips"][0]["source_format"] == f"npz ({layout} layout)"
 
 
 def test_export_resamples_to_the_requested_rate(library, tmp_path):
-    r = runner.invoke(app, ["export-motion", str(library), "--clip", "walk_gmr", "-o", str(tmp_path / "m.npz"),
-                            "--fps", "25"])
+    r = runner.invoke(
+        app,
+        [
+            "export-motion",
+            str(library),
+            "--clip",
+            "walk_gmr",
+            "-o",
+            str(tmp_path / "m.npz"),
+            "--fps",
+            "25",
+        ],
+    )
     assert r.exit_code == 0, r.output
     lib = MotionLibrary.open(library)
     with np.load(tmp_path / "m.npz") as f:
@@ -116,16 +154,38 @@ def test_unknown_layout_without_names_is_refused(tmp_path):
     quat = np.tile([1.0, 0, 0, 0], (T, 30, 1))
     bad = tmp_path / "bad.npz"
     rng = np.random.default_rng(0)
-    np.savez(bad, fps=np.array([50.0]), joint_pos=rng.normal(size=(T, 29)), joint_vel=np.zeros((T, 29)),
-             body_pos_w=rng.normal(size=(T, 30, 3)), body_quat_w=quat)
+    np.savez(
+        bad,
+        fps=np.array([50.0]),
+        joint_pos=rng.normal(size=(T, 29)),
+        joint_vel=np.zeros((T, 29)),
+        body_pos_w=rng.normal(size=(T, 30, 3)),
+        body_quat_w=quat,
+    )
     with pytest.raises(TrajectoryFileError, match="no known layout reproduces"):
         read_trajectory(bad)
-    np.savez(bad, fps=np.array([50.0]), joint_pos=np.zeros((T, 29)), body_pos_w=np.zeros((T, 12, 3)),
-             body_quat_w=np.tile([1.0, 0, 0, 0], (T, 12, 1)))
+    np.savez(
+        bad,
+        fps=np.array([50.0]),
+        joint_pos=np.zeros((T, 29)),
+        body_pos_w=np.zeros((T, 12, 3)),
+        body_quat_w=np.tile([1.0, 0, 0, 0], (T, 12, 1)),
+    )
     with pytest.raises(TrajectoryFileError, match="12 bodies and no body_names"):
         read_trajectory(bad)
-    r = runner.invoke(app, ["export-motion", str(bad), "--clip", "x", "-o", str(tmp_path / "o.npz"),
-                            "--format", "isaacgym"])
+    r = runner.invoke(
+        app,
+        [
+            "export-motion",
+            str(bad),
+            "--clip",
+            "x",
+            "-o",
+            str(tmp_path / "o.npz"),
+            "--format",
+            "isaacgym",
+        ],
+    )
     assert r.exit_code == 2 and "--format must be one of mjlab, beyondmimic" in r.output
 
 
@@ -198,17 +258,37 @@ def test_nan_gmr_is_refused_with_frame(tmp_path):
 def test_inspect_motion_table_json_plot_render(sources):
     d, _ = sources
     lib_path = d / "lib.h5"
-    assert runner.invoke(app, ["import-motion", str(d / "walk_gmr.pkl"), "-o", str(lib_path)]).exit_code == 0
+    assert (
+        runner.invoke(
+            app, ["import-motion", str(d / "walk_gmr.pkl"), "-o", str(lib_path)]
+        ).exit_code
+        == 0
+    )
     r = runner.invoke(app, ["inspect-motion", str(lib_path)])
     assert r.exit_code == 0 and "walk_gmr" in r.output and "1 clips" in r.output
     r = runner.invoke(app, ["inspect-motion", str(lib_path), "--json"])
     s = json.loads(r.output)
     assert s["num_clips"] == 1 and s["clips"][0]["frames"] > 90
-    assert s["runs"][0]["command"] == "import-motion" and s["runs"][0]["config"]["library_fps"] == 50.0
+    assert (
+        s["runs"][0]["command"] == "import-motion" and s["runs"][0]["config"]["library_fps"] == 50.0
+    )
     assert s["clips"][0]["root_travel_m"] == pytest.approx(1.0, abs=0.1)
     assert s["clips"][0]["max_joint_speed"] == pytest.approx(0.2 * 2 * np.pi, rel=0.05)
-    r = runner.invoke(app, ["inspect-motion", str(lib_path), "--clip", "walk_gmr", "--plot", str(d / "p.png"),
-                            "--render", str(d / "r.gif"), "--seconds", "0.5"])
+    r = runner.invoke(
+        app,
+        [
+            "inspect-motion",
+            str(lib_path),
+            "--clip",
+            "walk_gmr",
+            "--plot",
+            str(d / "p.png"),
+            "--render",
+            str(d / "r.gif"),
+            "--seconds",
+            "0.5",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert (d / "p.png").stat().st_size > 10_000 and (d / "r.gif").stat().st_size > 10_000
     import imageio.v3 as iio
@@ -228,6 +308,11 @@ def test_inspect_bad_library_exit_2(tmp_path, content):
 
 def test_inspect_unknown_clip(sources):
     d, _ = sources
-    assert runner.invoke(app, ["import-motion", str(d / "walk_gmr.pkl"), "-o", str(d / "l.h5")]).exit_code == 0
+    assert (
+        runner.invoke(
+            app, ["import-motion", str(d / "walk_gmr.pkl"), "-o", str(d / "l.h5")]
+        ).exit_code
+        == 0
+    )
     r = runner.invoke(app, ["inspect-motion", str(d / "l.h5"), "--clip", "nope"])
     assert r.exit_code == 2 and "no clip named 'nope'" in r.output

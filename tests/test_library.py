@@ -61,11 +61,15 @@ def test_library_frames_are_consistent(fk):
     fd = (f["body_pos_w"][2:] - f["body_pos_w"][:-2]) / (2 * dt)
     np.testing.assert_allclose(f["body_lin_vel_w"][1:-1], fd, atol=0.02)
     np.testing.assert_allclose(f["body_pos_w"][:, 0], f["root_pos"], atol=1e-6)
-    assert (np.sum(f["body_quat_w"][1:] * f["body_quat_w"][:-1], axis=-1) > 0).all()  # no sign flips
+    assert (
+        np.sum(f["body_quat_w"][1:] * f["body_quat_w"][:-1], axis=-1) > 0
+    ).all()  # no sign flips
 
 
 def test_write_open_gather_roundtrip(tmp_path):
-    path = write_lib(tmp_path / "lib.h5", walk_trajectory("a"), walk_trajectory("b", seconds=1.0, seed=1))
+    path = write_lib(
+        tmp_path / "lib.h5", walk_trajectory("a"), walk_trajectory("b", seconds=1.0, seed=1)
+    )
     lib = MotionLibrary.open(path)
     assert lib.schema_version == SCHEMA_VERSION and lib.fps == 50.0
     assert [c.name for c in lib.clips] == ["a", "b"]
@@ -78,12 +82,16 @@ def test_write_open_gather_roundtrip(tmp_path):
     assert clip.tolist() == [0, 1] and local.tolist() == [a.length - 1, 2]
     assert lib.frames_left[a.length - 1] == 0 and lib.frames_left[0] == a.length - 1
 
-    tl = MotionLibrary.open(path, device="cpu", bodies=["pelvis", "torso_link"], fields=["body_pos_w", "joint_pos"])
+    tl = MotionLibrary.open(
+        path, device="cpu", bodies=["pelvis", "torso_link"], fields=["body_pos_w", "joint_pos"]
+    )
     idx = torch.tensor([3, a.length + 1])
     gt = tl.gather(idx)
     assert set(gt) == {"body_pos_w", "joint_pos"} and gt["body_pos_w"].shape == (2, 2, 3)
     torso = lib.all_body_names.index("torso_link")
-    np.testing.assert_allclose(gt["body_pos_w"][:, 1].numpy(), lib.field("body_pos_w")[[3, a.length + 1], torso])
+    np.testing.assert_allclose(
+        gt["body_pos_w"][:, 1].numpy(), lib.field("body_pos_w")[[3, a.length + 1], torso]
+    )
     assert isinstance(tl.frames_left, torch.Tensor)
 
 
@@ -95,7 +103,10 @@ def test_append_resume_and_refusals(tmp_path):
     assert [c.name for c in MotionLibrary.open(path).clips] == ["a", "b"]
     with pytest.raises(LibraryError, match="already in the library"):
         write_lib(path, walk_trajectory("a"), append=True)
-    assert [c.name for c in MotionLibrary.open(path).clips] == ["a", "b"]  # failed append left it intact
+    assert [c.name for c in MotionLibrary.open(path).clips] == [
+        "a",
+        "b",
+    ]  # failed append left it intact
     with pytest.raises(LibraryError, match="cannot append clips at 30"):
         LibraryWriter(path, append=True, fps=30.0)
     write_lib(path, walk_trajectory("c"), overwrite=True)
@@ -115,15 +126,13 @@ def test_refuses_other_robot(tmp_path):
 
 def test_interrupt_commits_clips_done_and_crash_leaves_nothing(tmp_path):
     path = tmp_path / "lib.h5"
-    with pytest.raises(KeyboardInterrupt):
-        with LibraryWriter(path) as w:
-            w.add(walk_trajectory("a"))
-            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt), LibraryWriter(path) as w:
+        w.add(walk_trajectory("a"))
+        raise KeyboardInterrupt
     assert [c.name for c in MotionLibrary.open(path).clips] == ["a"]
-    with pytest.raises(RuntimeError):
-        with LibraryWriter(path, append=True) as w:
-            w.add(walk_trajectory("b"))
-            raise RuntimeError("worker died")
+    with pytest.raises(RuntimeError), LibraryWriter(path, append=True) as w:
+        w.add(walk_trajectory("b"))
+        raise RuntimeError("worker died")
     assert [c.name for c in MotionLibrary.open(path).clips] == ["a"]
     assert sorted(os.listdir(tmp_path)) == ["lib.h5"]
 
@@ -134,20 +143,25 @@ def test_bad_trajectories_are_refused_with_clip_and_frame(tmp_path):
     with LibraryWriter(tmp_path / "lib.h5") as w:
         with pytest.raises(LibraryError, match=r"clip 'nan'.*frame 7"):
             w.add(bad)
-        empty = RobotTrajectory("empty", 30.0, np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 29)))
+        empty = RobotTrajectory(
+            "empty", 30.0, np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 29))
+        )
         with pytest.raises(LibraryError, match="no frames"):
             w.add(empty)
         w.add(walk_trajectory("ok"))
     assert [c.name for c in MotionLibrary.open(tmp_path / "lib.h5").clips] == ["ok"]
 
 
-@pytest.mark.parametrize("damage, message", [
-    ("schema", "schema version 99"),
-    ("missing", "missing dataset frames/joint_vel"),
-    ("nan", r"clip 'b'.*NaN or Inf at frame 4"),
-    ("shape", "has shape"),
-    ("empty_clip", "clip is empty"),
-])
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        ("schema", "schema version 99"),
+        ("missing", "missing dataset frames/joint_vel"),
+        ("nan", r"clip 'b'.*NaN or Inf at frame 4"),
+        ("shape", "has shape"),
+        ("empty_clip", "clip is empty"),
+    ],
+)
 def test_damaged_libraries_are_refused(tmp_path, damage, message):
     path = write_lib(tmp_path / "lib.h5", walk_trajectory("a"), walk_trajectory("b"))
     with h5py.File(path, "r+") as h:

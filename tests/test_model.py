@@ -45,7 +45,11 @@ def test_model_structure(model):
         assert act.forcerange[1] == pytest.approx(cfg.effort_limit[i])
         assert model.dof_armature[model.joint(name).dofadr[0]] == pytest.approx(cfg.armature[i])
     assert 33.0 < sum(model.body_mass) < 33.7  # the URDF's total: 33.341 kg
-    for site in ("left_ankle_roll_link_site", "right_ankle_roll_link_site", "left_rubber_hand_site"):
+    for site in (
+        "left_ankle_roll_link_site",
+        "right_ankle_roll_link_site",
+        "left_rubber_hand_site",
+    ):
         assert model.site(site).id >= 0
 
 
@@ -70,7 +74,9 @@ def test_batched_fk_matches_mujoco_positions_and_velocities(model):
     q = random_qpos(model, 8, seed=1)
     qvel = np.random.default_rng(2).normal(size=(8, model.nv))
     ang_w = Q.rotate(q[:, 3:7], qvel[:, 3:6])  # MuJoCo's free-joint angular velocity is local
-    pos, quat, lin, ang = fk.with_velocities(q[:, :3], q[:, 3:7], q[:, 7:], qvel[:, :3], ang_w, qvel[:, 6:])
+    pos, quat, lin, ang = fk.with_velocities(
+        q[:, :3], q[:, 3:7], q[:, 7:], qvel[:, :3], ang_w, qvel[:, 6:]
+    )
     data = mujoco.MjData(model)
     v = np.zeros(6)
     for t in range(8):
@@ -86,14 +92,20 @@ def test_batched_fk_matches_mujoco_positions_and_velocities(model):
 
 def test_every_link_can_touch_the_floor_and_self_pairs_are_explicit(model):
     floor = model.geom("floor").id
-    robot_geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] > 0 and model.geom_conaffinity[g]]
+    robot_geoms = [
+        g for g in range(model.ngeom) if model.geom_bodyid[g] > 0 and model.geom_conaffinity[g]
+    ]
     bodies_with_collision = {model.geom_bodyid[g] for g in robot_geoms}
     for g in robot_geoms:  # robot geom vs floor passes the contype/conaffinity filter
         assert (model.geom_contype[g] & model.geom_conaffinity[floor]) or (
-            model.geom_contype[floor] & model.geom_conaffinity[g])
+            model.geom_contype[floor] & model.geom_conaffinity[g]
+        )
         assert model.geom_contype[g] == 0  # robot-robot contacts only through explicit pairs
     assert len(bodies_with_collision) >= 30
-    paired = {(model.geom_bodyid[a], model.geom_bodyid[b]) for a, b in zip(model.pair_geom1, model.pair_geom2)}
+    paired = {
+        (model.geom_bodyid[a], model.geom_bodyid[b])
+        for a, b in zip(model.pair_geom1, model.pair_geom2)
+    }
     knees = (model.body("left_knee_link").id, model.body("right_knee_link").id)
     assert knees in paired or knees[::-1] in paired
 

@@ -35,18 +35,28 @@ def _folder(tmp_path, bad: bool = True):
 def test_folder_with_a_failing_clip_then_resume(tmp_path):
     src = _folder(tmp_path)
     out, report = tmp_path / "lib.h5", tmp_path / "report.json"
-    result = runner.invoke(app, ["retarget", str(src), "-o", str(out), "--jobs", "1", "--report", str(report)])
+    result = runner.invoke(
+        app, ["retarget", str(src), "-o", str(out), "--jobs", "1", "--report", str(report)]
+    )
     assert result.exit_code == 1, result.output
     assert "broken_subject3" in result.output and "frame" in result.output
     lib = MotionLibrary.open(out)
     assert sorted(c.name for c in lib.clips) == ["walk1_subject1", "walk2_subject2"]
     assert lib.runs[-1]["command"] == "retarget" and lib.runs[-1]["config"]["solver"] == "mink"
     for clip in lib.clips:
-        assert clip.quality["joint_limit_violations"] == 0 and "foot_slide_mean_cm_s" in clip.quality
-        assert clip.source_format == "lafan1-bvh" and clip.length == 99  # 59 frame steps of 1/30 s at 50 Hz
+        assert (
+            clip.quality["joint_limit_violations"] == 0 and "foot_slide_mean_cm_s" in clip.quality
+        )
+        assert (
+            clip.source_format == "lafan1-bvh" and clip.length == 99
+        )  # 59 frame steps of 1/30 s at 50 Hz
     doc = json.loads(report.read_text())
     failed = [c for c in doc["clips"] if c["status"] == "failed"]
-    assert len(failed) == 1 and failed[0]["frame"] is not None and "broken_subject3.bvh" in failed[0]["error"]
+    assert (
+        len(failed) == 1
+        and failed[0]["frame"] is not None
+        and "broken_subject3.bvh" in failed[0]["error"]
+    )
     assert doc["summary"]["joint_limit_violations"]["max"] == 0
 
     # An existing library is refused without --resume/--overwrite (bad arguments: exit 2).
@@ -73,7 +83,9 @@ def test_quickstart_retargets_the_bundled_sample(tmp_path):
     assert any(line.split()[:2] == ["sample_walk", "120"] for line in result.stdout.splitlines())
     assert "┃" not in result.stdout
     # --json: stdout is one JSON document (the per-clip report), the rest goes to stderr.
-    result = runner.invoke(app, ["retarget", "-o", str(out), "--jobs", "1", "--overwrite", "--json"])
+    result = runner.invoke(
+        app, ["retarget", "-o", str(out), "--jobs", "1", "--overwrite", "--json"]
+    )
     assert result.exit_code == 0
     doc = json.loads(result.stdout)
     assert doc["clips"][0]["name"] == "sample_walk" and doc["clips"][0]["status"] == "ok"
@@ -81,7 +93,12 @@ def test_quickstart_retargets_the_bundled_sample(tmp_path):
 
 def test_bad_arguments_exit_2(tmp_path):
     out = str(tmp_path / "x.h5")
-    for args in (["--solver", "ik"], ["--format", "fbx"], ["--fps", "0"], ["--resume", "--overwrite"]):
+    for args in (
+        ["--solver", "ik"],
+        ["--format", "fbx"],
+        ["--fps", "0"],
+        ["--resume", "--overwrite"],
+    ):
         assert runner.invoke(app, ["retarget", "-o", out, *args]).exit_code == 2, args
     assert runner.invoke(app, ["retarget", str(tmp_path / "missing"), "-o", out]).exit_code == 2
     empty = tmp_path / "empty"
@@ -112,7 +129,9 @@ def test_mixed_amass_and_bvh_folder(tmp_path):
     src = tmp_path / "mixed"
     (src / "ACCAD" / "s1").mkdir(parents=True)
     walk = make_amass_walk(2.0, 60.0)
-    write_smplh_npz(src / "ACCAD" / "s1" / "walk_poses.npz", walk.trans, walk.root_orient, walk.pose_body, 60.0)
+    write_smplh_npz(
+        src / "ACCAD" / "s1" / "walk_poses.npz", walk.trans, walk.root_orient, walk.pose_body, 60.0
+    )
     write_shape_npz(src / "ACCAD" / "s1" / "shape.npz")
     write_clip(src / "walk1_subject1.bvh", make_lafan1_walk(2.0, 30.0, seed=1))
     out = tmp_path / "lib.h5"
@@ -121,6 +140,13 @@ def test_mixed_amass_and_bvh_folder(tmp_path):
     assert "skipped" in result.output and "shape.npz" in result.output
     lib = MotionLibrary.open(out, fields=())
     assert sorted((c.name, c.source_format) for c in lib.clips) == [
-        ("ACCAD/s1/walk_poses", "amass-smplh"), ("walk1_subject1", "lafan1-bvh")]
-    result = runner.invoke(app, ["retarget", str(src), "-o", str(tmp_path / "a.h5"), "--jobs", "1", "--format", "amass"])
-    assert result.exit_code == 0 and len(MotionLibrary.open(tmp_path / "a.h5", fields=()).clips) == 1
+        ("ACCAD/s1/walk_poses", "amass-smplh"),
+        ("walk1_subject1", "lafan1-bvh"),
+    ]
+    result = runner.invoke(
+        app,
+        ["retarget", str(src), "-o", str(tmp_path / "a.h5"), "--jobs", "1", "--format", "amass"],
+    )
+    assert (
+        result.exit_code == 0 and len(MotionLibrary.open(tmp_path / "a.h5", fields=()).clips) == 1
+    )

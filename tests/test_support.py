@@ -68,7 +68,7 @@ def test_box_is_detected_at_its_height(step):
     assert box.top == pytest.approx(BOX * targets.scales["leg"], rel=0.15)  # scaled to the robot
     t = np.arange(human.num_frames) / human.fps
     first, last = min(a for a, _ in box.segments), max(b for _, b in box.segments)
-    assert ON + RAMP <= t[first] and t[last - 1] <= OFF
+    assert t[first] >= ON + RAMP and t[last - 1] <= OFF
 
 
 def test_flat_ground_false_on_the_box_only(step):
@@ -222,11 +222,14 @@ def test_render_draws_stick_figure_and_boxes(library, tmp_path):
         out[name] = iio.imread(gif)
         assert out[name].shape[0] >= 3
     orange = lambda f: np.mean((f[..., 0] > 180) & (f[..., 1] < 140) & (f[..., 2] < 90))  # noqa: E731
-    brown = lambda f: np.mean(
-        (np.abs(f[..., 0].astype(int) - 140) < 40)
-        & (f[..., 2] < 110)  # noqa: E731
-        & (f[..., 0] > f[..., 2] + 30)
-    )
+
+    def brown(f):
+        return np.mean(
+            (np.abs(f[..., 0].astype(int) - 140) < 40)
+            & (f[..., 2] < 110)
+            & (f[..., 0] > f[..., 2] + 30)
+        )
+
     assert orange(out["skeleton"]) > orange(out["plain"]) + 1e-3  # the stick figure is drawn
     assert brown(out["skeleton"]) > brown(out["plain"]) + 1e-3  # and the box under the robot
     r = runner.invoke(app, ["inspect-motion", str(library), "--json"])

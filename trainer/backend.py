@@ -44,9 +44,7 @@ import numpy as np
 import torch
 from mujoco import rollout
 
-from stubborn.motionlib.robot import build_mj_model, build_mj_spec
-from stubborn.motionlib.robot import RobotConfig
-
+from ..motionlib.robot import RobotConfig, build_mj_model, build_mj_spec
 from .torch_math import quat_rotate_inverse
 
 
@@ -74,8 +72,14 @@ class PhysicsParams:
     """(E, 3) m added to the base body's centre of mass, in the base body frame."""
 
     @classmethod
-    def nominal(cls, num_envs: int, num_joints: int, num_links: int, friction: float = 1.0,
-                device: torch.device | str = "cpu") -> PhysicsParams:
+    def nominal(
+        cls,
+        num_envs: int,
+        num_joints: int,
+        num_links: int,
+        friction: float = 1.0,
+        device: torch.device | str = "cpu",
+    ) -> PhysicsParams:
         ones = lambda *s: torch.ones(*s, device=device)  # noqa: E731
         return cls(
             friction=torch.full((num_envs,), friction, device=device),
@@ -213,9 +217,14 @@ def add_contact_sensors(spec: mujoco.MjSpec, bodies: tuple[str, ...]) -> None:
     """One MuJoCo ``contact`` sensor per body: net floor contact force (3,) N, world frame."""
     for body in bodies:
         # data = force (bit 1 of "found force torque ..."), reduce = netforce (3), num = 1.
-        spec.add_sensor(type=mujoco.mjtSensor.mjSENS_CONTACT, objtype=mujoco.mjtObj.mjOBJ_BODY,
-                        objname=body, reftype=mujoco.mjtObj.mjOBJ_GEOM, refname="floor",
-                        intprm=[2, 3, 1])
+        spec.add_sensor(
+            type=mujoco.mjtSensor.mjSENS_CONTACT,
+            objtype=mujoco.mjtObj.mjOBJ_BODY,
+            objname=body,
+            reftype=mujoco.mjtObj.mjOBJ_GEOM,
+            refname="floor",
+            intprm=[2, 3, 1],
+        )
 
 
 _FRAME_SENSORS = (
@@ -266,7 +275,9 @@ class MujocoCpuBackend(PhysicsBackend):
         self.contact_body_names = tuple(contact_body_names or collision_bodies(probe))
         self.link_names = tuple(probe.body(i).name for i in range(1, probe.nbody))
         self._check_layout(probe)
-        self.joint_limits = torch.as_tensor(probe.jnt_range[1:], dtype=torch.float32, device=self.device)
+        self.joint_limits = torch.as_tensor(
+            probe.jnt_range[1:], dtype=torch.float32, device=self.device
+        )
 
         kin_spec = spec.copy()
         for body in self.body_names:
@@ -282,8 +293,13 @@ class MujocoCpuBackend(PhysicsBackend):
         self.kin_model.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
         off = mujoco.mjtDisableBit
         self.kin_model.opt.disableflags |= (
-            off.mjDSBL_CONSTRAINT | off.mjDSBL_CONTACT | off.mjDSBL_ACTUATION | off.mjDSBL_GRAVITY
-            | off.mjDSBL_SPRING | off.mjDSBL_DAMPER | off.mjDSBL_EULERDAMP
+            off.mjDSBL_CONSTRAINT
+            | off.mjDSBL_CONTACT
+            | off.mjDSBL_ACTUATION
+            | off.mjDSBL_GRAVITY
+            | off.mjDSBL_SPRING
+            | off.mjDSBL_DAMPER
+            | off.mjDSBL_EULERDAMP
         )
 
         self.models = [copy.copy(self.model) for _ in range(num_envs)]
@@ -326,7 +342,9 @@ class MujocoCpuBackend(PhysicsBackend):
         qadr = [model.joint(n).qposadr[0] for n in names]
         act = [model.actuator(i).trnid[0] for i in range(model.nu)]
         if qadr != list(range(7, 7 + len(names))) or act != [model.joint(n).id for n in names]:
-            raise ValueError("the MuJoCo model's joint/actuator order differs from the robot configuration")
+            raise ValueError(
+                "the MuJoCo model's joint/actuator order differs from the robot configuration"
+            )
 
     # -- reading ---------------------------------------------------------------------------------
     def _torch(self, array: np.ndarray) -> torch.Tensor:
@@ -382,8 +400,16 @@ class MujocoCpuBackend(PhysicsBackend):
         else:
             state = np.ascontiguousarray(self._state[env_ids])
             out, sens = np.empty((n, 1, self.nstate)), np.empty((n, 1, self.kin_model.nsensordata))
-        self._pool.rollout(self._kin_models[:n], self._kin_datas, state, None, skip_checks=True, nstep=1,
-                           state=out, sensordata=sens)
+        self._pool.rollout(
+            self._kin_models[:n],
+            self._kin_datas,
+            state,
+            None,
+            skip_checks=True,
+            nstep=1,
+            state=out,
+            sensordata=sens,
+        )
         # Sensors were added body-major: [pos 3, quat 4, lin vel 3, ang vel 3] per body.
         dims = [dim for _, dim in _FRAME_SENSORS]
         parts = self._torch(sens[:, 0]).view(n, len(self.body_names), sum(dims)).split(dims, dim=-1)
@@ -403,8 +429,16 @@ class MujocoCpuBackend(PhysicsBackend):
             self._out_sens = np.empty((N, S, self.model.nsensordata))
         self._ctrl[:] = joint_targets.detach().cpu().double().numpy()
         start = self._state
-        self._pool.rollout(self.models, self._datas, start, self._ctrl, skip_checks=True, nstep=S,
-                           state=self._out_state, sensordata=self._out_sens)
+        self._pool.rollout(
+            self.models,
+            self._datas,
+            start,
+            self._ctrl,
+            skip_checks=True,
+            nstep=S,
+            state=self._out_state,
+            sensordata=self._out_sens,
+        )
         end = self._out_state[:, -1]
         # A rollout stops an env at its first MuJoCo warning (e.g. bad qacc) and repeats that state,
         # so its clock falls behind: that, NaN/Inf, or huge velocities mark diverged physics.
@@ -440,12 +474,14 @@ class MujocoCpuBackend(PhysicsBackend):
         # MuJoCo's free joint keeps the angular velocity in the root body frame.
         ang_b = quat_rotate_inverse(root_quat, ang_vel_w.detach().cpu().double())
         v = self._qvel_cols.start
-        self._state[ids, v:v + 3] += lin_vel_w.detach().cpu().double().numpy()
-        self._state[ids, v + 3:v + 6] += ang_b.numpy()
+        self._state[ids, v : v + 3] += lin_vel_w.detach().cpu().double().numpy()
+        self._state[ids, v + 3 : v + 6] += ang_b.numpy()
         self._sync_state(ids)
 
     def set_params(self, env_ids: torch.Tensor, params: PhysicsParams) -> None:
-        p = {f.name: getattr(params, f.name).detach().cpu().double().numpy() for f in fields(params)}
+        p = {
+            f.name: getattr(params, f.name).detach().cpu().double().numpy() for f in fields(params)
+        }
         nom = self._nominal
         for row, i in enumerate(env_ids.cpu().tolist()):
             m = self.models[i]
@@ -491,28 +527,57 @@ def resolve_backend(name: str, device: torch.device | str) -> str:
     try:
         import mujoco_warp  # noqa: F401
     except ImportError:
-        warnings.warn("CUDA device but no MuJoCo Warp: physics runs on the CPU "
-                      "(pip install -e \".[gpu]\" for the GPU backend)", stacklevel=2)
+        warnings.warn(
+            "CUDA device but no MuJoCo Warp: physics runs on the CPU "
+            '(pip install -e ".[gpu]" for the GPU backend)',
+            stacklevel=2,
+        )
         return "cpu"
     return "warp"
 
 
-def make_backend(name: str, robot: RobotConfig, num_envs: int, body_names: tuple[str, ...],
-                 device: torch.device | str, base_body: str = "torso_link",
-                 max_qvel: float = 1000.0, nthread: int = 0, nconmax: int = 48,
-                 njmax: int = 320) -> PhysicsBackend:
+def make_backend(
+    name: str,
+    robot: RobotConfig,
+    num_envs: int,
+    body_names: tuple[str, ...],
+    device: torch.device | str,
+    base_body: str = "torso_link",
+    max_qvel: float = 1000.0,
+    nthread: int = 0,
+    nconmax: int = 48,
+    njmax: int = 320,
+) -> PhysicsBackend:
     """The physics backend ``name`` (see :func:`resolve_backend`) for ``num_envs`` envs.
 
     ``nthread`` only applies to the CPU backend, ``nconmax`` / ``njmax`` only to MuJoCo Warp."""
     if resolve_backend(name, device) == "cpu":
-        return MujocoCpuBackend(robot, num_envs, body_names, base_body=base_body, nthread=nthread,
-                                max_qvel=max_qvel, device=device)
+        return MujocoCpuBackend(
+            robot,
+            num_envs,
+            body_names,
+            base_body=base_body,
+            nthread=nthread,
+            max_qvel=max_qvel,
+            device=device,
+        )
     from .backend_warp import MujocoWarpBackend
 
-    return MujocoWarpBackend(robot, num_envs, body_names, base_body=base_body, max_qvel=max_qvel,
-                             device=device, nconmax=nconmax, njmax=njmax)
-def drop_and_settle(backend: PhysicsBackend, qpos: torch.Tensor, clearance: float, steps: int,
-                    substeps: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return MujocoWarpBackend(
+        robot,
+        num_envs,
+        body_names,
+        base_body=base_body,
+        max_qvel=max_qvel,
+        device=device,
+        nconmax=nconmax,
+        njmax=njmax,
+    )
+
+
+def drop_and_settle(
+    backend: PhysicsBackend, qpos: torch.Tensor, clearance: float, steps: int, substeps: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Drop every env's robot from ``qpos`` (N, 7 + J) and let it come to rest: the fallen states
     a recovery test starts from, batched, through the interface only (any backend can do it).
 

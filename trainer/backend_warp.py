@@ -48,8 +48,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
         "(mujoco-warp, warp-lang), or train with --backend cpu"
     ) from exc
 
-from stubborn.motionlib.robot import RobotConfig
-
+from ..motionlib.robot import RobotConfig
 from .backend import (
     PhysicsBackend,
     PhysicsParams,
@@ -152,7 +151,7 @@ class MujocoWarpBackend(PhysicsBackend):
         self._base = mjm.body(base_body).id
 
         with wp.ScopedDevice(self.wp_device):
-            self.model = mjw.put_model(mjm, batch_sizes={f: N for f in _BATCHED_FIELDS})
+            self.model = mjw.put_model(mjm, batch_sizes=dict.fromkeys(_BATCHED_FIELDS, N))
             self.data = mjw.make_data(mjm, nworld=N, nconmax=nconmax, njmax=njmax)
         self._stream = self.wp_device.stream if self.wp_device.is_cuda else None
         self._use_graph = graph
@@ -218,8 +217,11 @@ class MujocoWarpBackend(PhysicsBackend):
                 with wp.ScopedCapture(device=self.wp_device, stream=self._stream) as capture:
                     fn(*args)
             except RuntimeError as exc:  # e.g. a device without graph-capturable allocation
-                warnings.warn(f"MuJoCo Warp backend: {name} cannot be captured in a graph ({exc}); "
-                              "launching its kernels one by one", stacklevel=2)
+                warnings.warn(
+                    f"MuJoCo Warp backend: {name} cannot be captured in a graph ({exc}); "
+                    "launching its kernels one by one",
+                    stacklevel=2,
+                )
                 self._graphs[name] = None
                 fn(*args)
                 return

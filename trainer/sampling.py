@@ -70,9 +70,11 @@ def valid_starts(frames_left: torch.Tensor, flat_ground, cfg: AdaptiveSamplingCf
     if cfg.flat_ground_only:
         flat = torch.as_tensor(flat_ground, dtype=torch.bool, device=valid.device)
         if not bool((valid & flat).any()):
-            raise ValueError("no frame of the motion library is on flat ground "
-                             "(frames/flat_ground), so no episode can start; pass "
-                             "--set env.sampling.flat_ground_only=false to start anywhere")
+            raise ValueError(
+                "no frame of the motion library is on flat ground "
+                "(frames/flat_ground), so no episode can start; pass "
+                "--set env.sampling.flat_ground_only=false to start anywhere"
+            )
         valid = valid & flat
     return valid
 
@@ -172,7 +174,10 @@ class AdaptiveSampler:
         if self._cdf is None:
             # float64: a float32 running sum over ~1M frames loses the small weights' resolution.
             self._cdf = torch.cumsum(self._unnormalized(), 0, dtype=torch.float64)
-        u = torch.rand(n, generator=generator, device=self.device, dtype=torch.float64) * self._cdf[-1]
+        u = (
+            torch.rand(n, generator=generator, device=self.device, dtype=torch.float64)
+            * self._cdf[-1]
+        )
         # right=True: a frame with p_t = 0 has an empty interval and is never chosen.
         return torch.searchsorted(self._cdf, u, right=True).clamp_max(self.num_frames - 1)
 
@@ -203,7 +208,9 @@ class AdaptiveSampler:
         reached_tmax = reached_tmax.to(self.device, torch.bool)
         bad = (length < 1) | (length > cfg.t_max) | (t0 < 0) | (t0 + length > self.num_frames)
         if bool(bad.any()):
-            raise ValueError("episodes must satisfy 1 <= T <= t_max and 0 <= t0, t0 + T <= num_frames")
+            raise ValueError(
+                "episodes must satisfy 1 <= T <= t_max and 0 <= t0, t0 + T <= num_frames"
+            )
 
         # Offsets k = t - t0 of every covered frame, (E, K) with K the longest episode.
         k = torch.arange(int(length.max()), device=self.device).unsqueeze(0)
@@ -220,7 +227,9 @@ class AdaptiveSampler:
         )
         # paper Eq. (5): the case is chosen per episode.
         failed = (mean_err >= cfg.theta_success).unsqueeze(1)
-        delta = torch.where(failed, cfg.dw_inc, torch.where(reached_tmax.unsqueeze(1), phi_att, phi_dist))
+        delta = torch.where(
+            failed, cfg.dw_inc, torch.where(reached_tmax.unsqueeze(1), phi_att, phi_dist)
+        )
         delta = delta * inside
 
         # Overlapping episodes: increments summed, then clipped once (module docstring). Entries
@@ -229,8 +238,9 @@ class AdaptiveSampler:
         if self.reduce is not None:
             if self._pending is None:
                 self._pending = torch.zeros_like(self.weights)
-            self._pending.index_add_(0, frames.reshape(-1),
-                                     delta.reshape(-1).to(self.weights.dtype))
+            self._pending.index_add_(
+                0, frames.reshape(-1), delta.reshape(-1).to(self.weights.dtype)
+            )
             return
         self.weights.index_add_(0, frames.reshape(-1), delta.reshape(-1).to(self.weights.dtype))
         # Algorithm 1: w_t <- max(min(w_t + dw_t, w_max), w_min).

@@ -103,14 +103,23 @@ def robot_geometry(cfg: RobotConfig | None = None) -> RobotGeometry:
     pairs = []
     for a, b in cfg.self_pairs:
         pairs.append((collision_geoms(model, a), collision_geoms(model, b)))
-    floor = next(model.geom(g).name for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE)
-    return RobotGeometry(cfg, model, qpos, joint_qpos, joint_range, body_pos, body_rot, soles, floor, tuple(pairs))
+    floor = next(
+        model.geom(g).name
+        for g in range(model.ngeom)
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE
+    )
+    return RobotGeometry(
+        cfg, model, qpos, joint_qpos, joint_range, body_pos, body_rot, soles, floor, tuple(pairs)
+    )
 
 
 def _sole(model: mujoco.MjModel, body: str) -> Sole:
     bid = model.body(body).id
-    spheres = [g for g in range(model.ngeom)
-               if model.geom_bodyid[g] == bid and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE]
+    spheres = [
+        g
+        for g in range(model.ngeom)
+        if model.geom_bodyid[g] == bid and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE
+    ]
     if not spheres:
         raise ValueError(f"foot body {body} has no contact spheres in the model")
     centres = model.geom_pos[spheres].copy()

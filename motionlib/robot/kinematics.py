@@ -51,7 +51,9 @@ class BatchedFK:
         B = len(self.body_names)
         self.parent = model.body_parentid[1:].copy() - 1  # -1 = world
         if self.parent[0] != -1 or np.any(self.parent[1:] >= np.arange(1, B)):
-            raise ValueError("the first body must be the free-floating root and parents precede children")
+            raise ValueError(
+                "the first body must be the free-floating root and parents precede children"
+            )
         offset_pos = model.body_pos[1:]  # (B, 3) m in the parent frame
         offset_quat = model.body_quat[1:]  # (B, 4) wxyz
         jnt_index = {n: i for i, n in enumerate(cfg.joint_names)}
@@ -64,15 +66,21 @@ class BatchedFK:
             if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
                 continue
             if model.body_jntnum[b] != 1 or model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
-                raise ValueError(f"body {model.body(b).name}: only one hinge joint per body is supported")
+                raise ValueError(
+                    f"body {model.body(b).name}: only one hinge joint per body is supported"
+                )
             if np.any(model.jnt_pos[j] != 0):
-                raise ValueError(f"joint {model.joint(j).name}: joint offset from body frame unsupported")
+                raise ValueError(
+                    f"joint {model.joint(j).name}: joint offset from body frame unsupported"
+                )
             self.joint_col[b - 1] = jnt_index[model.joint(j).name]
             axis[b - 1] = model.jnt_axis[j]
         self.axis = axis
         self.offset_pos = offset_pos.copy()
         self.m_offset = np.stack([_left_matrix(q) for q in offset_quat])  # (B, 4, 4)
-        self.m_axis = np.stack([_left_matrix(np.concatenate([[0.0], a])) for a in axis])  # (B, 4, 4)
+        self.m_axis = np.stack(
+            [_left_matrix(np.concatenate([[0.0], a])) for a in axis]
+        )  # (B, 4, 4)
         self.s_offset = np.stack([_rotation_form(v) for v in offset_pos])  # (B, 4, 12)
         self.s_axis = np.stack([_rotation_form(a) for a in axis])  # (B, 4, 12)
 
@@ -102,7 +110,9 @@ class BatchedFK:
         m/s (of each body frame's origin) and body_ang_vel_w (T, B, 3) rad/s, world frame."""
         return self._run(root_pos, root_quat, joint_pos, root_lin_vel, root_ang_vel, joint_vel)
 
-    def _run(self, root_pos, root_quat, joint_pos, root_lin_vel=None, root_ang_vel=None, joint_vel=None):
+    def _run(
+        self, root_pos, root_quat, joint_pos, root_lin_vel=None, root_ang_vel=None, joint_vel=None
+    ):
         T = root_pos.shape[0]
         B = len(self.body_names)
         vel = root_lin_vel is not None

@@ -73,15 +73,28 @@ def build_mj_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
     root.add_freejoint(name="root")
     root.pos = [0.0, 0.0, cfg.default_root_height]
 
-    spec.worldbody.add_light(pos=[0, 0, 4], dir=[0, 0, -1], diffuse=[0.6, 0.6, 0.6], castshadow=False)
+    spec.worldbody.add_light(
+        pos=[0, 0, 4], dir=[0, 0, -1], diffuse=[0.6, 0.6, 0.6], castshadow=False
+    )
     spec.add_texture(
-        name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
-        rgb1=[0.25, 0.3, 0.35], rgb2=[0.35, 0.4, 0.45], width=256, height=256,
+        name="grid",
+        type=mujoco.mjtTexture.mjTEXTURE_2D,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+        rgb1=[0.25, 0.3, 0.35],
+        rgb2=[0.35, 0.4, 0.45],
+        width=256,
+        height=256,
     )
     spec.add_material(name="grid", textures=["", "grid"], texrepeat=[4, 4], reflectance=0.0)
     spec.worldbody.add_geom(
-        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.05], material="grid",
-        contype=1, conaffinity=1, condim=3, friction=[1.0, 0.005, 0.0001],
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[0, 0, 0.05],
+        material="grid",
+        contype=1,
+        conaffinity=1,
+        condim=3,
+        friction=[1.0, 0.005, 0.0001],
     )
 
     collision = {}  # body name -> its collision geoms' names
@@ -106,7 +119,9 @@ def build_mj_spec(cfg: RobotConfig | None = None) -> mujoco.MjSpec:
     for a, b in cfg.self_pairs:
         for body in (a, b):
             if not collision.get(body):
-                raise ValueError(f"data/g1.toml collision.self_pairs: body {body!r} has no collision geometry")
+                raise ValueError(
+                    f"data/g1.toml collision.self_pairs: body {body!r} has no collision geometry"
+                )
         for ga in collision[a]:
             for gb in collision[b]:
                 spec.add_pair(geomname1=ga, geomname2=gb, condim=3)
@@ -174,7 +189,9 @@ def collision_geoms(model: mujoco.MjModel, body: str) -> tuple[str, ...]:
     """Names of `body`'s collision geoms in a model from :func:`build_mj_model`."""
     bid = model.body(body).id
     return tuple(
-        model.geom(g).name for g in range(model.ngeom) if model.geom_bodyid[g] == bid and model.geom_conaffinity[g]
+        model.geom(g).name
+        for g in range(model.ngeom)
+        if model.geom_bodyid[g] == bid and model.geom_conaffinity[g]
     )
 
 

@@ -64,4 +64,6 @@ class BodyPosesTask(mink.Task):
         return self._jac.reshape(self.k, -1)
 
     def compute_qp_residual(self, configuration: mink.Configuration):
-        return self._weighted_residual(self.compute_error(configuration), self.compute_jacobian(configuration))
+        return self._weighted_residual(
+            self.compute_error(configuration), self.compute_jacobian(configuration)
+        )

@@ -37,10 +37,12 @@ def _import_placo():
 class PlacoIK:
     """The placo `IKSolver` (module docstring)."""
 
-    def __init__(self, robot: RobotGeometry, body_names: tuple[str, ...], params: IKParams = IKParams()):
+    def __init__(
+        self, robot: RobotGeometry, body_names: tuple[str, ...], params: IKParams | None = None
+    ):
         placo = _import_placo()
         self.robot = robot
-        self.params = params
+        self.params = params if params is not None else IKParams()
         cfg = robot.cfg
         self.wrapper = placo.RobotWrapper(str(cfg.urdf_path), placo.Flags.ignore_collisions)
         names = list(self.wrapper.joint_names())
@@ -112,7 +114,9 @@ class PlacoIK:
                 guess = out[t - 1].copy()
                 if t >= 2:
                     guess[:3] = 2 * out[t - 1, :3] - out[t - 2, :3]
-                    guess[3:7] = Q.normalize(Q.mul(Q.mul(out[t - 1, 3:7], Q.conj(out[t - 2, 3:7])), out[t - 1, 3:7]))
+                    guess[3:7] = Q.normalize(
+                        Q.mul(Q.mul(out[t - 1, 3:7], Q.conj(out[t - 2, 3:7])), out[t - 1, 3:7])
+                    )
                 self._set_q(guess)
                 self._set_targets(targets, t)
                 iterations += self._iterate(p.max_iters, p.tol)

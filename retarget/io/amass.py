@@ -143,8 +143,14 @@ def smpl_forward_kinematics(
         joint_quat_w: (T, 22, 4) wxyz, world orientation of each joint with robot-like axes (R_j R_C).
     """
     num_frames = trans.shape[0]
-    rotvecs = np.concatenate([root_orient[:, None, :], pose_body.reshape(num_frames, 21, 3)], axis=1)
-    local = Rotation.from_rotvec(rotvecs.reshape(-1, 3)).as_matrix().reshape(num_frames, NUM_JOINTS, 3, 3)
+    rotvecs = np.concatenate(
+        [root_orient[:, None, :], pose_body.reshape(num_frames, 21, 3)], axis=1
+    )
+    local = (
+        Rotation.from_rotvec(rotvecs.reshape(-1, 3))
+        .as_matrix()
+        .reshape(num_frames, NUM_JOINTS, 3, 3)
+    )
     rot = np.empty_like(local)
     pos = np.empty((num_frames, NUM_JOINTS, 3))
     rot[:, 0] = local[:, 0]
@@ -187,15 +193,23 @@ def read_amass(
         keys = set(npz.files)
         if not keys & _MOTION_KEYS:
             listed = ", ".join(sorted(keys)) or "none"
-            raise NotAMotionError(path, f"not a motion (keys: {listed}), e.g. a subject's shape.npz: skip it")
+            raise NotAMotionError(
+                path, f"not a motion (keys: {listed}), e.g. a subject's shape.npz: skip it"
+            )
         fmt, root_orient, pose_body, trans = _read_poses(path, npz, keys)
         fps = _read_fps(path, npz, keys, fmt)
-        betas = _load(path, npz, "betas").astype(np.float64).ravel() if "betas" in keys else np.zeros(16)
+        betas = (
+            _load(path, npz, "betas").astype(np.float64).ravel()
+            if "betas" in keys
+            else np.zeros(16)
+        )
         gender = _read_gender(path, npz) if "gender" in keys else "neutral"
     skeleton = ZERO_SHAPE_SKELETON
     if body_model_path is not None:
         model_gender = gender if gender in ("male", "female") else "neutral"
-        skeleton = skeleton_from_body_model(body_model_path, fmt.removeprefix("amass-"), model_gender, betas)
+        skeleton = skeleton_from_body_model(
+            body_model_path, fmt.removeprefix("amass-"), model_gender, betas
+        )
     joint_pos_w, joint_quat_w = smpl_forward_kinematics(trans, root_orient, pose_body, skeleton)
     return HumanMotion(
         name=clip_name(path, root_dir),
@@ -230,7 +244,11 @@ def skeleton_from_body_model(
         message = "body_model_path needs the optional 'smplx' package: pip install 'stubborn[smpl]'"
         raise ImportError(message) from err
     model = smplx.create(
-        str(body_model_path), model_type=model_type, gender=gender, num_betas=len(betas), use_pca=False
+        str(body_model_path),
+        model_type=model_type,
+        gender=gender,
+        num_betas=len(betas),
+        use_pca=False,
     )
     with torch.no_grad():
         # Zero pose and translation: the posed joints are the rest joints.
@@ -295,7 +313,9 @@ def _read_poses(path, npz, keys) -> tuple[str, np.ndarray, np.ndarray, np.ndarra
         fmt = _POSES_WIDTH.get(poses.shape[1])
         if fmt is None:
             width = poses.shape[1]
-            raise MotionFileError(path, f"poses has width {width}; expected 156 (SMPL+H) or 165 (SMPL-X)")
+            raise MotionFileError(
+                path, f"poses has width {width}; expected 156 (SMPL+H) or 165 (SMPL-X)"
+            )
         root_orient, pose_body = poses[:, :3], poses[:, 3:66]
         # Hands, jaw and eyes are not used: bad values there do not reject the file.
         used = {"poses": poses[:, :66], "trans": trans}
@@ -311,9 +331,15 @@ def _read_poses(path, npz, keys) -> tuple[str, np.ndarray, np.ndarray, np.ndarra
 def _array(path, npz, key: str, width: int | None) -> np.ndarray:
     """npz[key] as float64 (T, width); width None accepts any."""
     a = _load(path, npz, key)
-    if a.ndim != 2 or (width is not None and a.shape[1] != width) or not np.issubdtype(a.dtype, np.number):
+    if (
+        a.ndim != 2
+        or (width is not None and a.shape[1] != width)
+        or not np.issubdtype(a.dtype, np.number)
+    ):
         want = f"(frames, {width})" if width else "(frames, width)"
-        raise MotionFileError(path, f"{key} has shape {a.shape} dtype {a.dtype}; expected numbers {want}")
+        raise MotionFileError(
+            path, f"{key} has shape {a.shape} dtype {a.dtype}; expected numbers {want}"
+        )
     return a.astype(np.float64)
 
 
@@ -335,7 +361,9 @@ def _read_fps(path, npz, keys: set[str], fmt: str) -> float:
     value = _load(path, npz, present[0])
     numeric = value.size == 1 and np.issubdtype(value.dtype, np.number)
     if not numeric or not np.isfinite(value).all() or value.item() <= 0:
-        raise MotionFileError(path, f"{present[0]} is {value!r}; expected one finite frame rate > 0 (Hz)")
+        raise MotionFileError(
+            path, f"{present[0]} is {value!r}; expected one finite frame rate > 0 (Hz)"
+        )
     return float(value.item())
 
 

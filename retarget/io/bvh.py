@@ -118,7 +118,9 @@ class _Tokens:
 
     def expect(self, word: str, context: str) -> int:
         if self.at_end():
-            raise self.error(f"file truncated: expected '{word}' {context}, found the end of the file")
+            raise self.error(
+                f"file truncated: expected '{word}' {context}, found the end of the file"
+            )
         tok, line = self.next()
         if tok != word:
             raise self.error(f"expected '{word}' {context}, found '{tok}'", line)
@@ -155,7 +157,9 @@ def _parse_hierarchy(lines: list[str], path: str, has_motion: bool) -> _Hierarch
     if tokens.at_end() or tokens.peek()[0] != "HIERARCHY":
         found = "an empty file" if tokens.at_end() else f"'{tokens.peek()[0]}'"
         line = None if tokens.at_end() else tokens.peek()[1]
-        raise MotionFileError(path, f"not a BVH file: it must start with HIERARCHY, found {found}", line=line)
+        raise MotionFileError(
+            path, f"not a BVH file: it must start with HIERARCHY, found {found}", line=line
+        )
     tokens.next()
     hierarchy = _Hierarchy()
     while not tokens.at_end():
@@ -180,7 +184,9 @@ def _joint_name(tokens: _Tokens, keyword_line: int) -> str:
     return " ".join(words)
 
 
-def _parse_joint(tokens: _Tokens, h: _Hierarchy, parent: int, keyword_line: int, has_motion: bool) -> None:
+def _parse_joint(
+    tokens: _Tokens, h: _Hierarchy, parent: int, keyword_line: int, has_motion: bool
+) -> None:
     """Parse one ROOT/JOINT block (the keyword already consumed) and its children."""
     name = _joint_name(tokens, keyword_line)
     index = len(h.names)
@@ -213,8 +219,12 @@ def _parse_joint(tokens: _Tokens, h: _Hierarchy, parent: int, keyword_line: int,
 
 def _unclosed_block(tokens: _Tokens, name: str, opened: int, has_motion: bool) -> MotionFileError:
     if has_motion:
-        return tokens.error(f"unbalanced braces: the block of '{name}' (line {opened}) is not closed before MOTION")
-    return tokens.error(f"file truncated: the block of '{name}' (line {opened}) never closes and there is no MOTION")
+        return tokens.error(
+            f"unbalanced braces: the block of '{name}' (line {opened}) is not closed before MOTION"
+        )
+    return tokens.error(
+        f"file truncated: the block of '{name}' (line {opened}) never closes and there is no MOTION"
+    )
 
 
 def _parse_channels(tokens: _Tokens, joint: str, line: int) -> tuple[str, ...]:
@@ -222,22 +232,32 @@ def _parse_channels(tokens: _Tokens, joint: str, line: int) -> tuple[str, ...]:
         raise tokens.error(f"file truncated: CHANNELS of joint '{joint}' has no count", line)
     tok, count_line = tokens.next()
     if not tok.isdigit() or int(tok) > 6:
-        raise tokens.error(f"CHANNELS of joint '{joint}' needs a count from 0 to 6, found '{tok}'", count_line)
+        raise tokens.error(
+            f"CHANNELS of joint '{joint}' needs a count from 0 to 6, found '{tok}'", count_line
+        )
     names = []
     for _ in range(int(tok)):
         if tokens.at_end():
-            raise tokens.error(f"file truncated: CHANNELS of joint '{joint}' lists fewer than {tok} names", line)
+            raise tokens.error(
+                f"file truncated: CHANNELS of joint '{joint}' lists fewer than {tok} names", line
+            )
         channel, channel_line = tokens.next()
         if channel not in CHANNEL_AXIS:
             known = ", ".join(POSITION_CHANNELS + ROTATION_CHANNELS)
-            raise tokens.error(f"unknown channel '{channel}' in joint '{joint}' (known: {known})", channel_line)
+            raise tokens.error(
+                f"unknown channel '{channel}' in joint '{joint}' (known: {known})", channel_line
+            )
         if channel in names:
-            raise tokens.error(f"channel '{channel}' appears twice in joint '{joint}'", channel_line)
+            raise tokens.error(
+                f"channel '{channel}' appears twice in joint '{joint}'", channel_line
+            )
         names.append(channel)
     return tuple(names)
 
 
-def _parse_end_site(tokens: _Tokens, h: _Hierarchy, parent: int, line: int, has_motion: bool) -> None:
+def _parse_end_site(
+    tokens: _Tokens, h: _Hierarchy, parent: int, line: int, has_motion: bool
+) -> None:
     tokens.expect("Site", "after 'End'")
     tokens.expect("{", "after 'End Site'")
     offset = None
@@ -250,7 +270,9 @@ def _parse_end_site(tokens: _Tokens, h: _Hierarchy, parent: int, line: int, has_
         elif tok == "}":
             break
         else:
-            raise tokens.error(f"unexpected '{tok}' in the End Site of '{h.names[parent]}'", tok_line)
+            raise tokens.error(
+                f"unexpected '{tok}' in the End Site of '{h.names[parent]}'", tok_line
+            )
     if offset is None:
         raise tokens.error(f"the End Site of joint '{h.names[parent]}' has no OFFSET", line)
     h.end_sites[parent] = offset
@@ -270,11 +292,15 @@ def _header_value(lines: list[str], i: int, label: str, path: str) -> tuple[str,
     while i < len(lines) and not lines[i].strip():
         i += 1
     if i >= len(lines):
-        raise MotionFileError(path, f"file truncated: the MOTION section has no '{label}' line", line=len(lines))
+        raise MotionFileError(
+            path, f"file truncated: the MOTION section has no '{label}' line", line=len(lines)
+        )
     text = " ".join(lines[i].split())  # "Frame\tTime:" reads as "Frame Time:"
     if not text.startswith(label):
-        raise MotionFileError(path, f"expected '{label}' in the MOTION section, found '{text[:40]}'", line=i + 1)
-    return text[len(label):].strip(), i + 1
+        raise MotionFileError(
+            path, f"expected '{label}' in the MOTION section, found '{text[:40]}'", line=i + 1
+        )
+    return text[len(label) :].strip(), i + 1
 
 
 def _parse_motion_header(lines: list[str], start: int, path: str) -> tuple[int, float, int]:
@@ -289,9 +315,13 @@ def _parse_motion_header(lines: list[str], start: int, path: str) -> tuple[int, 
     try:
         frame_time = float(value)
     except ValueError:
-        raise MotionFileError(path, f"'Frame Time:' needs a number of seconds, found '{value}'", line=i) from None
+        raise MotionFileError(
+            path, f"'Frame Time:' needs a number of seconds, found '{value}'", line=i
+        ) from None
     if not (np.isfinite(frame_time) and frame_time > 0.0):
-        raise MotionFileError(path, f"'Frame Time:' must be a positive number of seconds, found '{value}'", line=i)
+        raise MotionFileError(
+            path, f"'Frame Time:' must be a positive number of seconds, found '{value}'", line=i
+        )
     return frames, frame_time, i
 
 
@@ -299,7 +329,9 @@ def _data_rows(lines: list[str], start: int) -> tuple[list[str], list[int]]:
     """Non-blank lines from ``start`` and their 1-based line numbers."""
     rows = lines[start:]
     numbers = list(range(start + 1, len(lines) + 1))
-    while rows and not rows[-1].strip():  # trailing newlines are common; only they are cheap to drop
+    while (
+        rows and not rows[-1].strip()
+    ):  # trailing newlines are common; only they are cheap to drop
         rows.pop()
         numbers.pop()
     if any(not row.strip() for row in rows):
@@ -308,7 +340,9 @@ def _data_rows(lines: list[str], start: int) -> tuple[list[str], list[int]]:
     return rows, numbers
 
 
-def _check_row_lengths(rows: list[str], numbers: list[int], frames: int, width: int, path: str) -> None:
+def _check_row_lengths(
+    rows: list[str], numbers: list[int], frames: int, width: int, path: str
+) -> None:
     counts = np.fromiter((len(row.split()) for row in rows), dtype=np.int64, count=len(rows))
     bad = np.flatnonzero(counts != width)
     if bad.size:
@@ -345,7 +379,9 @@ def _raise_first_bad_number(rows: list[str], numbers: list[int], path: str) -> N
             try:
                 float(tok)
             except ValueError:
-                raise MotionFileError(path, f"'{tok}' is not a number", frame=f, line=numbers[f]) from None
+                raise MotionFileError(
+                    path, f"'{tok}' is not a number", frame=f, line=numbers[f]
+                ) from None
     raise MotionFileError(path, "the MOTION data could not be read as numbers", line=numbers[0])
 
 
@@ -355,7 +391,10 @@ def _check_finite(motion: np.ndarray, h: _Hierarchy, numbers: list[int], path: s
         f, c = (int(i) for i in np.argwhere(bad)[0])
         joint, channel = [(name, ch) for name, chs in zip(h.names, h.channels) for ch in chs][c]
         raise MotionFileError(
-            path, f"non-finite value {motion[f, c]} in {joint} {channel} (column {c})", frame=f, line=numbers[f]
+            path,
+            f"non-finite value {motion[f, c]} in {joint} {channel} (column {c})",
+            frame=f,
+            line=numbers[f],
         )
 
 
@@ -366,10 +405,14 @@ def parse_bvh_text(text: str, path: str = "<string>") -> BvhClip:
     hierarchy_lines = lines if motion_index is None else lines[:motion_index]
     h = _parse_hierarchy(hierarchy_lines, path, has_motion=motion_index is not None)
     if motion_index is None:
-        raise MotionFileError(path, "file truncated: no MOTION section after the HIERARCHY", line=len(lines))
+        raise MotionFileError(
+            path, "file truncated: no MOTION section after the HIERARCHY", line=len(lines)
+        )
     width = sum(len(c) for c in h.channels)
     if width == 0:
-        raise MotionFileError(path, "the HIERARCHY declares no channels: there is no motion to read")
+        raise MotionFileError(
+            path, "the HIERARCHY declares no channels: there is no motion to read"
+        )
     frames, frame_time, start = _parse_motion_header(lines, motion_index + 1, path)
     rows, numbers = _data_rows(lines, start)
     if not rows:
@@ -443,7 +486,9 @@ def bvh_fk(clip: BvhClip) -> tuple[np.ndarray, np.ndarray]:
         rotation, translation = _local_transform(clip, j, columns)
         p = int(clip.parents[j])
         if p >= j:
-            raise ValueError(f"joint {j} ({clip.joint_names[j]}) has parent {p}: parents must come first")
+            raise ValueError(
+                f"joint {j} ({clip.joint_names[j]}) has parent {p}: parents must come first"
+            )
         if p < 0:
             quat[:, j], pos[:, j] = rotation, translation
         else:
@@ -507,7 +552,9 @@ def _check_depth_first(parents: np.ndarray) -> None:
         while stack and stack[-1] != p:
             stack.pop()
         if (p < 0) != (not stack):
-            raise ValueError(f"joint {j} (parent {p}) breaks depth-first order: the parent must be j-1 or its ancestor")
+            raise ValueError(
+                f"joint {j} (parent {p}) breaks depth-first order: the parent must be j-1 or its ancestor"
+            )
         stack.append(j)
 
 
@@ -531,9 +578,11 @@ def format_bvh(
     motion = np.atleast_2d(np.asarray(motion, dtype=np.float64))
     _check_depth_first(parents)
     if motion.shape[1] != sum(len(c) for c in channels):
-        raise ValueError(f"motion has {motion.shape[1]} columns, the channels need {sum(len(c) for c in channels)}")
+        raise ValueError(
+            f"motion has {motion.shape[1]} columns, the channels need {sum(len(c) for c in channels)}"
+        )
     if end_sites is None:
-        leaves = set(range(len(parents))) - set(int(p) for p in parents)
+        leaves = set(range(len(parents))) - {int(p) for p in parents}
         end_sites = {j: np.zeros(3) for j in leaves}
     children = {j: [k for k in range(len(parents)) if parents[k] == j] for j in range(len(parents))}
 
@@ -551,7 +600,14 @@ def format_bvh(
         for k in children[j]:
             joint(k, depth + 1)
         if j in end_sites:
-            out.extend([f"{pad}\tEnd Site", pad + "\t{", f"{pad}\t\tOFFSET {number(end_sites[j])}", pad + "\t}"])
+            out.extend(
+                [
+                    f"{pad}\tEnd Site",
+                    pad + "\t{",
+                    f"{pad}\t\tOFFSET {number(end_sites[j])}",
+                    pad + "\t}",
+                ]
+            )
         out.append(pad + "}")
 
     for root in np.flatnonzero(parents < 0):

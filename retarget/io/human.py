@@ -48,7 +48,9 @@ class HumanMotion:
 class MotionFileError(ValueError):
     """A source motion file could not be read. The message names the file, the place and what to do."""
 
-    def __init__(self, path: str, problem: str, *, frame: int | None = None, line: int | None = None):
+    def __init__(
+        self, path: str, problem: str, *, frame: int | None = None, line: int | None = None
+    ):
         where = str(path)
         if line is not None:
             where += f", line {line}"

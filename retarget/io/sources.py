@@ -17,7 +17,7 @@ _SUFFIX = {".bvh": "bvh", ".npz": "amass"}
 
 
 def detect_source_format(path: Path) -> str | None:
-    """"bvh", "amass" or None (not a motion file this tool reads) from the file name."""
+    """ "bvh", "amass" or None (not a motion file this tool reads) from the file name."""
     return _SUFFIX.get(path.suffix.lower())
 
 
@@ -29,7 +29,7 @@ def find_motion_files(paths: list[Path], fmt: str | None = None) -> list[tuple[P
     for p in paths:
         if p.is_dir():
             for f in sorted(q for q in p.rglob("*") if q.is_file() and not q.name.startswith(".")):
-                if (detect_source_format(f) if fmt is None else detect_source_format(f) == fmt):
+                if detect_source_format(f) if fmt is None else detect_source_format(f) == fmt:
                     found.append((f, p))
         elif p.exists():
             found.append((p, None))
@@ -38,7 +38,9 @@ def find_motion_files(paths: list[Path], fmt: str | None = None) -> list[tuple[P
     return found
 
 
-def read_motion(path: Path, name: str, fmt: str | None = None, body_model: Path | None = None) -> HumanMotion:
+def read_motion(
+    path: Path, name: str, fmt: str | None = None, body_model: Path | None = None
+) -> HumanMotion:
     """Read one file as `fmt` (default: by suffix). `body_model`: a user's SMPL+H/SMPL-X model for
     AMASS files (the built-in zero-shape skeleton otherwise). Raises MotionFileError /
     amass.NotAMotionError."""
@@ -49,5 +51,7 @@ def read_motion(path: Path, name: str, fmt: str | None = None, body_model: Path 
         motion = amass.read_amass(path, body_model_path=body_model)
         motion.name = name
     else:
-        raise MotionFileError(str(path), f"unknown motion format (suffix {path.suffix!r}); use --format bvh|amass")
+        raise MotionFileError(
+            str(path), f"unknown motion format (suffix {path.suffix!r}); use --format bvh|amass"
+        )
     return motion

@@ -122,7 +122,11 @@ def load_body_map(name_or_path: str | Path) -> BodyMap:
             )
             for c in doc["chain"]
         )
-        contact = {f"{foot}_{part}": doc["contact"][f"{foot}_{part}"] for foot in FEET for part in ("heel", "toe")}
+        contact = {
+            f"{foot}_{part}": doc["contact"][f"{foot}_{part}"]
+            for foot in FEET
+            for part in ("heel", "toe")
+        }
         bmap = BodyMap(
             name=source["format"],
             path=path,

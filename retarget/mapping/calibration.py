@@ -39,12 +39,17 @@ def calibrated_offsets(
     for body in bmap.bodies:
         j = human.index(body.orientation_joint)
         ref = refs["lower" if body.joint in lower else "upper"]
-        lateral = Q.rotate(quat[:, j], np.broadcast_to(Q.rotate(body.offset, np.array([0.0, 1.0, 0.0])), (len(ref), 3)))
+        lateral = Q.rotate(
+            quat[:, j],
+            np.broadcast_to(Q.rotate(body.offset, np.array([0.0, 1.0, 0.0])), (len(ref), 3)),
+        )
         agreement = float(np.mean(np.sum(lateral * ref, axis=-1)))
         offset = body.offset
         if agreement < params.flip_below:
             axis = _bone_axis(human, j)
-            offset = Q.mul(np.concatenate([[0.0], axis]), offset)  # half turn about the bone, human frame
+            offset = Q.mul(
+                np.concatenate([[0.0], axis]), offset
+            )  # half turn about the bone, human frame
             flipped.append(body.robot)
         offsets.append(offset)
     return np.stack(offsets), flipped
@@ -56,11 +61,14 @@ def _bone_axis(human: HumanMotion, j: int) -> np.ndarray:
     The bone goes to the first child with a nonzero offset; a leaf uses its incoming segment.
     """
     pos, quat = human.joint_pos_w, human.joint_quat_w
-    children = [c for c in np.flatnonzero(human.parents == j) if np.linalg.norm(human.rest_offsets[c]) > 1e-6]
+    children = [
+        c
+        for c in np.flatnonzero(human.parents == j)
+        if np.linalg.norm(human.rest_offsets[c]) > 1e-6
+    ]
     d = pos[:, children[0]] - pos[:, j] if children else pos[:, j] - pos[:, human.parents[j]]
     local = Q.rotate(Q.conj(quat[:, j]), d).mean(axis=0)
     axis = np.zeros(3)
     k = int(np.argmax(np.abs(local)))
     axis[k] = np.sign(local[k]) or 1.0
     return axis
-

@@ -30,9 +30,13 @@ def chain_scales(bmap: BodyMap, human: HumanMotion, robot: RobotGeometry) -> dic
             scales[chain.name] = chain.override
             continue
         human_len = np.mean([_human_path_length(human, lengths, path) for path in chain.human])
-        robot_len = np.mean([sum(robot.distance(a, b) for a, b in zip(path, path[1:])) for path in chain.robot])
+        robot_len = np.mean(
+            [sum(robot.distance(a, b) for a, b in zip(path, path[1:])) for path in chain.robot]
+        )
         if not human_len > 1e-6:
-            raise ValueError(f"{human.source_file}: chain {chain.name!r} has zero length in the source skeleton")
+            raise ValueError(
+                f"{human.source_file}: chain {chain.name!r} has zero length in the source skeleton"
+            )
         scales[chain.name] = float(robot_len / human_len)
     return scales
 
@@ -50,7 +54,9 @@ def _human_path_length(human: HumanMotion, lengths: np.ndarray, path: tuple[str,
     return total
 
 
-def scale_positions(human: HumanMotion, bmap: BodyMap, scales: dict[str, float], ground: float) -> np.ndarray:
+def scale_positions(
+    human: HumanMotion, bmap: BodyMap, scales: dict[str, float], ground: float
+) -> np.ndarray:
     """(T, J, 3) m: every joint of the scaled human (see module docstring)."""
     per_joint = np.full(len(human.joint_names), scales[bmap.root_chain.name])
     for chain in bmap.chains:

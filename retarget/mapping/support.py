@@ -83,7 +83,7 @@ class Support:
     flat_ground: np.ndarray
 
     @classmethod
-    def flat(cls, T: int) -> "Support":
+    def flat(cls, T: int) -> Support:
         zeros = {foot: np.zeros(T) for foot in FEET}
         return cls([], zeros, dict(zeros), np.zeros(T, bool), np.ones(T, bool))
 

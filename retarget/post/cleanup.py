@@ -31,9 +31,13 @@ from .replant import LegReplanter, ReplantParams
 @dataclass(frozen=True)
 class CleanupParams:
     cutoff_hz: float = 10.0  # low-pass cutoff; the filter is skipped when at or above Nyquist
-    order: int = 2  # Butterworth order (applied forward and backward: zero phase, order 4 magnitude)
+    order: int = (
+        2  # Butterworth order (applied forward and backward: zero phase, order 4 magnitude)
+    )
     floor_window: float = 0.1  # s, half width r of the floor-lift and root-lowering envelopes
-    reach_tolerance: float = 0.0005  # m a planted foot may stay above its spot before the root is lowered
+    reach_tolerance: float = (
+        0.0005  # m a planted foot may stay above its spot before the root is lowered
+    )
     reach_passes: int = 3  # lower-and-re-solve passes (0: never lower the root)
     replant: ReplantParams = field(default_factory=ReplantParams)  # the planted legs' re-solve
 
@@ -60,7 +64,9 @@ def smooth_qpos(qpos: np.ndarray, fps: float, params: CleanupParams) -> np.ndarr
     return out
 
 
-def enforce_joint_limits(joint_pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, vmax: np.ndarray, fps: float) -> np.ndarray:
+def enforce_joint_limits(
+    joint_pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, vmax: np.ndarray, fps: float
+) -> np.ndarray:
     """Clip joints (T, J) rad into [lo, hi] and limit every frame-to-frame step to vmax / fps.
 
     The step limit is a causal pass (a step toward an in-range value stays in range); it only
@@ -79,11 +85,17 @@ def enforce_joint_limits(joint_pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
 def envelope(need: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:
     """Smooth (T,) curve >= need (T,) >= 0: running max over 2r+1 frames, then their mean."""
     r = max(1, int(round(params.floor_window * fps)))
-    smooth = uniform_filter1d(maximum_filter1d(need, 2 * r + 1, mode="nearest"), 2 * r + 1, mode="nearest")
-    return np.maximum(smooth, need)  # the envelope covers the need by construction; this guards rounding
+    smooth = uniform_filter1d(
+        maximum_filter1d(need, 2 * r + 1, mode="nearest"), 2 * r + 1, mode="nearest"
+    )
+    return np.maximum(
+        smooth, need
+    )  # the envelope covers the need by construction; this guards rounding
 
 
-def lift_off_floor(qpos: np.ndarray, scanner: CollisionScanner, fps: float, params: CleanupParams) -> tuple[np.ndarray, np.ndarray]:
+def lift_off_floor(
+    qpos: np.ndarray, scanner: CollisionScanner, fps: float, params: CleanupParams
+) -> tuple[np.ndarray, np.ndarray]:
     """Raise the root wherever a body is below the floor; returns (qpos, lift (T,) m)."""
     depth = scanner(qpos).floor_depth
     if not depth.any():
@@ -94,13 +106,21 @@ def lift_off_floor(qpos: np.ndarray, scanner: CollisionScanner, fps: float, para
     return out, lift
 
 
-def lower_to_reach(qpos: np.ndarray, targets: IKTargets, replant: LegReplanter, scanner: CollisionScanner, fps: float,
-                   params: CleanupParams, blend_frames: int) -> np.ndarray:
+def lower_to_reach(
+    qpos: np.ndarray,
+    targets: IKTargets,
+    replant: LegReplanter,
+    scanner: CollisionScanner,
+    fps: float,
+    params: CleanupParams,
+    blend_frames: int,
+) -> np.ndarray:
     """Lower the root where a planted foot cannot reach its spot, then re-solve the planted legs.
 
     Where lowering would push a body (a swinging foot, the planted foot's other sole spheres) into
     the floor, the drop is reduced by that depth again, so the final floor lift has nothing to undo.
     """
+
     def lowered(drop: np.ndarray) -> np.ndarray:
         out = qpos.copy()
         out[:, 2] -= drop
@@ -123,12 +143,21 @@ def lower_to_reach(qpos: np.ndarray, targets: IKTargets, replant: LegReplanter, 
     return out
 
 
-def cleanup(qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, scanner: CollisionScanner,
-            replant: LegReplanter, fps: float, params: CleanupParams, blend_frames: int) -> tuple[np.ndarray, np.ndarray]:
+def cleanup(
+    qpos: np.ndarray,
+    targets: IKTargets,
+    robot: RobotGeometry,
+    scanner: CollisionScanner,
+    replant: LegReplanter,
+    fps: float,
+    params: CleanupParams,
+    blend_frames: int,
+) -> tuple[np.ndarray, np.ndarray]:
     """Filtered, replanted, limited, floor-free qpos (T, nq) and the floor lift applied (T,) m."""
     out = replant(smooth_qpos(qpos, fps, params), targets, blend_frames)
     out = lower_to_reach(out, targets, replant, scanner, fps, params, blend_frames)
     adr = robot.joint_qpos
-    out[:, adr] = enforce_joint_limits(out[:, adr], robot.joint_range[:, 0], robot.joint_range[:, 1],
-                                       robot.cfg.velocity_limit, fps)
+    out[:, adr] = enforce_joint_limits(
+        out[:, adr], robot.joint_range[:, 0], robot.joint_range[:, 1], robot.cfg.velocity_limit, fps
+    )
     return lift_off_floor(out, scanner, fps, params)

@@ -88,13 +88,27 @@ class LegReplanter:
                 local, goal_point, goal_quat, active = goals[foot]
                 foot_quat = quat[:, leg.body]
                 point = pos[:, leg.body] + Q.rotate(foot_quat, local)
-                err = np.concatenate([goal_point - point, Q.log(Q.mul(goal_quat, Q.conj(foot_quat)))], axis=1)
-                axes = Q.rotate(quat[:, leg.joint_bodies], np.broadcast_to(leg.axes, (len(sel), *leg.axes.shape)))
-                J = np.concatenate([np.cross(axes, point[:, None] - pos[:, leg.joint_bodies]), axes], axis=2)
+                err = np.concatenate(
+                    [goal_point - point, Q.log(Q.mul(goal_quat, Q.conj(foot_quat)))], axis=1
+                )
+                axes = Q.rotate(
+                    quat[:, leg.joint_bodies],
+                    np.broadcast_to(leg.axes, (len(sel), *leg.axes.shape)),
+                )
+                J = np.concatenate(
+                    [np.cross(axes, point[:, None] - pos[:, leg.joint_bodies]), axes], axis=2
+                )
                 J = J.transpose(0, 2, 1) * self._w[None, :, None]  # (N, 6 rows, 6 joints)
                 JT = J.transpose(0, 2, 1)
-                step = np.linalg.solve(JT @ J + self.params.damping * np.eye(len(leg.cols)), JT @ (err * self._w)[..., None])[..., 0]
-                step *= np.minimum(1.0, self.params.max_step / np.maximum(np.abs(step).max(axis=1, keepdims=True), 1e-12))
+                step = np.linalg.solve(
+                    JT @ J + self.params.damping * np.eye(len(leg.cols)),
+                    JT @ (err * self._w)[..., None],
+                )[..., 0]
+                step *= np.minimum(
+                    1.0,
+                    self.params.max_step
+                    / np.maximum(np.abs(step).max(axis=1, keepdims=True), 1e-12),
+                )
                 step[~active] = 0.0
                 solved[:, leg.cols] = np.clip(solved[:, leg.cols] + step, leg.lo, leg.hi)
         for foot, leg in self.legs.items():

@@ -1,0 +1,132 @@
+"""Retargeting fidelity and speed on real motion capture: every clip of a LAFAN1 folder.
+
+Retargets each BVH file of `--data` into a motion library exactly as `stubborn retarget` does
+(workers, resampling to 50 Hz, HDF5 writes), then scores every clip with the independent
+definitions of `stubborn.retarget.fidelity` (keypoint error, self-collision on the URDF's own
+geometry, floor penetration of any body, planted-foot slide, swing drag, jerk, joint speed) and
+prints one row per clip, the keypoint error on upright and low (kneeling, sitting, lying) frames,
+the pairs that collide most, and the speed in source frames/s.
+
+The default folder is `shared/lafan1` next to the repository (or next to a folder above it, as
+for a git worktree); LAFAN1 is CC BY-NC-ND: nothing this script prints may be committed.
+
+Usage: OMP_NUM_THREADS=1 nice -n 10 python benchmarks/retarget_real.py [--data DIR] [--jobs 2]
+       [--clips walk4_subject1 ...] [--solver mink|placo]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from stubborn.motionlib.library import LibraryWriter
+from stubborn.retarget.batch import ClipJob, retarget_jobs
+from stubborn.retarget.fidelity import GeometryScanner, fidelity_report, keypoints_for, worst_self_pairs
+from stubborn.retarget.pipeline import RetargetConfig
+from stubborn.retarget.sources import read_motion
+
+COLUMNS = (
+    ("keypoint_err_mean_mm", "kp mean", "{:.1f}"),
+    ("keypoint_err_p95_mm", "kp p95", "{:.0f}"),
+    ("self_collision_pct", "self %", "{:.1f}"),
+    ("floor_penetration_max_mm", "floor mm", "{:.1f}"),
+    ("foot_slide_mean_cm_s", "slide cm/s", "{:.2f}"),
+    ("swing_drag_pct", "drag %", "{:.1f}"),
+    ("jerk_mean", "jerk", "{:.0f}"),
+    ("joint_speed_over_pct", "v>0.9 %", "{:.1f}"),
+    ("joint_speed_over_run", "run", "{:.0f}"),
+)
+SEGMENTS = (
+    ("low_pct", "low %", "{:.1f}"),
+    ("keypoint_err_upright_mean_mm", "upright mean", "{:.1f}"),
+    ("keypoint_err_upright_p95_mm", "upright p95", "{:.0f}"),
+    ("keypoint_err_low_mean_mm", "low mean", "{:.1f}"),
+    ("keypoint_err_low_p95_mm", "low p95", "{:.0f}"),
+)
+LIBRARY = (  # what the library's own per-clip report says, for comparison
+    ("self_collision_pct", "self %"),
+    ("floor_penetration_max_mm", "floor mm"),
+    ("keypoint_err_mean_mm", "kp mean"),
+)
+
+
+def default_data() -> Path:
+    here = Path(__file__).resolve().parent.parent
+    for base in (here, *here.parents):
+        if (base.parent / "shared" / "lafan1").is_dir():
+            return base.parent / "shared" / "lafan1"
+    return here.parent / "shared" / "lafan1"
+
+
+def table(rows: list[tuple[str, dict]], columns) -> str:
+    head = f"{'clip':24s}" + "".join(f"{label:>13s}" for _, label, *_ in columns)
+    lines = [head]
+    for name, values in rows:
+        cells = []
+        for key, _, *fmt in columns:
+            v = values.get(key, float("nan"))
+            cells.append(f"{(fmt[0] if fmt else '{:.2f}').format(v):>13s}")
+        lines.append(f"{name:24s}" + "".join(cells))
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=default_data(), help="folder of LAFAN1 .bvh files")
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes")
+    parser.add_argument("--clips", nargs="*", help="clip names (default: all)")
+    parser.add_argument("--solver", default="mink")
+    args = parser.parse_args()
+    files = sorted(args.data.glob("*.bvh"))
+    if args.clips:
+        files = [f for f in files if f.stem in args.clips]
+    if not files:
+        raise SystemExit(f"{args.data}: no .bvh files (pass --data DIR)")
+    jobs = [ClipJob(f, f.stem) for f in files]
+    config = RetargetConfig(solver=args.solver)
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        with LibraryWriter(Path(tmp) / "lib.h5", fps=50.0, overwrite=True) as writer:
+            for res in retarget_jobs(jobs, config, 50.0, args.jobs):
+                if res.status != "ok":
+                    raise SystemExit(f"{res.job.name}: {res.error}")
+                writer.add_frames(res.traj, res.frames)
+                results.append(res)
+        wall = time.perf_counter() - t0
+    frames = sum(r.source_frames for r in results)
+    print(f"{len(results)} clips, {frames:,} source frames from {args.data}, solver {args.solver}, "
+          f"{args.jobs} worker(s): {wall:.1f} s = {frames / wall:,.0f} source frames/s end to end")
+
+    rows, seg_rows, lib_rows, notes = [], [], [], []
+    scanner = None
+    for res in results:
+        human = read_motion(res.job.path, res.job.name)
+        kp = keypoints_for(human.source_format)
+        scanner = scanner or GeometryScanner(kp)
+        report = fidelity_report(human, res.traj, scanner, kp)
+        speed = res.source_frames / sum(v for k, v in res.times.items())
+        rows.append((res.job.name, {**report, "speed": speed}))
+        seg_rows.append((res.job.name, report))
+        lib_rows.append((res.job.name, res.traj.quality))
+        scan = scanner(scanner.qpos(res.traj))
+        pairs = worst_self_pairs(scan, scanner.model, 0.005)
+        notes.append(f"  {res.job.name}: " + ", ".join(f"{a}/{b} {n}" for a, b, n in pairs))
+    print("\nper clip (independent definitions, stubborn.retarget.fidelity; 30 fps after 50 Hz):")
+    print(table(rows, (*COLUMNS, ("speed", "frames/s", "{:,.0f}"))))
+    print("\nper segment (keypoint error, mm; low: hip midpoint below 0.75 leg length):")
+    print(table(seg_rows, SEGMENTS))
+    print("\nthe library's own per-clip report:")
+    print(table(lib_rows, LIBRARY))
+    print("\nself-collision pairs > 5 mm (frames at the source rate):")
+    print("\n".join(notes))
+    means = {k: np.mean([r[k] for _, r in rows]) for k, *_ in COLUMNS}
+    print("\nmean over clips: " + ", ".join(f"{label} {fmt.format(means[k])}" for k, label, fmt in COLUMNS))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,406 @@
+"""Fidelity of a retargeted clip to its source, by definitions that do not depend on the retargeter.
+
+Everything here reads only the source motion (joint positions) and the robot trajectory as the
+library stores it; contacts, floor level and scale are decided from the mocap and from the URDF,
+never from the retargeter's own contact flags, ground estimate or fitted capsules. So the same
+figures score any retargeter (ours, GMR, a hand-made one) and the library's per-clip report
+agrees with an independent checker.
+
+Evaluation rate: the robot trajectory is resampled to the library rate (50 Hz, as the library
+stores it) and from there to the evaluation rate (30 fps); the source is brought to 30 fps by
+linear interpolation. All figures are then computed frame by frame:
+
+- keypoint error (mean, p95, mm): both hips, knees, ankles, shoulders, elbows, wrists. Per frame
+  each set is translated so the midpoint of its two hips is the origin and rotated by its own
+  heading (the horizontal direction perpendicular to the right-to-left hip vector); the human set
+  is scaled by one least-squares factor per clip, s = sum(h . r) / sum(h . h).
+- self-collision (% of frames): MuJoCo's collision of the URDF's own collision geometry (meshes
+  as convex hulls, spheres, cylinders; no fitted capsules), every pair of bodies except a body
+  and its nearest ancestor that has collision geometry; bodies on fixed joints count as part of
+  their parent. A frame counts when some pair is more than `self_depth` deep.
+- floor penetration (max, mm): deepest penetration of any robot collision geom into z = 0.
+- planted-foot slide (cm/s): frames where the human ankle and toe of a side both move slower
+  than `slow_speed` horizontally and the robot foot's lowest collision point is within
+  `plant_height` of the floor: mean horizontal speed of the centre of the foot's collision geoms.
+- swing drag (%): mid-swing frames are those where the human ankle and toe both move faster than
+  `slow_speed` while some human joint is within `swing_floor` of the floor level (the lowest of
+  the foot joints' planted heights). The human clearance is the smaller rise of the two joints
+  above their own planted height (`planted_percentile` of their heights while slow), times the
+  keypoint scale; a frame drags when the robot foot's lowest point is more than `drag_tol` below.
+- jerk (rad/s^3): mean |third difference| of the joint angles * fps^3.
+- joint speed: frames (%) where some joint's speed (forward difference) exceeds
+  `speed_fraction` x its limit, the longest such run (frames) and the largest speed / limit.
+- per segment: keypoint error on upright and on low frames, low meaning the human hip midpoint
+  is less than `low_fraction` x the rest leg length (hip to ankle) above the floor level.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from ..motionlib.model import build_mj_model, build_mj_spec
+from ..motionlib.robot import RobotConfig, load_robot_config
+from ..motionlib.trajectory import RobotTrajectory, resample
+from .human import HumanMotion
+
+
+@dataclass(frozen=True)
+class FidelityParams:
+    """Thresholds of the definitions in the module docstring (human metres unless said)."""
+
+    fps: float = 30.0  # evaluation rate (Hz)
+    library_fps: float = 50.0  # the robot trajectory goes through this rate first, as stored
+    self_depth: float = 0.005  # m, deeper self-penetration counts
+    slow_speed: float = 0.25  # m/s, horizontal speed of a planted / swinging joint
+    plant_height: float = 0.02  # m (robot), foot lowest point this close to the floor: planted
+    swing_floor: float = 0.15  # m, some joint this close to the floor level: not flight/obstacle
+    drag_tol: float = 0.01  # m (robot), foot lower than the scaled human clearance by more: drags
+    planted_percentile: float = 5.0  # of a joint's heights while slow: its planted height
+    speed_fraction: float = 0.9  # of the joint velocity limit
+    low_fraction: float = 0.75  # hip height / rest leg length below which a frame is "low"
+
+
+@dataclass(frozen=True)
+class Keypoints:
+    """Matching human joints and robot bodies; the first two are the left and right hips.
+
+    feet: side -> (human ankle joint, human toe joint, robot foot body).
+    """
+
+    human: tuple[str, ...]
+    robot: tuple[str, ...]
+    feet: dict
+
+
+_ROBOT_KEYPOINTS = (
+    "left_hip_roll_link", "right_hip_roll_link",
+    "left_knee_link", "left_ankle_roll_link", "left_shoulder_roll_link", "left_elbow_link",
+    "left_wrist_yaw_link",
+    "right_knee_link", "right_ankle_roll_link", "right_shoulder_roll_link", "right_elbow_link",
+    "right_wrist_yaw_link",
+)
+LAFAN1_KEYPOINTS = Keypoints(
+    human=("LeftUpLeg", "RightUpLeg", "LeftLeg", "LeftFoot", "LeftArm", "LeftForeArm", "LeftHand",
+           "RightLeg", "RightFoot", "RightArm", "RightForeArm", "RightHand"),
+    robot=_ROBOT_KEYPOINTS,
+    feet={"left": ("LeftFoot", "LeftToe", "left_ankle_roll_link"),
+          "right": ("RightFoot", "RightToe", "right_ankle_roll_link")},
+)
+SMPL_KEYPOINTS = Keypoints(
+    human=("L_Hip", "R_Hip", "L_Knee", "L_Ankle", "L_Shoulder", "L_Elbow", "L_Wrist",
+           "R_Knee", "R_Ankle", "R_Shoulder", "R_Elbow", "R_Wrist"),
+    robot=_ROBOT_KEYPOINTS,
+    feet={"left": ("L_Ankle", "L_Foot", "left_ankle_roll_link"),
+          "right": ("R_Ankle", "R_Foot", "right_ankle_roll_link")},
+)
+
+
+def keypoints_for(source_format: str) -> Keypoints:
+    return SMPL_KEYPOINTS if source_format.startswith("amass") else LAFAN1_KEYPOINTS
+
+
+# ---------------------------------------------------------------------------------------------
+# The URDF's own collision geometry
+
+
+def mesh_collision_model(cfg: RobotConfig | None = None) -> mujoco.MjModel:
+    """The G1 with the URDF's collision meshes kept (no capsules) and every body pair colliding
+    except a body and its nearest ancestor with collision geometry (fixed-joint children belong
+    to their parent); the floor plane collides with every robot geom."""
+    return _mesh_model(cfg or load_robot_config())
+
+
+@functools.lru_cache(maxsize=2)
+def _mesh_model(cfg: RobotConfig) -> mujoco.MjModel:
+    spec = build_mj_spec(dataclasses.replace(cfg, mesh_to="mesh", self_pairs=()))
+    # The checker decides the exclusions itself; MuJoCo's parent filter would also drop a body
+    # against a parent that has no geometry of its own.
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_FILTERPARENT
+    for geom in spec.geoms:
+        if geom.conaffinity:
+            geom.contype = 1
+    model = build_mj_model(cfg)  # the same body tree, cheaper to compile than the meshes
+    rigid = _rigid_owner(model)
+    has_geom = {int(rigid[model.geom_bodyid[g]]) for g in range(model.ngeom)
+                if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0}
+    excluded = set()
+    for b in range(1, model.nbody):
+        own = int(rigid[b])
+        if own != b:  # a fixed child: excluded against everything on its rigid owner
+            excluded |= {(own, b)} | {(c, b) for c in range(1, b) if rigid[c] == own}
+            continue
+        a = int(model.body_parentid[b])
+        while a > 0 and int(rigid[a]) not in has_geom:
+            a = int(model.body_parentid[a])
+        if a > 0:
+            owner = int(rigid[a])
+            excluded |= {(c, d) for c in range(1, model.nbody) if rigid[c] == owner
+                         for d in range(1, model.nbody) if rigid[d] == b}
+    for a, b in sorted(excluded):
+        if a != b:
+            spec.add_exclude(bodyname1=model.body(a).name, bodyname2=model.body(b).name)
+    return spec.compile()
+
+
+def _rigid_owner(model: mujoco.MjModel) -> np.ndarray:
+    """(nbody,) for each body the nearest ancestor-or-self that has a joint (world: 0)."""
+    owner = np.arange(model.nbody)
+    for b in range(1, model.nbody):
+        if model.body_jntnum[b] == 0:
+            owner[b] = owner[model.body_parentid[b]]
+    return owner
+
+
+@dataclass
+class GeometryScan:
+    """Per frame: self_depth (T,) m deepest self-penetration (0: none), self_pair (T, 2) body ids
+    of that pair (-1: none), floor_depth (T,) m, body_pos (T, K, 3) m of the keypoint bodies,
+    foot_low / foot_centre: side -> (T,) m lowest collision point height and (T, 3) m centre of
+    the foot's collision geoms."""
+
+    self_depth: np.ndarray
+    self_pair: np.ndarray
+    floor_depth: np.ndarray
+    body_pos: np.ndarray
+    foot_low: dict
+    foot_centre: dict
+
+
+class GeometryScanner:
+    """Runs MuJoCo's collision on the mesh model frame by frame."""
+
+    def __init__(self, keypoints: Keypoints, cfg: RobotConfig | None = None):
+        self.cfg = cfg or load_robot_config()
+        self.model = mesh_collision_model(self.cfg)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.floor = next(g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE)
+        self.joint_qpos = np.array([m.joint(n).qposadr[0] for n in self.cfg.joint_names])
+        self.keypoint_ids = np.array([m.body(b).id for b in keypoints.robot])
+        self.feet = {}
+        for side, (_, _, body) in keypoints.feet.items():
+            bid = m.body(body).id
+            geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == bid and m.geom_conaffinity[g]]
+            if any(m.geom_type[g] != mujoco.mjtGeom.mjGEOM_SPHERE for g in geoms) or not geoms:
+                raise ValueError(f"foot body {body}: expected sphere collision geoms only")
+            self.feet[side] = (np.array(geoms), m.geom_size[geoms, 0].copy())
+
+    def qpos(self, traj: RobotTrajectory) -> np.ndarray:
+        q = np.tile(self.model.qpos0, (traj.num_frames, 1))
+        q[:, :3], q[:, 3:7], q[:, self.joint_qpos] = traj.root_pos, traj.root_quat, traj.joint_pos
+        return q
+
+    def __call__(self, qpos: np.ndarray) -> GeometryScan:
+        m, d = self.model, self.data
+        T = len(qpos)
+        self_depth, floor_depth = np.zeros(T), np.zeros(T)
+        self_pair = np.full((T, 2), -1)
+        body_pos = np.empty((T, len(self.keypoint_ids), 3))
+        low = {s: np.empty(T) for s in self.feet}
+        centre = {s: np.empty((T, 3)) for s in self.feet}
+        for t in range(T):
+            d.qpos[:] = qpos[t]
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_collision(m, d)
+            body_pos[t] = d.xpos[self.keypoint_ids]
+            for s, (geoms, radius) in self.feet.items():
+                xyz = d.geom_xpos[geoms]
+                low[s][t] = float(np.min(xyz[:, 2] - radius))
+                centre[s][t] = xyz.mean(axis=0)
+            n = d.ncon
+            if n == 0:
+                continue
+            dist = d.contact.dist[:n]
+            geom = d.contact.geom[:n]
+            on_floor = (geom == self.floor).any(axis=1)
+            if on_floor.any():
+                floor_depth[t] = max(0.0, -float(dist[on_floor].min()))
+            if (~on_floor).any():
+                i = int(np.argmin(np.where(on_floor, np.inf, dist)))
+                self_depth[t] = max(0.0, -float(dist[i]))
+                self_pair[t] = m.geom_bodyid[geom[i]]
+        return GeometryScan(self_depth, self_pair, floor_depth, body_pos, low, centre)
+
+
+# ---------------------------------------------------------------------------------------------
+# Maths on arrays (tested on their own)
+
+
+def horizontal_speed(track: np.ndarray, fps: float) -> np.ndarray:
+    """(T,) m/s horizontal speed of a point track (T, 3), central differences."""
+    if len(track) < 2:
+        return np.zeros(len(track))
+    return np.linalg.norm(np.gradient(track[:, :2], axis=0), axis=-1) * fps
+
+
+def heading_frame(points: np.ndarray, left: int = 0, right: int = 1) -> np.ndarray:
+    """points (T, K, 3) translated to the midpoint of points[:, left] and points[:, right] and
+    rotated about z so the heading (perpendicular to right -> left, horizontal) is +x."""
+    mid = 0.5 * (points[:, left] + points[:, right])
+    lateral = points[:, left, :2] - points[:, right, :2]
+    yaw = np.arctan2(-lateral[:, 0], lateral[:, 1])  # forward = (ly, -lx)
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    p = points - mid[:, None]
+    out = p.copy()
+    out[..., 0] = c * p[..., 0] + s * p[..., 1]
+    out[..., 1] = -s * p[..., 0] + c * p[..., 1]
+    return out
+
+
+def keypoint_errors(human: np.ndarray, robot: np.ndarray) -> tuple[np.ndarray, float]:
+    """Distances (T, K) m between hip-rooted, heading-aligned keypoints human (T, K, 3) (scaled by
+    the least-squares factor) and robot (T, K, 3), and that factor."""
+    h, r = heading_frame(human), heading_frame(robot)
+    scale = float(np.sum(h * r) / max(np.sum(h * h), 1e-12))
+    return np.linalg.norm(scale * h - r, axis=-1), scale
+
+
+def planted_height(z: np.ndarray, slow: np.ndarray, percentile: float) -> float:
+    """Height (m) of a joint when planted: the percentile of its heights z (T,) while slow (T,)."""
+    return float(np.percentile(z[slow] if slow.any() else z, percentile))
+
+
+def runs(mask: np.ndarray) -> int:
+    """Length of the longest run of True in mask (T,)."""
+    best = cur = 0
+    for v in mask.tolist():
+        cur = cur + 1 if v else 0
+        best = max(best, cur)
+    return best
+
+
+def jerk_mean(joint_pos: np.ndarray, fps: float) -> float:
+    """Mean |third difference| * fps^3 (rad/s^3) of joints (T, J)."""
+    return float(np.abs(np.diff(joint_pos, n=3, axis=0)).mean() * fps**3) if len(joint_pos) > 3 else 0.0
+
+
+def speed_figures(joint_pos: np.ndarray, fps: float, limit: np.ndarray, fraction: float) -> dict:
+    """Frames (%) above fraction x limit (J,), the longest such run and the max speed / limit."""
+    if len(joint_pos) < 2:
+        return {"joint_speed_over_pct": 0.0, "joint_speed_over_run": 0.0, "joint_speed_ratio_max": 0.0}
+    ratio = np.abs(np.diff(joint_pos, axis=0)) * fps / limit
+    over = (ratio > fraction).any(axis=1)
+    return {"joint_speed_over_pct": 100 * float(over.mean()), "joint_speed_over_run": float(runs(over)),
+            "joint_speed_ratio_max": float(ratio.max())}
+
+
+def foot_figures(ankle: np.ndarray, toe: np.ndarray, low: np.ndarray, centre: np.ndarray, fps: float,
+                 floor: float, any_low: np.ndarray, scale: float, p: FidelityParams) -> tuple:
+    """One foot: planted-frame slide speeds (n,) m/s and swing-frame drag flags (m,) bool.
+
+    ankle, toe (T, 3) m human tracks; low (T,) m robot foot lowest point; centre (T, 3) m its
+    geometry centre; floor: human floor level (m); any_low (T,) bool: some human joint near it.
+    """
+    slow_a = horizontal_speed(ankle, fps) < p.slow_speed
+    slow_t = horizontal_speed(toe, fps) < p.slow_speed
+    planted = slow_a & slow_t & (low < p.plant_height)
+    slide = horizontal_speed(centre, fps)[planted]
+    fast = (~slow_a) & (~slow_t) & any_low
+    rise = np.minimum(ankle[:, 2] - planted_height(ankle[:, 2], slow_a, p.planted_percentile),
+                      toe[:, 2] - planted_height(toe[:, 2], slow_t, p.planted_percentile))
+    drag = low[fast] < scale * rise[fast] - p.drag_tol
+    return slide, drag
+
+
+def resample_points(x: np.ndarray, fps: float, new_fps: float) -> np.ndarray:
+    """x (T, ...) at fps linearly resampled to new_fps on the grid j / new_fps (as the library)."""
+    if abs(fps - new_fps) < 1e-9:
+        return x
+    n = int(np.floor((len(x) - 1) / fps * new_fps + 1e-9)) + 1
+    s = np.arange(n) / new_fps * fps
+    i0 = np.minimum(np.floor(s).astype(int), len(x) - 1)
+    i1 = np.minimum(i0 + 1, len(x) - 1)
+    a = (s - i0).reshape(-1, *([1] * (x.ndim - 1)))
+    return x[i0] + (x[i1] - x[i0]) * a
+
+
+# ---------------------------------------------------------------------------------------------
+# The report
+
+
+def fidelity_report(human: HumanMotion, traj: RobotTrajectory, scanner: GeometryScanner,
+                    keypoints: Keypoints | None = None, params: FidelityParams = FidelityParams()) -> dict:
+    """All figures of the module docstring for one clip, as a flat dict of floats."""
+    p = params
+    kp = keypoints or keypoints_for(human.source_format)
+    robot = resample(resample(traj, p.library_fps), p.fps)
+    src = resample_points(human.joint_pos_w, human.fps, p.fps)
+    T = min(len(src), robot.num_frames)
+    src = src[:T]
+    robot = dataclasses.replace(robot, root_pos=robot.root_pos[:T], root_quat=robot.root_quat[:T],
+                                joint_pos=robot.joint_pos[:T])
+    scan = scanner(scanner.qpos(robot))
+    idx = [human.index(j) for j in kp.human]
+    err, scale = keypoint_errors(src[:, idx], scan.body_pos)
+
+    # Human floor level and low frames, from the mocap alone.
+    planted = {}
+    for side, (ankle, toe, _) in kp.feet.items():
+        for j in (ankle, toe):
+            z = src[:, human.index(j), 2]
+            planted[j] = planted_height(z, horizontal_speed(src[:, human.index(j)], p.fps) < p.slow_speed,
+                                        p.planted_percentile)
+    floor = min(planted.values())
+    any_low = (src[..., 2] - floor).min(axis=1) < p.swing_floor
+    hip_mid = 0.5 * (src[:, idx[0], 2] + src[:, idx[1], 2]) - floor
+    leg = _rest_leg_length(human, kp)
+    low_frames = hip_mid < p.low_fraction * leg
+
+    slides, drags = [], []
+    for side, (ankle, toe, _) in kp.feet.items():
+        s, dr = foot_figures(src[:, human.index(ankle)], src[:, human.index(toe)], scan.foot_low[side],
+                             scan.foot_centre[side], p.fps, floor, any_low, scale, p)
+        slides.append(s)
+        drags.append(dr)
+    slide, drag = np.concatenate(slides), np.concatenate(drags)
+
+    def seg(mask: np.ndarray, key: str) -> dict:
+        e = err[mask]
+        return {f"keypoint_err_{key}_mean_mm": 1e3 * float(e.mean()) if e.size else 0.0,
+                f"keypoint_err_{key}_p95_mm": 1e3 * float(np.percentile(e, 95)) if e.size else 0.0}
+
+    over = scan.self_depth > p.self_depth
+    report = {
+        "eval_frames": float(T),
+        "keypoint_err_mean_mm": 1e3 * float(err.mean()),
+        "keypoint_err_p95_mm": 1e3 * float(np.percentile(err, 95)),
+        "keypoint_scale": scale,
+        **seg(~low_frames, "upright"),
+        **seg(low_frames, "low"),
+        "low_pct": 100 * float(low_frames.mean()),
+        "self_collision_pct": 100 * float(over.mean()),
+        "self_collision_max_mm": 1e3 * float(scan.self_depth.max()),
+        "floor_penetration_max_mm": 1e3 * float(scan.floor_depth.max()),
+        "foot_slide_mean_cm_s": 100 * float(slide.mean()) if slide.size else 0.0,
+        "swing_drag_pct": 100 * float(drag.mean()) if drag.size else 0.0,
+        "jerk_mean": jerk_mean(robot.joint_pos, p.fps),
+        **speed_figures(robot.joint_pos, p.fps, scanner.cfg.velocity_limit, p.speed_fraction),
+    }
+    return report
+
+
+def worst_self_pairs(scan: GeometryScan, model: mujoco.MjModel, depth: float, top: int = 3) -> list[tuple]:
+    """(body a, body b, frames) of the pairs most often deeper than `depth`, most frequent first."""
+    sel = scan.self_depth > depth
+    pairs, counts = np.unique(np.sort(scan.self_pair[sel], axis=1), axis=0, return_counts=True)
+    order = np.argsort(-counts)[:top]
+    return [(model.body(int(pairs[i, 0])).name, model.body(int(pairs[i, 1])).name, int(counts[i]))
+            for i in order]
+
+
+def _rest_leg_length(human: HumanMotion, kp: Keypoints) -> float:
+    """m, hip to ankle along the rest skeleton, mean of both sides."""
+    lengths = np.linalg.norm(human.rest_offsets, axis=1)
+    out = []
+    for hip, (ankle, _, _) in zip(kp.human[:2], kp.feet.values()):
+        total, j = 0.0, human.index(ankle)
+        while j != human.index(hip) and j >= 0:
+            total += lengths[j]
+            j = int(human.parents[j])
+        out.append(total)
+    return float(np.mean(out))

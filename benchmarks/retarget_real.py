@@ -22,10 +22,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from stubborn.motionlib.library import LibraryWriter
 from stubborn.retarget.batch import ClipJob, retarget_jobs
-from stubborn.retarget.fidelity import GeometryScanner, fidelity_report, keypoints_for, worst_self_pairs
+from stubborn.retarget.fidelity import (
+    GeometryScanner,
+    fidelity_report,
+    keypoints_for,
+    worst_self_pairs,
+)
 from stubborn.retarget.pipeline import RetargetConfig
 from stubborn.retarget.sources import read_motion
 

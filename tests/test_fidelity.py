@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from stubborn.retarget import fidelity as F
 from stubborn.retarget.robot_model import robot_geometry
 

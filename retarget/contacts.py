@@ -36,11 +36,18 @@ class ContactParams:
     height_on: float = 0.03  # enter contact below this height above the planted height ...
     speed_on: float = 0.30  # ... and below this horizontal speed
     height_off: float = 0.05  # leave contact above this height ...
-    speed_off: float = 0.60  # ... or above this speed
+    speed_off: float = 0.45  # ... or above this speed
     slow_speed: float = 0.20  # frames this slow count for the planted-height estimate
     blend_time: float = 0.15  # planting blended out over this long either side of a contact
     planted_weight_gain: float = 5.0  # foot position weight multiplier while in contact
     flat_dead_zone: float = 0.005  # m (robot), ankle rise above flat that still counts as flat
+    sole_down_cos: float = 0.5  # a foot is planted on its sole only while the target sole normal
+    # is within 60 deg of vertical: kneeling or lying, the human foot rests on its instep or side
+    swing_clearance: float = 1.1  # out of contact the foot's lowest point clears the floor at
+    # least this many times as high as the leg-scaled human ankle and toe do (the smaller rise of
+    # the two): a clip's single best-fit scale of the whole body runs up to 8% above the leg's
+    # (the G1 is wider at the hips and shoulders than the scaled actor); 0 turns it off
+    clearance_fade: float = 0.034  # s, the clearance fades out this long before and after a contact
 
 
 def blend_frames(params: ContactParams, fps: float) -> int:
@@ -151,12 +158,19 @@ def _blend(pos, quat, new_p, new_q, contact, frames) -> tuple[np.ndarray, np.nda
     return new_p, new_q
 
 
-def lift_above_floor(pos: np.ndarray, quat: np.ndarray, sole: Sole) -> np.ndarray:
-    """pos (T, 3) raised where a contact sphere of the foot pose would be below z = 0."""
+def sole_down(quat: np.ndarray, params: ContactParams) -> np.ndarray:
+    """(T,) bool: the foot targets quat (T, 4) have the sole facing the floor."""
+    up = Q.rotate(quat, np.broadcast_to(np.array([0.0, 0.0, 1.0]), (len(quat), 3)))
+    return up[:, 2] > params.sole_down_cos
+
+
+def lift_above_floor(pos: np.ndarray, quat: np.ndarray, sole: Sole, clearance: np.ndarray | float = 0.0
+                     ) -> np.ndarray:
+    """pos (T, 3) raised where a contact sphere of the foot pose would be below z = clearance (T,) m."""
     T = len(pos)
     lowest = np.min(
         [Q.rotate(quat, np.broadcast_to(c, (T, 3)))[:, 2] for c in sole.centres], axis=0
     ) + pos[:, 2] - sole.radius
     out = pos.copy()
-    out[:, 2] += np.maximum(0.0, -lowest)
+    out[:, 2] += np.maximum(0.0, clearance - lowest)
     return out

@@ -86,15 +86,22 @@ def build_targets(
     contact, anchor_state = {}, {}
     for foot in FEET:
         k = next(i for i, b in enumerate(bmap.bodies) if b.foot == foot)
-        flags = {}
+        flags, rise = {}, {}
+        on_sole = C.sole_down(quat[:, k], params)
         for part in ("heel", "toe"):
             p = track[f"{foot}_{part}"]
-            flags[part] = C.detect(p[:, 2] - planted[part], C.horizontal_speed(p, fps), params)
+            rise[part] = p[:, 2] - planted[part]
+            flags[part] = C.detect(rise[part], C.horizontal_speed(p, fps), params) & on_sole
         sole = robot.soles[foot]
         anchor_state[foot] = C.contact_state(flags["heel"], flags["toe"])
         contact[foot] = anchor_state[foot] != C.NONE
         pos[:, k], quat[:, k] = C.plant_foot(pos[:, k], quat[:, k], anchor_state[foot], sole, fps, params)
-        pos[:, k] = C.lift_above_floor(pos[:, k], quat[:, k], sole)
+        # what the scaled human foot clears: the smaller rise of its two joints
+        lift = params.swing_clearance * s_root * np.maximum(np.minimum(rise["heel"], rise["toe"]), 0.0)
+        # faded in over a few frames around each contact, so the IK can land the foot
+        fade = max(1, int(round(params.clearance_fade * fps)))
+        clearance = lift * (1.0 - C.fade_weights(contact[foot], fade)[1])
+        pos[:, k] = C.lift_above_floor(pos[:, k], quat[:, k], sole, clearance)
         weights[contact[foot], k] *= params.planted_weight_gain
 
     return IKTargets(

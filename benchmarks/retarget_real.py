@@ -2,7 +2,7 @@
 
 Retargets each BVH file of `--data` into a motion library exactly as `stubborn retarget` does
 (workers, resampling to 50 Hz, HDF5 writes), then scores every clip with the independent
-definitions of `stubborn.retarget.fidelity` (keypoint error, self-collision on the URDF's own
+definitions of `stubborn.retarget.post.fidelity` (keypoint error, self-collision on the URDF's own
 geometry, floor penetration of any body, planted-foot slide, swing drag, jerk, joint speed) and
 prints one row per clip, the keypoint error on upright and low (kneeling, sitting, lying) frames,
 the pairs that collide most, and the speed in source frames/s.
@@ -24,14 +24,14 @@ from pathlib import Path
 import numpy as np
 from stubborn.motionlib.library import LibraryWriter
 from stubborn.retarget.batch import ClipJob, retarget_jobs
-from stubborn.retarget.fidelity import (
+from stubborn.retarget.post.fidelity import (
     GeometryScanner,
     fidelity_report,
     keypoints_for,
     worst_self_pairs,
 )
 from stubborn.retarget.pipeline import RetargetConfig
-from stubborn.retarget.sources import read_motion
+from stubborn.retarget.io import read_motion
 
 COLUMNS = (
     ("keypoint_err_mean_mm", "kp mean", "{:.1f}"),
@@ -120,7 +120,7 @@ def main() -> None:
         scan = scanner(scanner.qpos(res.traj))
         pairs = worst_self_pairs(scan, scanner.model, 0.005)
         notes.append(f"  {res.job.name}: " + ", ".join(f"{a}/{b} {n}" for a, b, n in pairs))
-    print("\nper clip (independent definitions, stubborn.retarget.fidelity; 30 fps after 50 Hz):")
+    print("\nper clip (independent definitions, stubborn.retarget.post.fidelity; 30 fps after 50 Hz):")
     print(table(rows, (*COLUMNS, ("speed", "frames/s", "{:,.0f}"))))
     print("\nper segment (keypoint error, mm; low: hip midpoint below 0.75 leg length):")
     print(table(seg_rows, SEGMENTS))

@@ -1,15 +1,10 @@
-"""Foot contacts from the human data, the per-clip ground, and planted robot foot targets.
+"""Planted robot foot targets: during a contact the foot rests on the floor and does not slide.
 
-Contacts: a heel (ankle joint) or toe joint is in contact while it is low (height above its own
-planted height, which is found per clip) and slow (horizontal speed), with hysteresis so that
-noise does not chatter. Thresholds are in the human's metres, before scaling.
-
-Planting: during contact the robot foot target is rewritten so the foot rests on the floor and
-does not slide. While the toe is down (foot flat, or heel rising) the foot pivots about its front
-contact spheres, which stay put on the floor; its pitch is the one that brings the ankle to the
-human's (scaled) ankle height, zero within a small dead zone (a flat foot), and its roll is zero.
-The G1 foot is one rigid sole: where the human heel rises about the toe joint (the toe segment,
-whose orientation the map uses for the foot, staying flat) the whole robot foot must tilt, and
+While the toe is down (foot flat, or heel rising) the foot pivots about its front contact spheres,
+which stay put on the floor; its pitch is the one that brings the ankle to the human's (scaled)
+ankle height, zero within a small dead zone (a flat foot), and its roll is zero. The G1 foot is
+one rigid sole: where the human heel rises about the toe joint (the toe segment, whose
+orientation the map uses for the foot, staying flat) the whole robot foot must tilt, and
 computing the tilt from the ankle height makes "flat" and "heel rising" one continuous motion.
 On the heel only (heel strike, toes up) the foot keeps the human orientation and pivots about its
 back spheres. The change is blended out over a few frames either side of each contact so the
@@ -18,73 +13,16 @@ target stays continuous.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from stubborn.motionlib import quat as Q
-from stubborn.retarget.robot_model import Sole
-
-NONE, FLAT, TOE, HEEL = 0, 1, 2, 3
-ANCHOR = {FLAT: "toe", TOE: "toe", HEEL: "heel"}  # the sole point held still in each state
-
-
-@dataclass(frozen=True)
-class ContactParams:
-    """Contact detection (human metres, m/s) and blending (s)."""
-
-    height_on: float = 0.03  # enter contact below this height above the planted height ...
-    speed_on: float = 0.30  # ... and below this horizontal speed
-    height_off: float = 0.05  # leave contact above this height ...
-    speed_off: float = 0.45  # ... or above this speed
-    slow_speed: float = 0.20  # frames this slow count for the planted-height estimate
-    blend_time: float = 0.15  # planting blended out over this long either side of a contact
-    planted_weight_gain: float = 5.0  # foot position weight multiplier while in contact
-    flat_dead_zone: float = 0.005  # m (robot), ankle rise above flat that still counts as flat
-    sole_down_cos: float = 0.5  # a foot is planted on its sole only while the target sole normal
-    # is within 60 deg of vertical: kneeling or lying, the human foot rests on its instep or side
-    swing_clearance: float = 1.1  # out of contact the foot's lowest point clears the floor at
-    # least this many times as high as the leg-scaled human ankle and toe do (the smaller rise of
-    # the two): a clip's single best-fit scale of the whole body runs up to 8% above the leg's
-    # (the G1 is wider at the hips and shoulders than the scaled actor); 0 turns it off
-    clearance_fade: float = 0.034  # s, the clearance fades out this long before and after a contact
+from ...motionlib import quat as Q
+from ...motionlib.robot import Sole
+from .contacts import ANCHOR, FLAT, NONE, TOE, ContactParams
 
 
 def blend_frames(params: ContactParams, fps: float) -> int:
     return max(1, int(round(params.blend_time * fps)))
 
-
-def horizontal_speed(pos: np.ndarray, fps: float) -> np.ndarray:
-    """(T,) m/s horizontal speed of a point track (T, 3), central differences."""
-    if len(pos) < 2:
-        return np.zeros(len(pos))
-    v = np.gradient(pos[:, :2], axis=0) * fps
-    return np.linalg.norm(v, axis=-1)
-
-
-def planted_height(tracks: list[np.ndarray], fps: float, params: ContactParams) -> float:
-    """Height (m) of a joint when planted, from its tracks (T, 3) on both sides: a low
-    percentile of its heights while slow (all frames if it is hardly ever slow)."""
-    z = np.concatenate([t[:, 2] for t in tracks])
-    slow = np.concatenate([horizontal_speed(t, fps) < params.slow_speed for t in tracks])
-    return float(np.percentile(z[slow], 5) if slow.sum() >= 5 else np.percentile(z, 2))
-
-
-def detect(height: np.ndarray, speed: np.ndarray, params: ContactParams) -> np.ndarray:
-    """(T,) bool contact of one joint with hysteresis; height (T,) m above planted, speed (T,) m/s."""
-    enter = (height < params.height_on) & (speed < params.speed_on)
-    leave = (height > params.height_off) | (speed > params.speed_off)
-    out = np.empty(len(height), dtype=bool)
-    state = False
-    for t, (e, l) in enumerate(zip(enter.tolist(), leave.tolist())):
-        state = (state and not l) or (not state and e)
-        out[t] = state
-    return out
-
-
-def contact_state(heel: np.ndarray, toe: np.ndarray) -> np.ndarray:
-    """(T,) int NONE/FLAT/TOE/HEEL from the heel and toe contacts (T,) bool."""
-    return np.where(heel & toe, FLAT, np.where(toe, TOE, np.where(heel, HEEL, NONE)))
 
 
 def plant_foot(

@@ -43,10 +43,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from ..motionlib.model import build_mj_model, build_mj_spec
-from ..motionlib.robot import RobotConfig, load_robot_config
-from ..motionlib.trajectory import RobotTrajectory, resample
-from .human import HumanMotion
+from ...motionlib.robot import RobotConfig, build_mj_model, build_mj_spec, load_robot_config
+from ...motionlib.trajectory import RobotTrajectory, resample
+from ..io import HumanMotion
 
 
 @dataclass(frozen=True)

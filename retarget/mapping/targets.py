@@ -1,8 +1,8 @@
 """IK targets of the mapped G1 bodies for every frame of a human motion.
 
 Pipeline (all frames at once): check the skeleton against the map, calibrate orientation offsets,
-scale the human (retarget/scaling.py) about the per-clip ground, turn each mapped joint into a
-target pose of its robot body, then plant the feet during contacts (retarget/contacts.py) and
+scale the human (`scaling.py`) about the per-clip ground, turn each mapped joint into a
+target pose of its robot body, then plant the feet during contacts (`contacts.py`, `planting.py`) and
 keep every foot target above the floor.
 """
 
@@ -12,13 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stubborn.motionlib import quat as Q
-from stubborn.retarget import contacts as C
-from stubborn.retarget.bodymap import FEET, BodyMap
-from stubborn.retarget.calibration import calibrated_offsets
-from stubborn.retarget.human import HumanMotion
-from stubborn.retarget.robot_model import RobotGeometry
-from stubborn.retarget.scaling import chain_scales, scale_positions
+from ...motionlib import quat as Q
+from ...motionlib.robot import RobotGeometry
+from ..io import HumanMotion
+from . import contacts as C
+from . import planting as P
+from .bodymap import FEET, BodyMap
+from .calibration import CalibrationParams, calibrated_offsets
+from .scaling import chain_scales, scale_positions
 
 
 @dataclass
@@ -51,12 +52,16 @@ class IKTargets:
 
 
 def build_targets(
-    human: HumanMotion, bmap: BodyMap, robot: RobotGeometry, params: C.ContactParams = C.ContactParams()
+    human: HumanMotion,
+    bmap: BodyMap,
+    robot: RobotGeometry,
+    params: C.ContactParams = C.ContactParams(),
+    calibration: CalibrationParams = CalibrationParams(),
 ) -> IKTargets:
     """All IK targets of a clip (see the module docstring)."""
     bmap.check(human)
     fps = human.fps
-    offsets, flipped = calibrated_offsets(human, bmap)
+    offsets, flipped = calibrated_offsets(human, bmap, calibration)
     scales = chain_scales(bmap, human, robot)
     s_root = scales[bmap.root_chain.name]
 
@@ -87,7 +92,7 @@ def build_targets(
     for foot in FEET:
         k = next(i for i, b in enumerate(bmap.bodies) if b.foot == foot)
         flags, rise = {}, {}
-        on_sole = C.sole_down(quat[:, k], params)
+        on_sole = P.sole_down(quat[:, k], params)
         for part in ("heel", "toe"):
             p = track[f"{foot}_{part}"]
             rise[part] = p[:, 2] - planted[part]
@@ -95,13 +100,13 @@ def build_targets(
         sole = robot.soles[foot]
         anchor_state[foot] = C.contact_state(flags["heel"], flags["toe"])
         contact[foot] = anchor_state[foot] != C.NONE
-        pos[:, k], quat[:, k] = C.plant_foot(pos[:, k], quat[:, k], anchor_state[foot], sole, fps, params)
+        pos[:, k], quat[:, k] = P.plant_foot(pos[:, k], quat[:, k], anchor_state[foot], sole, fps, params)
         # what the scaled human foot clears: the smaller rise of its two joints
         lift = params.swing_clearance * s_root * np.maximum(np.minimum(rise["heel"], rise["toe"]), 0.0)
         # faded in over a few frames around each contact, so the IK can land the foot
         fade = max(1, int(round(params.clearance_fade * fps)))
-        clearance = lift * (1.0 - C.fade_weights(contact[foot], fade)[1])
-        pos[:, k] = C.lift_above_floor(pos[:, k], quat[:, k], sole, clearance)
+        clearance = lift * (1.0 - P.fade_weights(contact[foot], fade)[1])
+        pos[:, k] = P.lift_above_floor(pos[:, k], quat[:, k], sole, clearance)
         weights[contact[foot], k] *= params.planted_weight_gain
 
     return IKTargets(

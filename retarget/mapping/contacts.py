@@ -1,0 +1,75 @@
+"""Foot contacts from the human data: which of a foot's heel and toe joints rest on the floor.
+
+A heel (ankle joint) or toe joint is in contact while it is low (height above its own planted
+height, which is found per clip) and slow (horizontal speed), with hysteresis so that noise does
+not chatter. Thresholds are in the human's metres, before scaling. Planting the robot foot on
+those contacts is `planting.py`'s job.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+NONE, FLAT, TOE, HEEL = 0, 1, 2, 3
+ANCHOR = {FLAT: "toe", TOE: "toe", HEEL: "heel"}  # the sole point held still in each state
+
+
+@dataclass(frozen=True)
+class ContactParams:
+    """Contact detection (human metres, m/s) and blending (s)."""
+
+    height_on: float = 0.03  # enter contact below this height above the planted height ...
+    speed_on: float = 0.30  # ... and below this horizontal speed
+    height_off: float = 0.05  # leave contact above this height ...
+    speed_off: float = 0.45  # ... or above this speed
+    slow_speed: float = 0.20  # frames this slow count for the planted-height estimate ...
+    planted_percentile: float = 5.0  # ... which is this percentile of their heights ...
+    min_slow_frames: int = 5  # ... when at least this many frames are slow, else
+    fallback_percentile: float = 2.0  # this percentile of all frames' heights
+    blend_time: float = 0.15  # planting blended out over this long either side of a contact
+    planted_weight_gain: float = 5.0  # foot position weight multiplier while in contact
+    flat_dead_zone: float = 0.005  # m (robot), ankle rise above flat that still counts as flat
+    sole_down_cos: float = 0.5  # a foot is planted on its sole only while the target sole normal
+    # is within 60 deg of vertical: kneeling or lying, the human foot rests on its instep or side
+    swing_clearance: float = 1.1  # out of contact the foot's lowest point clears the floor at
+    # least this many times as high as the leg-scaled human ankle and toe do (the smaller rise of
+    # the two): a clip's single best-fit scale of the whole body runs up to 8% above the leg's
+    # (the G1 is wider at the hips and shoulders than the scaled actor); 0 turns it off
+    clearance_fade: float = 0.034  # s, the clearance fades out this long before and after a contact
+
+
+def horizontal_speed(pos: np.ndarray, fps: float) -> np.ndarray:
+    """(T,) m/s horizontal speed of a point track (T, 3), central differences."""
+    if len(pos) < 2:
+        return np.zeros(len(pos))
+    v = np.gradient(pos[:, :2], axis=0) * fps
+    return np.linalg.norm(v, axis=-1)
+
+
+def planted_height(tracks: list[np.ndarray], fps: float, params: ContactParams) -> float:
+    """Height (m) of a joint when planted, from its tracks (T, 3) on both sides: a low
+    percentile of its heights while slow (all frames if it is hardly ever slow)."""
+    z = np.concatenate([t[:, 2] for t in tracks])
+    slow = np.concatenate([horizontal_speed(t, fps) < params.slow_speed for t in tracks])
+    if slow.sum() >= params.min_slow_frames:
+        return float(np.percentile(z[slow], params.planted_percentile))
+    return float(np.percentile(z, params.fallback_percentile))
+
+
+def detect(height: np.ndarray, speed: np.ndarray, params: ContactParams) -> np.ndarray:
+    """(T,) bool contact of one joint with hysteresis; height (T,) m above planted, speed (T,) m/s."""
+    enter = (height < params.height_on) & (speed < params.speed_on)
+    leave = (height > params.height_off) | (speed > params.speed_off)
+    out = np.empty(len(height), dtype=bool)
+    state = False
+    for t, (e, l) in enumerate(zip(enter.tolist(), leave.tolist())):
+        state = (state and not l) or (not state and e)
+        out[t] = state
+    return out
+
+
+def contact_state(heel: np.ndarray, toe: np.ndarray) -> np.ndarray:
+    """(T,) int NONE/FLAT/TOE/HEEL from the heel and toe contacts (T,) bool."""
+    return np.where(heel & toe, FLAT, np.where(toe, TOE, np.where(heel, HEEL, NONE)))

@@ -24,14 +24,14 @@ from pathlib import Path
 import numpy as np
 from stubborn.motionlib.library import LibraryWriter
 from stubborn.retarget.batch import ClipJob, retarget_jobs
+from stubborn.retarget.io import read_motion
+from stubborn.retarget.pipeline import RetargetConfig
 from stubborn.retarget.post.fidelity import (
     GeometryScanner,
     fidelity_report,
     keypoints_for,
     worst_self_pairs,
 )
-from stubborn.retarget.pipeline import RetargetConfig
-from stubborn.retarget.io import read_motion
 
 COLUMNS = (
     ("keypoint_err_mean_mm", "kp mean", "{:.1f}"),

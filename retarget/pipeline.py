@@ -1,17 +1,22 @@
 """One clip from HumanMotion to RobotTrajectory: targets -> IK -> cleanup -> quality report.
 
+The report joins the retargeter's own figures (post/quality.py) and the independent fidelity
+figures (post/fidelity.py: the definitions a checker outside Stubborn would use).
+
 A `Retargeter` holds everything that is expensive to build (robot geometry, one IK solver per body
 map, the collision scanner) and is reused for every clip a process handles.
 """
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field, replace
 
+import mujoco
 import numpy as np
 
-from ..motionlib.robot import robot_geometry
+from ..motionlib.robot import robot_geometry, urdf_collision_model
 from ..motionlib.trajectory import RobotTrajectory
 from .ik import IKFailed, IKParams, IKSolver, MinkIK, PlacoIK
 from .io import HumanMotion, MotionFileError
@@ -24,7 +29,17 @@ from .mapping import (
     build_targets,
     load_body_map,
 )
-from .post import CleanupParams, CollisionScanner, LegReplanter, cleanup, quality_report
+from .post import (
+    CleanupParams,
+    CollisionScanner,
+    FidelityParams,
+    GeometryScanner,
+    LegReplanter,
+    cleanup,
+    fidelity_report,
+    keypoints_for,
+    quality_report,
+)
 
 SOLVERS = ("mink", "placo")
 
@@ -42,6 +57,7 @@ class RetargetConfig:
     contact: ContactParams = field(default_factory=ContactParams)
     calibration: CalibrationParams = field(default_factory=CalibrationParams)
     cleanup: CleanupParams = field(default_factory=CleanupParams)
+    fidelity: FidelityParams = field(default_factory=FidelityParams)
 
 
 def decimate(human: HumanMotion, max_fps: float) -> HumanMotion:
@@ -51,6 +67,14 @@ def decimate(human: HumanMotion, max_fps: float) -> HumanMotion:
         return human
     return replace(human, fps=human.fps / factor, joint_pos_w=human.joint_pos_w[::factor],
                    joint_quat_w=human.joint_quat_w[::factor])
+
+
+def _floor_model(robot) -> mujoco.MjModel:
+    """The URDF's collision geometry against the floor only: the cleanup lifts the robot out of the
+    floor by what a mesh check measures, and scans no self-collision pair on the way."""
+    model = copy.deepcopy(urdf_collision_model(robot.cfg))
+    model.geom_contype[model.geom_bodyid > 0] = 0
+    return model
 
 
 class IKError(MotionFileError):
@@ -63,10 +87,11 @@ class Retargeter:
             raise ValueError(f"unknown solver {config.solver!r}; choose from {', '.join(SOLVERS)}")
         self.config = config
         self.robot = robot_geometry()
-        self.scanner = CollisionScanner(self.robot)
+        self.scanner = CollisionScanner(self.robot, _floor_model(self.robot))
         self.replant = LegReplanter(self.robot, config.cleanup.replant)
         self._maps: dict[str, BodyMap] = {}
         self._solvers: dict[str, IKSolver] = {}
+        self._geometry: GeometryScanner | None = None  # built on first use (compiles the meshes)
 
     def body_map(self, human: HumanMotion) -> BodyMap:
         key = self.config.body_map or body_map_for(human.source_format)
@@ -103,9 +128,7 @@ class Retargeter:
         blend = blend_frames(self.config.contact, human.fps)
         qpos, lift = cleanup(qpos, targets, self.robot, self.scanner, self.replant, human.fps, self.config.cleanup, blend)
         t3 = time.perf_counter()
-        quality = quality_report(qpos, targets, self.robot, self.scanner, human.fps, lift, fk=self.replant.fk)
-        t4 = time.perf_counter()
-        times.update(targets=t1 - t0, ik=t2 - t1, cleanup=t3 - t2, quality=t4 - t3)
+        quality = quality_report(qpos, targets, self.robot, human.fps, lift, fk=self.replant.fk)
         traj = RobotTrajectory(
             name=human.name,
             fps=human.fps,
@@ -116,4 +139,17 @@ class Retargeter:
             source_format=human.source_format,
             quality=quality,
         )
+        quality.update(self.fidelity(human, traj))
+        times.update(targets=t1 - t0, ik=t2 - t1, cleanup=t3 - t2, quality=time.perf_counter() - t3)
         return traj, times
+
+    def fidelity(self, human: HumanMotion, traj: RobotTrajectory) -> dict[str, float]:
+        """The independent fidelity figures (post/fidelity.py) of a clip; none when the source
+        skeleton lacks the keypoint joints (a custom body map's skeleton)."""
+        keypoints = keypoints_for(human.source_format)
+        needed = {*keypoints.human, *(j for side in keypoints.feet.values() for j in side[:2])}
+        if not needed <= set(human.joint_names):
+            return {}
+        if self._geometry is None:  # the robot bodies it reads are the same for every source format
+            self._geometry = GeometryScanner(keypoints, self.robot.cfg)
+        return fidelity_report(human, traj, self._geometry, keypoints, self.config.fidelity)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from stubborn.retarget.post import fidelity as F
 from stubborn.motionlib.robot import robot_geometry
+from stubborn.retarget.post import fidelity as F
 
 
 @pytest.fixture(scope="module")
@@ -126,6 +126,7 @@ def test_report_of_a_retargeted_walk(scanner):
     """End to end on a synthetic walk: the figures exist, are finite, and a plain walk scores well."""
     from stubborn.retarget.io import to_human_motion
     from stubborn.retarget.pipeline import Retargeter
+
     from tests.fixtures.synthetic import make_lafan1_walk
 
     human = to_human_motion(make_lafan1_walk(3.0, 30.0, seed=2), name="walk")

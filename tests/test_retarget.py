@@ -171,7 +171,9 @@ def test_walk_quality_meets_the_targets(walk_human, retargeter):
     assert q["foot_float_mean_mm"] <= 5.0
     assert q["self_collision_pct"] <= 0.5
     assert q["joint_speed_ratio_max"] <= 1.0
-    assert q["keypoint_err_mean_mm"] < 40.0
+    assert q["target_err_mean_mm"] < 40.0  # the IK reaches its targets
+    assert q["keypoint_err_mean_mm"] < 65.0  # independent definition (post/fidelity.py)
+    assert q["swing_drag_pct"] <= 10.0
     assert 30 < q["contact_pct"] <= 100
 
 
@@ -183,7 +185,7 @@ def test_root_lowered_where_a_straight_leg_cannot_reach_its_heel_strike():
     lowered = Retargeter().retarget(human)[0].quality
     assert unlowered["foot_float_max_mm"] > 6.0
     assert lowered["foot_float_max_mm"] < 5.0  # the target
-    assert lowered["floor_penetration_max_mm"] < 1e-6
+    assert lowered["floor_penetration_max_mm"] < 1.0  # URDF meshes; the lift tolerates 0.5 mm
     assert lowered["foot_slide_mean_cm_s"] <= unlowered["foot_slide_mean_cm_s"]
 
 
@@ -336,4 +338,4 @@ def test_placo_backend_gives_a_clean_trajectory(walk_human):
     q = traj.quality
     assert q["joint_limit_violations"] == 0 and q["joint_speed_ratio_max"] <= 1.0
     assert q["floor_penetration_max_mm"] <= 5.0 and q["foot_slide_mean_cm_s"] <= 3.0
-    assert q["keypoint_err_mean_mm"] < 40.0
+    assert q["target_err_mean_mm"] < 40.0 and q["keypoint_err_mean_mm"] < 65.0

@@ -59,7 +59,8 @@ _POINTS = {
 _UPPER = {
     "waist_yaw_joint": (0.3, 0.5), "waist_pitch_joint": (0.15, 0.4),
     "left_shoulder_pitch_joint": (0.6, 0.6), "right_shoulder_pitch_joint": (0.6, 0.7),
-    "left_shoulder_roll_joint": (0.25, 0.5), "right_shoulder_roll_joint": (0.25, 0.45),
+    # shoulder roll small enough that the hands pass the hips without touching them (URDF meshes)
+    "left_shoulder_roll_joint": (0.05, 0.5), "right_shoulder_roll_joint": (0.05, 0.45),
     "left_elbow_joint": (0.4, 0.8), "right_elbow_joint": (0.4, 0.75),
 }
 
@@ -184,14 +185,14 @@ def test_roundtrip_recovers_the_motion(roundtrip):
     assert np.abs(traj.root_pos - qpos[:, :3]).max() < 0.01
     angle = np.linalg.norm(Q.log(Q.mul(traj.root_quat, Q.conj(qpos[:, 3:7]))), axis=1)
     assert np.degrees(angle.max()) < 1.0
-    assert traj.quality["keypoint_err_mean_mm"] < 10.0
+    assert traj.quality["target_err_mean_mm"] < 10.0
 
 
 def test_planted_feet_stay_planted_and_on_the_floor(roundtrip):
     qpos, human, traj, retargeter = roundtrip
     q = traj.quality
     assert q["contact_pct"] > 95.0  # both feet planted all along in the source
-    assert q["foot_slide_mean_cm_s"] < 3.0 and q["foot_slide_p95_cm_s"] < 3.0
+    assert q["held_slide_mean_cm_s"] < 3.0 and q["held_slide_p95_cm_s"] < 3.0
     assert q["foot_float_max_mm"] < 5.0
     assert q["floor_penetration_max_mm"] < 1.0
     # Directly: the sole centre of each foot moves less than 3 cm/s and stays within 5 mm of z = 0.

@@ -1,5 +1,6 @@
 """The one G1 robot module: configuration, MuJoCo/Pinocchio models, batched FK and geometry."""
 
+from .collision import self_collision_pairs, urdf_collision_model
 from .config import RobotConfig, data_path, example_robot_data_share, load_robot_config
 from .geometry import RobotGeometry, Sole, robot_geometry
 from .kinematics import BatchedFK
@@ -33,4 +34,6 @@ __all__ = [
     "load_robot_config",
     "mj_qpos_to_pin_q",
     "robot_geometry",
+    "self_collision_pairs",
+    "urdf_collision_model",
 ]

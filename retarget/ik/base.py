@@ -15,6 +15,25 @@ import numpy as np
 from ..mapping import IKTargets
 
 
+def _avoided_pairs() -> tuple[tuple[str, str], ...]:
+    """The body pairs real motion capture brings into contact (measured on LAFAN1 with the URDF's
+    collision meshes): hands and forearms against the pelvis, hips, thighs, torso and head; the
+    upper arms against the torso; leg against leg; thigh, knee and foot against the pelvis and the
+    hip. Every pair that may collide costs about 3x the IK time (mostly pairs that never meet)."""
+    pairs = []
+    for s, o in (("left", "right"), ("right", "left")):
+        hand = (f"{s}_elbow_link", f"{s}_wrist_roll_link", f"{s}_wrist_pitch_link", f"{s}_wrist_yaw_link")
+        near = ("pelvis_contour_link", f"{s}_hip_pitch_link", f"{s}_hip_roll_link", f"{s}_hip_yaw_link",
+                f"{s}_knee_link", "torso_link")
+        pairs += [(h, t) for h in hand for t in near]
+        pairs += [(f"{s}_wrist_yaw_link", "head_link"), (f"{s}_shoulder_yaw_link", "torso_link"),
+                  (f"{s}_ankle_pitch_link", f"{o}_knee_link"), (f"{s}_ankle_roll_link", f"{o}_knee_link"),
+                  (f"{s}_hip_roll_link", "pelvis_contour_link"), (f"{s}_knee_link", "pelvis_contour_link"),
+                  (f"{s}_ankle_roll_link", f"{s}_hip_roll_link"), (f"{s}_ankle_pitch_link", f"{s}_hip_roll_link")]
+    pairs += [("left_knee_link", "right_knee_link"), ("left_hip_yaw_link", "right_hip_yaw_link")]
+    return tuple(pairs)
+
+
 @dataclass(frozen=True)
 class IKParams:
     """Solver settings shared by the IK backends."""
@@ -34,6 +53,8 @@ class IKParams:
     # that no step crosses a geom between two linearisations
     collision_detect: float = 0.15
     backtracks: int = 4  # step halvings allowed where a step sinks a self-collision pair
+    # body pairs kept apart (on the URDF's collision geometry); empty: every pair that may collide
+    collision_bodies: tuple[tuple[str, str], ...] = _avoided_pairs()
 
 
 @dataclass(frozen=True)

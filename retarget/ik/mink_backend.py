@@ -5,13 +5,11 @@ FrameTask per body would do, about four times cheaper; position/orientation cost
 targets, per frame) and a PostureTask toward the default pose. Limits: joint ranges
 (ConfigurationLimit), joint speeds (VelocityLimit with the robot's limits, split over the
 iterations of a frame so a frame-to-frame step never exceeds them), and collision avoidance
-(`GapLimit`, a corrected mink CollisionAvoidanceLimit, `mink_limits.py`) on the configured self-collision pairs
-(hands/forearms against torso and thighs, knee against knee) and on the foot contact spheres
-against the floor, so no foot is solved into the ground.
-
-The model's robot geoms have contype 0 (robot-robot contacts come only from explicit pairs), which
-mink's pair filter would read as "never collide": the IK's private model copy sets contype 1 on
-them, which changes nothing else since this model is only used for kinematics and distances.
+(`GapLimit`, a corrected mink CollisionAvoidanceLimit, `mink_limits.py`) on the URDF's own
+collision geometry (meshes, spheres, cylinders: `urdf_collision_model`, what an independent mesh
+check measures): the body pairs of `IKParams.collision_bodies` (all pairs that may collide when
+empty), and the floor against every robot geom, so no knee, hand or pelvis is solved into the
+ground.
 
 The first frame starts from the default pose placed on the pelvis target and is iterated to
 convergence in small speed-limited steps; every later frame starts from the previous solution,
@@ -25,11 +23,18 @@ limit objects are built once and reused; the output is deterministic.
 
 from __future__ import annotations
 
+import copy
+
 import mink
 import mujoco
 import numpy as np
 
-from ...motionlib.robot import RobotGeometry, build_mj_model, chain_hinges
+from ...motionlib.robot import (
+    RobotGeometry,
+    chain_hinges,
+    self_collision_pairs,
+    urdf_collision_model,
+)
 from ..mapping import IKTargets
 from .base import IKFailed, IKParams, IKSolution
 from .mink_limits import GapLimit
@@ -42,9 +47,8 @@ class MinkIK:
     def __init__(self, robot: RobotGeometry, body_names: tuple[str, ...], params: IKParams = IKParams()):
         self.robot = robot
         self.params = params
-        model = build_mj_model(robot.cfg)
-        robot_geoms = model.geom_bodyid > 0
-        model.geom_contype[robot_geoms & (model.geom_conaffinity > 0)] = 1
+        # The URDF's own collision geometry: what the IK keeps apart is what a mesh check measures.
+        model = copy.deepcopy(urdf_collision_model(robot.cfg))
         self.configuration = mink.Configuration(model, robot.default_qpos)
         self.bodies = BodyPosesTask(model, body_names)
         self.posture = mink.PostureTask(model, cost=params.posture_weight)
@@ -55,11 +59,17 @@ class MinkIK:
             model, dict(zip(robot.cfg.joint_names, robot.cfg.velocity_limit.tolist()))
         )
         self.limits = [self.joint_limits, self.velocity_limit]
-        # Foot against foot is left to the planted-foot targets: its 16 sphere pairs would cost more
-        # than all the others.
-        feet = {sole.body for sole in robot.soles.values()}
-        pairs = [(list(a), list(b)) for (a, b), names in zip(robot.self_pairs, robot.cfg.self_pairs)
-                 if a and b and not set(names) <= feet] if params.collision else []
+        # Every pair that may collide, except foot against foot: that is left to the planted-foot
+        # targets (its 16 sphere pairs would cost more than many others together).
+        feet = {model.body(sole.body).id for sole in robot.soles.values()}
+        allowed = None
+        if params.collision_bodies:
+            allowed = {tuple(sorted((model.body(a).id, model.body(b).id))) for a, b in params.collision_bodies}
+        pairs = []
+        for a, b in self_collision_pairs(model) if params.collision else []:
+            bodies = tuple(sorted((int(model.geom_bodyid[a]), int(model.geom_bodyid[b]))))
+            if not set(bodies) <= feet and (allowed is None or bodies in allowed):
+                pairs.append(([a], [b]))
         self.self_limit = None
         if pairs:
             self.self_limit = GapLimit(
@@ -72,10 +82,12 @@ class MinkIK:
             self.limits.append(self.self_limit)
             self._pair_dofs = [_chain_dofs(model, model.geom_bodyid[g1]) | _chain_dofs(model, model.geom_bodyid[g2])
                                for g1, g2 in self.self_limit.geom_id_pairs]
-        floor = [([robot.floor_geom], list(sole.geoms)) for sole in robot.soles.values()]
+        # The floor against every robot collision geom: knees, hands, pelvis rest on it, not in it.
+        floor = model.geom(robot.floor_geom).id
+        robot_geoms = [g for g in range(model.ngeom) if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0]
         self.limits.append(
-            GapLimit(model, floor, gain=params.collision_gain, minimum_distance_from_collisions=0.0,
-                      collision_detection_distance=params.floor_detect)
+            GapLimit(model, [([floor], robot_geoms)], gain=params.collision_gain,
+                     minimum_distance_from_collisions=0.0, collision_detection_distance=params.floor_detect)
         )
 
     def _set_targets(self, targets: IKTargets, t: int) -> None:

@@ -104,7 +104,7 @@ def build_targets(
         # what the scaled human foot clears: the smaller rise of its two joints
         lift = params.swing_clearance * s_root * np.maximum(np.minimum(rise["heel"], rise["toe"]), 0.0)
         # faded in over a few frames around each contact, so the IK can land the foot
-        fade = max(1, int(round(params.clearance_fade * fps)))
+        fade = max(1, round(params.clearance_fade * fps))
         clearance = lift * (1.0 - P.fade_weights(contact[foot], fade)[1])
         pos[:, k] = P.lift_above_floor(pos[:, k], quat[:, k], sole, clearance)
         weights[contact[foot], k] *= params.planted_weight_gain

@@ -25,8 +25,10 @@ class CollisionScan:
 
 
 class CollisionScanner:
-    def __init__(self, robot: RobotGeometry):
-        self.model = robot.model
+    """Scans with `model` (default: robot.model, the capsule model) of the same kinematic tree."""
+
+    def __init__(self, robot: RobotGeometry, model: mujoco.MjModel | None = None):
+        self.model = robot.model if model is None else model
         self.data = mujoco.MjData(self.model)
         self.floor_id = self.model.geom(robot.floor_geom).id
 

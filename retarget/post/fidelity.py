@@ -37,13 +37,12 @@ linear interpolation. All figures are then computed frame by frame:
 from __future__ import annotations
 
 import dataclasses
-import functools
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
-from ...motionlib.robot import RobotConfig, build_mj_model, build_mj_spec, load_robot_config
+from ...motionlib.robot import RobotConfig, load_robot_config, urdf_collision_model
 from ...motionlib.trajectory import RobotTrajectory, resample
 from ..io import HumanMotion
 
@@ -104,55 +103,7 @@ def keypoints_for(source_format: str) -> Keypoints:
 
 
 # ---------------------------------------------------------------------------------------------
-# The URDF's own collision geometry
-
-
-def mesh_collision_model(cfg: RobotConfig | None = None) -> mujoco.MjModel:
-    """The G1 with the URDF's collision meshes kept (no capsules) and every body pair colliding
-    except a body and its nearest ancestor with collision geometry (fixed-joint children belong
-    to their parent); the floor plane collides with every robot geom."""
-    return _mesh_model(cfg or load_robot_config())
-
-
-@functools.lru_cache(maxsize=2)
-def _mesh_model(cfg: RobotConfig) -> mujoco.MjModel:
-    spec = build_mj_spec(dataclasses.replace(cfg, mesh_to="mesh", self_pairs=()))
-    # The checker decides the exclusions itself; MuJoCo's parent filter would also drop a body
-    # against a parent that has no geometry of its own.
-    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_FILTERPARENT
-    for geom in spec.geoms:
-        if geom.conaffinity:
-            geom.contype = 1
-    model = build_mj_model(cfg)  # the same body tree, cheaper to compile than the meshes
-    rigid = _rigid_owner(model)
-    has_geom = {int(rigid[model.geom_bodyid[g]]) for g in range(model.ngeom)
-                if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0}
-    excluded = set()
-    for b in range(1, model.nbody):
-        own = int(rigid[b])
-        if own != b:  # a fixed child: excluded against everything on its rigid owner
-            excluded |= {(own, b)} | {(c, b) for c in range(1, b) if rigid[c] == own}
-            continue
-        a = int(model.body_parentid[b])
-        while a > 0 and int(rigid[a]) not in has_geom:
-            a = int(model.body_parentid[a])
-        if a > 0:
-            owner = int(rigid[a])
-            excluded |= {(c, d) for c in range(1, model.nbody) if rigid[c] == owner
-                         for d in range(1, model.nbody) if rigid[d] == b}
-    for a, b in sorted(excluded):
-        if a != b:
-            spec.add_exclude(bodyname1=model.body(a).name, bodyname2=model.body(b).name)
-    return spec.compile()
-
-
-def _rigid_owner(model: mujoco.MjModel) -> np.ndarray:
-    """(nbody,) for each body the nearest ancestor-or-self that has a joint (world: 0)."""
-    owner = np.arange(model.nbody)
-    for b in range(1, model.nbody):
-        if model.body_jntnum[b] == 0:
-            owner[b] = owner[model.body_parentid[b]]
-    return owner
+# The URDF's own collision geometry (motionlib.robot.urdf_collision_model)
 
 
 @dataclass
@@ -175,7 +126,7 @@ class GeometryScanner:
 
     def __init__(self, keypoints: Keypoints, cfg: RobotConfig | None = None):
         self.cfg = cfg or load_robot_config()
-        self.model = mesh_collision_model(self.cfg)
+        self.model = urdf_collision_model(self.cfg)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.floor = next(g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE)

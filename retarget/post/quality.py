@@ -1,20 +1,19 @@
-"""Per-clip quality report of a retargeted motion (the figures issue 3 sets targets for).
+"""Per-clip quality report of a retargeted motion: how the retargeter itself did.
 
-All figures are computed on the final trajectory at the source rate:
+The figures a user compares retargeters by (keypoint error, self-collision, floor penetration,
+planted-foot slide, swing drag, jerk, joint speed, upright/low segments) come from
+`fidelity.py`'s independent definitions and are added by the pipeline. This module reports what
+only the retargeter knows, on the final trajectory at the source rate:
 
-- keypoint_err_mean_mm / keypoint_err_p95_mm: distance between each position-tracked body's
-  matched point and the scaled human keypoint;
+- target_err_mean_mm / target_err_p95_mm: distance between each position-tracked body's
+  matched point and its IK target (the scaled human keypoint);
 - joint_limit_violations: (frame, joint) entries outside the joint range (count);
-- floor_penetration_max_mm: deepest floor penetration of any robot collision geom;
-- foot_slide_mean_cm_s / foot_slide_p95_cm_s: horizontal speed of the held sole point (front
+- held_slide_mean_cm_s / held_slide_p95_cm_s: horizontal speed of the held sole point (front
   spheres while the toe is down, back spheres on the heel only) over consecutive frames holding
-  the same point;
+  the same point, on the retargeter's own contacts;
 - foot_float_mean_mm / foot_float_max_mm: height of that sole point's sphere bottom above the
   floor during contact;
-- self_collision_pct: frames with an overlapping self-collision pair (%);
-- joint_speed_ratio_max: largest |frame-to-frame joint step| * fps / velocity limit (the library's
-  linear resampling never exceeds a source step's speed); joint_speed_max_rad_s: the same speed;
-- jerk_mean: mean |third difference| * fps^3 over joints and frames (rad/s^3);
+- joint_speed_max_rad_s: largest |frame-to-frame joint step| * fps;
 - contact_pct, floor_lift_max_mm, ground_m, scale_<chain>, twist_flips: how the clip was handled.
 """
 
@@ -25,11 +24,10 @@ import numpy as np
 from ...motionlib import quat as Q
 from ...motionlib.robot import BatchedFK, RobotGeometry
 from ..mapping import ANCHOR, NONE, IKTargets
-from .collisions import CollisionScanner
 
 
 def quality_report(
-    qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, scanner: CollisionScanner, fps: float, lift: np.ndarray,
+    qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, fps: float, lift: np.ndarray,
     fk: BatchedFK | None = None,
 ) -> dict[str, float]:
     """The report for qpos (T, nq) at fps; ``fk`` a BatchedFK of robot.model to reuse (building one
@@ -52,7 +50,6 @@ def quality_report(
     lo, hi = robot.joint_range[:, 0], robot.joint_range[:, 1]
     violations = int(np.sum((q < lo - 1e-6) | (q > hi + 1e-6)))
     speed = np.abs(np.diff(q, axis=0)) * fps if T > 1 else np.zeros((1, q.shape[1]))
-    jerk = np.abs(np.diff(q, n=3, axis=0)) * fps**3 if T > 3 else np.zeros(1)
 
     slides, floats = [], []
     for foot in feet:
@@ -68,23 +65,18 @@ def quality_report(
         floats.append(anchor[state != NONE, 2] - sole.radius)
     slide = np.concatenate(slides)
     float_ = np.maximum(np.concatenate(floats), 0.0)
-    scan = scanner(qpos)
     contact = np.logical_or(*targets.contact.values())
 
     report = {
         "frames": float(T),
-        "keypoint_err_mean_mm": 1e3 * float(err.mean()),
-        "keypoint_err_p95_mm": 1e3 * float(np.percentile(err, 95)),
+        "target_err_mean_mm": 1e3 * float(err.mean()),
+        "target_err_p95_mm": 1e3 * float(np.percentile(err, 95)),
         "joint_limit_violations": float(violations),
-        "floor_penetration_max_mm": 1e3 * float(scan.floor_depth.max()),
-        "foot_slide_mean_cm_s": 100 * float(slide.mean()) if slide.size else 0.0,
-        "foot_slide_p95_cm_s": 100 * float(np.percentile(slide, 95)) if slide.size else 0.0,
+        "held_slide_mean_cm_s": 100 * float(slide.mean()) if slide.size else 0.0,
+        "held_slide_p95_cm_s": 100 * float(np.percentile(slide, 95)) if slide.size else 0.0,
         "foot_float_mean_mm": 1e3 * float(float_.mean()) if float_.size else 0.0,
         "foot_float_max_mm": 1e3 * float(float_.max()) if float_.size else 0.0,
-        "self_collision_pct": 100 * float(np.mean(scan.self_depth > 0)),
-        "joint_speed_ratio_max": float((speed / robot.cfg.velocity_limit).max()),
         "joint_speed_max_rad_s": float(speed.max()),
-        "jerk_mean": float(jerk.mean()),
         "contact_pct": 100 * float(contact.mean()),
         "floor_lift_max_mm": 1e3 * float(lift.max()),
         "ground_m": targets.ground,

@@ -1,0 +1,81 @@
+"""The G1 with the URDF's own collision geometry, and which of its body pairs may collide.
+
+`build_mj_model()` fits capsules to the collision meshes (fast physics). Checking and avoiding
+self-collision and floor contact needs the geometry itself: `urdf_collision_model()` keeps the
+meshes (MuJoCo collides their convex hulls), the foot spheres and the shoulder cylinders, and lets
+every body pair collide except a body and its nearest ancestor that has collision geometry
+(bodies on fixed joints belong to their parent). The floor plane collides with every robot geom.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import mujoco
+import numpy as np
+
+from .config import RobotConfig, load_robot_config
+from .model import build_mj_model, build_mj_spec
+
+
+def urdf_collision_model(cfg: RobotConfig | None = None) -> mujoco.MjModel:
+    """The model described in the module docstring (shared: copy it before changing it)."""
+    return _urdf_model(cfg or load_robot_config())
+
+
+@functools.lru_cache(maxsize=2)
+def _urdf_model(cfg: RobotConfig) -> mujoco.MjModel:
+    spec = build_mj_spec(dataclasses.replace(cfg, mesh_to="mesh", self_pairs=()))
+    # The exclusions are decided here; MuJoCo's parent filter would also drop a body against a
+    # parent that has no geometry of its own.
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_FILTERPARENT
+    for geom in spec.geoms:
+        if geom.conaffinity:
+            geom.contype = 1
+    model = build_mj_model(cfg)  # the same body tree, cheaper to compile than the meshes
+    for a, b in sorted(_excluded_bodies(model)):
+        spec.add_exclude(bodyname1=model.body(a).name, bodyname2=model.body(b).name)
+    return spec.compile()
+
+
+def _rigid_owner(model: mujoco.MjModel) -> np.ndarray:
+    """(nbody,) for each body the nearest ancestor-or-self that has a joint (world: 0)."""
+    owner = np.arange(model.nbody)
+    for b in range(1, model.nbody):
+        if model.body_jntnum[b] == 0:
+            owner[b] = owner[model.body_parentid[b]]
+    return owner
+
+
+def _excluded_bodies(model: mujoco.MjModel) -> set[tuple[int, int]]:
+    """Body pairs (a < b) that never collide: within one rigid group, and a group against the
+    nearest ancestor group with collision geometry."""
+    rigid = _rigid_owner(model)
+    has_geom = {int(rigid[model.geom_bodyid[g]]) for g in range(model.ngeom)
+                if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0}
+    groups: dict[int, list[int]] = {}
+    for b in range(1, model.nbody):
+        groups.setdefault(int(rigid[b]), []).append(b)
+    out = set()
+    for owner, members in groups.items():
+        out |= {(a, b) for a in members for b in members if a < b}
+        a = int(model.body_parentid[owner])
+        while a > 0 and int(rigid[a]) not in has_geom:
+            a = int(model.body_parentid[a])
+        if a > 0:
+            out |= {(min(x, y), max(x, y)) for x in groups[int(rigid[a])] for y in members}
+    return out
+
+
+def self_collision_pairs(model: mujoco.MjModel) -> list[tuple[int, int]]:
+    """Geom id pairs (g1 < g2) of `urdf_collision_model()` that may collide with each other."""
+    excluded = {tuple(sorted((int(s >> 16), int(s & 0xFFFF)))) for s in model.exclude_signature}
+    geoms = [g for g in range(model.ngeom) if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0]
+    pairs = []
+    for i, a in enumerate(geoms):
+        for b in geoms[i + 1:]:
+            ba, bb = int(model.geom_bodyid[a]), int(model.geom_bodyid[b])
+            if ba != bb and (min(ba, bb), max(ba, bb)) not in excluded:
+                pairs.append((a, b))
+    return pairs

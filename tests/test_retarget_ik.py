@@ -50,12 +50,15 @@ def test_gap_limit_is_minks_bound_per_step_and_pushes_out_of_penetration(ik_mode
     for q in _random_poses(model, 40):
         conf = mink.Configuration(model, q)
         a, b = ours.compute_qp_inequalities(conf, dt), theirs.compute_qp_inequalities(conf, dt)
-        np.testing.assert_allclose(a.G, b.G, atol=1e-12)  # the same distance rows
-        active = np.isfinite(b.h)
-        np.testing.assert_array_equal(np.isfinite(a.h), active)
-        far = active & (b.h > 0)  # outside the margin mink bounds the velocity: ours = mink's * dt
-        np.testing.assert_allclose(a.h[far], b.h[far] * dt, rtol=1e-12, atol=1e-15)
-        near = active & (b.h == 0)  # inside the margin mink only forbids approaching; ours opens it
+        active = np.isfinite(b.h)  # ours returns only the pairs within reach, in mink's order
+        if not active.any():
+            assert a.G is None
+            continue
+        np.testing.assert_allclose(a.G, b.G[active], atol=1e-12)  # the same distance rows
+        bh = b.h[active]
+        far = bh > 0  # outside the margin mink bounds the velocity: ours = mink's * dt
+        np.testing.assert_allclose(a.h[far], bh[far] * dt, rtol=1e-12, atol=1e-15)
+        near = bh == 0  # inside the margin mink only forbids approaching; ours opens it
         assert np.all(a.h[near] <= 0.0)
         outside += int(far.sum())
         inside += int((a.h[near] < 0).sum())

@@ -49,9 +49,11 @@ class IKParams:
     collision_margin: float = 0.005  # m, minimum distance kept between paired geoms
     collision_gain: float = 0.5  # fraction of the gap to a collision one step may close
     floor_detect: float = 0.05  # m, sole height below which a foot sphere is kept off the floor
-    # m, distance below which a pair becomes a constraint: more than a hand moves in one step, so
-    # that no step crosses a geom between two linearisations
-    collision_detect: float = 0.15
+    # m, distance below which a pair becomes a constraint: more than a hand moves relative to the
+    # body in one step, so that no step crosses a geom between two linearisations (the backtracking
+    # of a sinking step catches the rest); on LAFAN1, 0.08 keeps the same mesh self-collision
+    # figures as 0.15 for half the IK time
+    collision_detect: float = 0.08
     backtracks: int = 4  # step halvings allowed where a step sinks a self-collision pair
     # body pairs kept apart (on the URDF's collision geometry); empty: every pair that may collide
     collision_bodies: tuple[tuple[str, str], ...] = _avoided_pairs()

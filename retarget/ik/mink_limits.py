@@ -35,7 +35,10 @@ class GapLimit(mink.CollisionAvoidanceLimit):
         rbound = model.geom_rbound
         bounded = (rbound[pairs[:, 0]] > 0.0) & (rbound[pairs[:, 1]] > 0.0)
         self._bounded = np.flatnonzero(bounded)  # pairs with finite bounding spheres ...
-        self._unbounded = np.flatnonzero(~bounded)  # ... and the others (planes): never skipped
+        self._unbounded = np.flatnonzero(~bounded)  # ... and the others (a plane and a geom)
+        plane = rbound[pairs[self._unbounded, 0]] <= 0.0
+        self._plane = np.where(plane, pairs[self._unbounded, 0], pairs[self._unbounded, 1])
+        self._other = np.where(plane, pairs[self._unbounded, 1], pairs[self._unbounded, 0])
         self._g1, self._g2 = pairs[bounded, 0], pairs[bounded, 1]
         self._reach = rbound[self._g1] + rbound[self._g2]  # m, sum of bounding-sphere radii
         self.fromto = np.empty(6)  # the last pair's nearest points, from mj_geomDistance
@@ -48,14 +51,21 @@ class GapLimit(mink.CollisionAvoidanceLimit):
         diff = data.geom_xpos[self._g1] - data.geom_xpos[self._g2]
         bound = self._reach + distance
         near = self._bounded[np.einsum("ij,ij->i", diff, diff) <= bound * bound]
-        return np.concatenate([self._unbounded, near]) if self._unbounded.size else near
+        if not self._unbounded.size:
+            return near
+        # a geom against a plane: its bounding sphere within `distance` of the plane (normal: z
+        # axis of the plane frame), or no bounding sphere at all
+        normal = data.geom_xmat[self._plane].reshape(-1, 3, 3)[:, :, 2]
+        height = np.einsum("ij,ij->i", normal, data.geom_xpos[self._other] - data.geom_xpos[self._plane])
+        r = self.model.geom_rbound[self._other]
+        close = (r <= 0.0) | (height - r <= distance)
+        return np.sort(np.concatenate([self._unbounded[close], near]))
 
     def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float
                                 ) -> mink.Constraint:
         model, data = self.model, configuration.data
         reach = self.collision_detection_distance
-        G = np.zeros((self.max_num_contacts, model.nv))
-        h = np.full(self.max_num_contacts, np.inf)
+        rows, h = [], []
         # As mink: below `broadphase_min_pairs` pairs the prefilter costs more than it saves.
         few = self.max_num_contacts < self.broadphase_min_pairs
         for idx in range(self.max_num_contacts) if few else self.near_pairs(data, reach):
@@ -65,6 +75,8 @@ class GapLimit(mink.CollisionAvoidanceLimit):
                 continue
             row = compute_contact_normal_jacobian(model, data, g1, g2, self.fromto, self._normal,
                                                   *self._jac)
-            G[idx] = -row if dist >= 0 else row  # -(distance gradient): the row flips when d < 0
-            h[idx] = self.gain * (dist - self.minimum_distance_from_collisions)
-        return mink.Constraint(G=G, h=h)
+            rows.append(-row if dist >= 0 else row)  # -(distance gradient): flips when d < 0
+            h.append(self.gain * (dist - self.minimum_distance_from_collisions))
+        if not rows:  # only the pairs within reach become rows: a small QP
+            return mink.Constraint()
+        return mink.Constraint(G=np.stack(rows), h=np.array(h))

@@ -38,6 +38,13 @@ class ContactParams:
     # the two): a clip's single best-fit scale of the whole body runs up to 8% above the leg's
     # (the G1 is wider at the hips and shoulders than the scaled actor); 0 turns it off
     clearance_fade: float = 0.034  # s, the clearance fades out this long before and after a contact
+    # Any mapped segment (knee, hand, pelvis, a foot on its instep) rests on the floor while its
+    # human joint is this low above the human floor and this slow (m, m/s; hysteresis as above);
+    # its robot body is then held where it came to rest (the floor itself is an IK constraint).
+    rest_height_on: float = 0.12
+    rest_height_off: float = 0.16
+    rest_speed_on: float = 0.15
+    rest_speed_off: float = 0.30
 
 
 def horizontal_speed(pos: np.ndarray, fps: float) -> np.ndarray:
@@ -58,10 +65,15 @@ def planted_height(tracks: list[np.ndarray], fps: float, params: ContactParams) 
     return float(np.percentile(z, params.fallback_percentile))
 
 
-def detect(height: np.ndarray, speed: np.ndarray, params: ContactParams) -> np.ndarray:
-    """(T,) bool contact of one joint with hysteresis; height (T,) m above planted, speed (T,) m/s."""
-    enter = (height < params.height_on) & (speed < params.speed_on)
-    leave = (height > params.height_off) | (speed > params.speed_off)
+def detect(height: np.ndarray, speed: np.ndarray, params: ContactParams, resting: bool = False
+           ) -> np.ndarray:
+    """(T,) bool contact of one joint with hysteresis; height (T,) m above planted, speed (T,) m/s.
+    resting: the thresholds of any segment resting on the floor (rest_*) instead of a foot's."""
+    p = params
+    h_on, h_off, v_on, v_off = ((p.rest_height_on, p.rest_height_off, p.rest_speed_on, p.rest_speed_off)
+                                if resting else (p.height_on, p.height_off, p.speed_on, p.speed_off))
+    enter = (height < h_on) & (speed < v_on)
+    leave = (height > h_off) | (speed > v_off)
     out = np.empty(len(height), dtype=bool)
     state = False
     for t, (e, l) in enumerate(zip(enter.tolist(), leave.tolist())):

@@ -96,6 +96,21 @@ def _blend(pos, quat, new_p, new_q, contact, frames) -> tuple[np.ndarray, np.nda
     return new_p, new_q
 
 
+def hold_resting(pos: np.ndarray, quat: np.ndarray, rest: np.ndarray, fps: float, params: ContactParams
+                 ) -> np.ndarray:
+    """pos (T, 3) m of a body target held still (horizontally) over each resting segment
+    rest (T,) bool, at where the segment starts; blended out around it like a planted foot."""
+    out = pos.copy()
+    start = None
+    for t in range(len(pos)):
+        if rest[t]:
+            start = t if start is None else start
+            out[t, :2] = pos[start, :2]
+        else:
+            start = None
+    return _blend(pos, quat, out, quat.copy(), rest, blend_frames(params, fps))[0]
+
+
 def sole_down(quat: np.ndarray, params: ContactParams) -> np.ndarray:
     """(T,) bool: the foot targets quat (T, 4) have the sole facing the floor."""
     up = Q.rotate(quat, np.broadcast_to(np.array([0.0, 0.0, 1.0]), (len(quat), 3)))

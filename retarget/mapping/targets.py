@@ -89,6 +89,12 @@ def build_targets(
 
     weights = np.tile(np.array([b.position_weight for b in bmap.bodies]), (T, 1))
     contact, anchor_state = {}, {}
+    # Segments resting on the floor (knees, hands, pelvis, feet on the instep): low and slow in the
+    # source; their bodies are held there. Feet planted on the sole are handled below instead.
+    resting = {}
+    for k, body in enumerate(bmap.bodies):
+        p = human.joint_pos_w[:, human.index(body.joint)]
+        resting[k] = C.detect(p[:, 2] - planted["toe"], C.horizontal_speed(p, fps), params, resting=True)
     for foot in FEET:
         k = next(i for i, b in enumerate(bmap.bodies) if b.foot == foot)
         flags, rise = {}, {}
@@ -108,6 +114,10 @@ def build_targets(
         clearance = lift * (1.0 - P.fade_weights(contact[foot], fade)[1])
         pos[:, k] = P.lift_above_floor(pos[:, k], quat[:, k], sole, clearance)
         weights[contact[foot], k] *= params.planted_weight_gain
+        resting[k] &= ~P.fade_weights(contact[foot], P.blend_frames(params, fps))[1].astype(bool)
+    for k, rest in resting.items():
+        if rest.any():
+            pos[:, k] = P.hold_resting(pos[:, k], quat[:, k], rest, fps, params)
 
     return IKTargets(
         bodies=tuple(b.robot for b in bmap.bodies),

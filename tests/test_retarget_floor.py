@@ -1,0 +1,95 @@
+"""Floor contact by any body, feet planted only on their soles, swing feet that clear the floor."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from stubborn.motionlib import quat as Q
+from stubborn.motionlib.robot import robot_geometry
+from stubborn.retarget.io import read_motion, to_human_motion
+from stubborn.retarget.mapping import ContactParams, build_targets, load_body_map
+from stubborn.retarget.mapping import contacts as C
+from stubborn.retarget.mapping import planting as P
+
+from tests.fixtures.synthetic import make_lafan1_walk
+
+
+def test_resting_segment_is_held_where_it_came_to_rest():
+    fps, T = 30.0, 60
+    pos = np.zeros((T, 3))
+    pos[:, 0] = np.linspace(0.0, 0.1, T)  # a knee creeping forward at 5 cm/s on the floor
+    rest = np.zeros(T, bool)
+    rest[20:40] = True
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (T, 1))
+    out = P.hold_resting(pos, quat, rest, fps, ContactParams())
+    np.testing.assert_allclose(out[20:40, 0], pos[20, 0])  # held
+    np.testing.assert_allclose(out[:10], pos[:10])  # untouched far from the segment
+    # blended in and out: the body catches up with the source over the blend frames, no jump
+    assert np.abs(np.diff(out[:, 0])).max() < 0.01
+
+
+def test_resting_detection_uses_its_own_thresholds():
+    params = ContactParams()
+    height = np.array([0.3, 0.10, 0.13, 0.14, 0.2, 0.13, 0.10])
+    speed = np.full(7, 0.1)
+    # a knee 10-14 cm above the floor rests (a foot joint would not: above 3 cm)
+    assert C.detect(height, speed, params, resting=True).tolist() == [False, True, True, True, False, False, True]
+    assert not C.detect(height, speed, params).any()
+    assert not C.detect(np.zeros(3), np.full(3, 1.0), params, resting=True).any()  # sliding
+
+
+def test_sole_down_tells_a_standing_foot_from_one_on_its_instep():
+    flat = np.array([[1.0, 0.0, 0.0, 0.0]])
+    pitched = Q.from_matrix(np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]]))[None]  # 180 deg
+    tilted = np.array([[np.cos(0.3), 0.0, np.sin(0.3), 0.0]])  # 34 deg toe-down: still on the sole
+    got = P.sole_down(np.concatenate([flat, pitched, tilted]), ContactParams())
+    assert got.tolist() == [True, False, True]
+
+
+def test_swing_foot_targets_clear_the_floor_as_high_as_the_scaled_human_foot():
+    human = to_human_motion(make_lafan1_walk(4.0, 30.0, seed=3), name="walk")
+    bmap, robot, params = load_body_map("lafan1"), robot_geometry(), ContactParams()
+    targets = build_targets(human, bmap, robot, params)
+    s = targets.scales[bmap.root_chain.name]
+    for foot in ("left", "right"):
+        k = targets.bodies.index(robot.soles[foot].body)
+        sole = robot.soles[foot]
+        heel = human.joint_pos_w[:, human.index(bmap.contact[f"{foot}_heel"]), 2]
+        toe = human.joint_pos_w[:, human.index(bmap.contact[f"{foot}_toe"]), 2]
+        swing = ~P.fade_weights(targets.contact[foot], 2)[1].astype(bool)
+        assert swing.sum() > 20
+        lowest = np.min([Q.rotate(targets.quat[:, k], np.broadcast_to(c, (len(heel), 3)))[:, 2]
+                         for c in sole.centres], axis=0) + targets.pos[:, k, 2] - sole.radius
+        # the human rises: above each joint's lowest height over the clip (its planted height or
+        # higher), so this bound is looser than the one the targets use
+        rise = np.minimum(heel - heel.min(), toe - toe.min())
+        assert np.all(lowest[swing] >= params.swing_clearance * s * rise[swing] - 0.01)
+        assert lowest[swing].max() > 0.03  # the swing foot does lift
+
+
+def _lafan1() -> Path | None:
+    here = Path(__file__).resolve().parents[1]
+    for base in (here, *here.parents):
+        folder = base.parent / "shared" / "lafan1"
+        if (folder / "ground1_subject4.bvh").is_file():
+            return folder
+    return None
+
+
+@pytest.mark.skipif(_lafan1() is None, reason="real LAFAN1 clips (../shared/lafan1) not present")
+def test_kneeling_on_real_mocap_meets_the_targets():
+    """Ten seconds of ground1_subject4 (getting down, kneeling, on all fours): the issue's targets."""
+    from dataclasses import replace
+
+    from stubborn.retarget.pipeline import Retargeter
+
+    human = read_motion(_lafan1() / "ground1_subject4.bvh", "ground1_subject4")
+    sl = slice(270, 570)
+    human = replace(human, joint_pos_w=human.joint_pos_w[sl], joint_quat_w=human.joint_quat_w[sl])
+    q = Retargeter().retarget(human)[0].quality
+    assert q["low_pct"] > 50  # the slice is mostly on the floor
+    assert q["keypoint_err_mean_mm"] <= 65.0 and q["keypoint_err_p95_mm"] <= 130.0
+    assert q["floor_penetration_max_mm"] <= 5.0
+    assert q["self_collision_pct"] <= 2.0

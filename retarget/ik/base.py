@@ -53,9 +53,9 @@ class IKParams:
     floor_detect: float = 0.05  # m, sole height below which a foot sphere is kept off the floor
     # m, distance below which a pair becomes a constraint: more than a hand moves relative to the
     # body in one step, so that no step crosses a geom between two linearisations (the backtracking
-    # of a sinking step catches the rest); on LAFAN1, 0.08 keeps the same mesh self-collision
-    # figures as 0.15 for half the IK time
-    collision_detect: float = 0.08
+    # of a sinking step catches the rest); on LAFAN1, 0.06 keeps the same mesh self-collision
+    # figures as 0.15 for less than half the IK time
+    collision_detect: float = 0.06
     backtracks: int = 4  # step halvings allowed where a step sinks a self-collision pair
     # body pairs kept apart (on the URDF's collision geometry); empty: every pair that may collide
     collision_bodies: tuple[tuple[str, str], ...] = _avoided_pairs()

@@ -23,7 +23,7 @@ class ContactParams:
     height_on: float = 0.03  # enter contact below this height above the planted height ...
     speed_on: float = 0.30  # ... and below this horizontal speed
     height_off: float = 0.05  # leave contact above this height ...
-    speed_off: float = 0.60  # ... or above this speed
+    speed_off: float = 0.45  # ... or above this speed
     slow_speed: float = 0.20  # frames this slow count for the planted-height estimate ...
     planted_percentile: float = 5.0  # ... which is this percentile of their heights ...
     min_slow_frames: int = 5  # ... when at least this many frames are slow, else
@@ -31,6 +31,20 @@ class ContactParams:
     blend_time: float = 0.15  # planting blended out over this long either side of a contact
     planted_weight_gain: float = 5.0  # foot position weight multiplier while in contact
     flat_dead_zone: float = 0.005  # m (robot), ankle rise above flat that still counts as flat
+    sole_down_cos: float = 0.5  # a foot is planted on its sole only while the target sole normal
+    # is within 60 deg of vertical: kneeling or lying, the human foot rests on its instep or side
+    swing_clearance: float = 1.1  # out of contact the foot's lowest point clears the floor at
+    # least this many times as high as the leg-scaled human ankle and toe do (the smaller rise of
+    # the two): a clip's single best-fit scale of the whole body runs up to 8% above the leg's
+    # (the G1 is wider at the hips and shoulders than the scaled actor); 0 turns it off
+    clearance_fade: float = 0.034  # s, the clearance fades out this long before and after a contact
+    # Any mapped segment (knee, hand, pelvis, a foot on its instep) rests on the floor while its
+    # human joint is this low above the human floor and this slow (m, m/s; hysteresis as above);
+    # its robot body is then held where it came to rest (the floor itself is an IK constraint).
+    rest_height_on: float = 0.12
+    rest_height_off: float = 0.16
+    rest_speed_on: float = 0.15
+    rest_speed_off: float = 0.30
 
 
 def horizontal_speed(pos: np.ndarray, fps: float) -> np.ndarray:
@@ -51,10 +65,15 @@ def planted_height(tracks: list[np.ndarray], fps: float, params: ContactParams) 
     return float(np.percentile(z, params.fallback_percentile))
 
 
-def detect(height: np.ndarray, speed: np.ndarray, params: ContactParams) -> np.ndarray:
-    """(T,) bool contact of one joint with hysteresis; height (T,) m above planted, speed (T,) m/s."""
-    enter = (height < params.height_on) & (speed < params.speed_on)
-    leave = (height > params.height_off) | (speed > params.speed_off)
+def detect(height: np.ndarray, speed: np.ndarray, params: ContactParams, resting: bool = False
+           ) -> np.ndarray:
+    """(T,) bool contact of one joint with hysteresis; height (T,) m above planted, speed (T,) m/s.
+    resting: the thresholds of any segment resting on the floor (rest_*) instead of a foot's."""
+    p = params
+    h_on, h_off, v_on, v_off = ((p.rest_height_on, p.rest_height_off, p.rest_speed_on, p.rest_speed_off)
+                                if resting else (p.height_on, p.height_off, p.speed_on, p.speed_off))
+    enter = (height < h_on) & (speed < v_on)
+    leave = (height > h_off) | (speed > v_off)
     out = np.empty(len(height), dtype=bool)
     state = False
     for t, (e, l) in enumerate(zip(enter.tolist(), leave.tolist())):

@@ -110,21 +110,39 @@ def build_targets(
 
     weights = np.tile(np.array([b.position_weight for b in bmap.bodies]), (T, 1))
     contact, anchor_state = {}, {}
+    # Segments resting on the floor (knees, hands, pelvis, feet on the instep): low and slow in the
+    # source; their bodies are held there. Feet planted on the sole are handled below instead.
+    resting = {}
+    for k, body in enumerate(bmap.bodies):
+        p = human.joint_pos_w[:, human.index(body.joint)]
+        resting[k] = C.detect(p[:, 2] - planted["toe"], C.horizontal_speed(p, fps), params, resting=True)
     for foot in FEET:
         k = next(i for i, b in enumerate(bmap.bodies) if b.foot == foot)
-        flags = {}
+        flags, rise = {}, {}
+        on_sole = P.sole_down(quat[:, k], params)
         for part in ("heel", "toe"):
             p = track[f"{foot}_{part}"]
-            height = p[:, 2] - planted[part] - support.ground_human[foot]
-            flags[part] = C.detect(height, C.horizontal_speed(p, fps), params)
+            # rise above the surface under the foot (the floor, or a support box: support.py)
+            rise[part] = p[:, 2] - planted[part] - support.ground_human[foot]
+            flags[part] = C.detect(rise[part], C.horizontal_speed(p, fps), params) & on_sole
         sole = robot.soles[foot]
         anchor_state[foot] = C.contact_state(flags["heel"], flags["toe"])
         contact[foot] = anchor_state[foot] != C.NONE
         g = support.ground[foot]
-        pos[:, k], quat[:, k] = P.plant_foot(pos[:, k], quat[:, k], anchor_state[foot], sole, fps,
-                                             params, g)
-        pos[:, k] = P.lift_above_floor(pos[:, k], quat[:, k], sole, g)
+        pos[:, k], quat[:, k] = P.plant_foot(
+            pos[:, k], quat[:, k], anchor_state[foot], sole, fps, params, g
+        )
+        # what the scaled human foot clears: the smaller rise of its two joints
+        lift = params.swing_clearance * s_root * np.maximum(np.minimum(rise["heel"], rise["toe"]), 0.0)
+        # faded in over a few frames around each contact, so the IK can land the foot
+        fade = max(1, round(params.clearance_fade * fps))
+        clearance = lift * (1.0 - P.fade_weights(contact[foot], fade)[1])
+        pos[:, k] = P.lift_above_floor(pos[:, k], quat[:, k], sole, g + clearance)
         weights[contact[foot], k] *= params.planted_weight_gain
+        resting[k] &= ~P.fade_weights(contact[foot], P.blend_frames(params, fps))[1].astype(bool)
+    for k, rest in resting.items():
+        if rest.any():
+            pos[:, k] = P.hold_resting(pos[:, k], quat[:, k], rest, fps, params)
 
     toes = np.stack([scaled_track[f"{f}_toe"] for f in FEET], axis=1)  # (T, 2, 3) m, for renders
     return IKTargets(

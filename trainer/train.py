@@ -308,7 +308,10 @@ class StubbornRunner(OnPolicyRunner):
         if due:
             policy = self.policy_copy()
             for cb in due:
-                self.logger.scalars(cb.fn(self, done, policy) or {}, done)
+                scalars = cb.fn(self, done, policy) or {}
+                self.logger.scalars(scalars, done)
+                if scalars and not self.logger.disable_logs:
+                    log.info("  ".join(f"{k.split('/')[-1]} {v:.2f}" for k, v in scalars.items()))
         self.env.termination = termination_at(self.train_cfg.env.termination, done)
         if distributed.agree(time.monotonic() >= self._deadline):  # all ranks stop together
             raise _BudgetSpent
@@ -397,6 +400,14 @@ def train(
     if run_dir is not None:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.yaml").write_text(dump_yaml(cfg))
+    callbacks = list(callbacks or [])
+    if cfg.recovery_probe.interval > 0:
+        from .evaluate import RecoveryProbe  # evaluate imports this module
+
+        probe = RecoveryProbe(cfg.recovery_probe, cfg.env, cfg.motions, device=cfg.runner.device)
+        callbacks.append(
+            Callback(cfg.recovery_probe.interval, lambda runner, it, policy: probe(policy))
+        )
     runner = StubbornRunner(env, cfg, run_dir, callbacks)
     if resume is not None:
         runner.load(resume)

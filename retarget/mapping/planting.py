@@ -100,14 +100,36 @@ def _blend(pos, quat, new_p, new_q, contact, frames) -> tuple[np.ndarray, np.nda
     return new_p, new_q
 
 
-def lift_above_floor(pos: np.ndarray, quat: np.ndarray, sole: Sole,
-                     ground: np.ndarray | None = None) -> np.ndarray:
-    """pos (T, 3) raised where a contact sphere of the foot pose would be below the ground:
-    z = ground (T,) m under the foot, the floor z = 0 if None."""
+def hold_resting(pos: np.ndarray, quat: np.ndarray, rest: np.ndarray, fps: float, params: ContactParams
+                 ) -> np.ndarray:
+    """pos (T, 3) m of a body target held still (horizontally) over each resting segment
+    rest (T,) bool, at where the segment starts; blended out around it like a planted foot."""
+    out = pos.copy()
+    start = None
+    for t in range(len(pos)):
+        if rest[t]:
+            start = t if start is None else start
+            out[t, :2] = pos[start, :2]
+        else:
+            start = None
+    return _blend(pos, quat, out, quat.copy(), rest, blend_frames(params, fps))[0]
+
+
+def sole_down(quat: np.ndarray, params: ContactParams) -> np.ndarray:
+    """(T,) bool: the foot targets quat (T, 4) have the sole facing the floor."""
+    up = Q.rotate(quat, np.broadcast_to(np.array([0.0, 0.0, 1.0]), (len(quat), 3)))
+    return up[:, 2] > params.sole_down_cos
+
+
+def lift_above_floor(
+    pos: np.ndarray, quat: np.ndarray, sole: Sole, clearance: np.ndarray | float = 0.0
+) -> np.ndarray:
+    """pos (T, 3) raised where a contact sphere of the foot pose would be below z = clearance (T,) m
+    (the ground under the foot, plus any swing clearance above it)."""
     T = len(pos)
     lowest = np.min(
         [Q.rotate(quat, np.broadcast_to(c, (T, 3)))[:, 2] for c in sole.centres], axis=0
     ) + pos[:, 2] - sole.radius
     out = pos.copy()
-    out[:, 2] += np.maximum(0.0, (0.0 if ground is None else ground) - lowest)
+    out[:, 2] += np.maximum(0.0, clearance - lowest)
     return out

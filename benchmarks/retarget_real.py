@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from stubborn.motionlib.library import LibraryWriter
 from stubborn.retarget.batch import ClipJob, retarget_jobs
 from stubborn.retarget.io import read_motion
@@ -80,7 +81,9 @@ def table(rows: list[tuple[str, dict]], columns) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, default=default_data(), help="folder of LAFAN1 .bvh files")
+    parser.add_argument(
+        "--data", type=Path, default=default_data(), help="folder of LAFAN1 .bvh files"
+    )
     parser.add_argument("--jobs", type=int, default=2, help="worker processes")
     parser.add_argument("--clips", nargs="*", help="clip names (default: all)")
     parser.add_argument("--solver", default="mink")
@@ -103,8 +106,10 @@ def main() -> None:
                 results.append(res)
         wall = time.perf_counter() - t0
     frames = sum(r.source_frames for r in results)
-    print(f"{len(results)} clips, {frames:,} source frames from {args.data}, solver {args.solver}, "
-          f"{args.jobs} worker(s): {wall:.1f} s = {frames / wall:,.0f} source frames/s end to end")
+    print(
+        f"{len(results)} clips, {frames:,} source frames from {args.data}, solver {args.solver}, "
+        f"{args.jobs} worker(s): {wall:.1f} s = {frames / wall:,.0f} source frames/s end to end"
+    )
 
     rows, seg_rows, lib_rows, notes = [], [], [], []
     scanner = None
@@ -120,7 +125,9 @@ def main() -> None:
         scan = scanner(scanner.qpos(res.traj))
         pairs = worst_self_pairs(scan, scanner.model, 0.005)
         notes.append(f"  {res.job.name}: " + ", ".join(f"{a}/{b} {n}" for a, b, n in pairs))
-    print("\nper clip (independent definitions, stubborn.retarget.post.fidelity; 30 fps after 50 Hz):")
+    print(
+        "\nper clip (independent definitions, stubborn.retarget.post.fidelity; 30 fps after 50 Hz):"
+    )
     print(table(rows, (*COLUMNS, ("speed", "frames/s", "{:,.0f}"))))
     print("\nper segment (keypoint error, mm; low: hip midpoint below 0.75 leg length):")
     print(table(seg_rows, SEGMENTS))
@@ -129,7 +136,10 @@ def main() -> None:
     print("\nself-collision pairs > 5 mm (frames at the source rate):")
     print("\n".join(notes))
     means = {k: np.mean([r[k] for _, r in rows]) for k, *_ in COLUMNS}
-    print("\nmean over clips: " + ", ".join(f"{label} {fmt.format(means[k])}" for k, label, fmt in COLUMNS))
+    print(
+        "\nmean over clips: "
+        + ", ".join(f"{label} {fmt.format(means[k])}" for k, label, fmt in COLUMNS)
+    )
 
 
 if __name__ == "__main__":

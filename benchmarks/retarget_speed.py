@@ -30,8 +30,8 @@ from stubborn.retarget.io.bvh import write_clip
 from stubborn.retarget.pipeline import RetargetConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/fixtures: the synthetic clips
-from tests.fixtures.synthetic import make_lafan1_walk  # noqa: E402
-from tests.fixtures.synthetic_variants import make_varied_clip  # noqa: E402
+from tests.fixtures.synthetic import make_lafan1_walk
+from tests.fixtures.synthetic_variants import make_varied_clip
 
 LAFAN1_FRAMES = 496_672
 STAGES = ("read", "targets", "ik", "cleanup", "quality", "resample_fk")
@@ -55,7 +55,11 @@ QUALITY = (
 def write_clips(folder: Path, clips: int, seconds: float) -> list[ClipJob]:
     jobs = []
     for i in range(clips):
-        clip = make_lafan1_walk(seconds, 30.0, seed=i + 1) if i % 2 == 0 else make_varied_clip(seconds, 30.0, seed=i)
+        clip = (
+            make_lafan1_walk(seconds, 30.0, seed=i + 1)
+            if i % 2 == 0
+            else make_varied_clip(seconds, 30.0, seed=i)
+        )
         path = folder / f"{'walk' if i % 2 == 0 else 'varied'}{i}_subject{i % 5 + 1}.bvh"
         write_clip(path, clip)
         jobs.append(ClipJob(path, path.stem))
@@ -90,18 +94,26 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         jobs = write_clips(folder, args.clips, args.seconds)
-        print(f"{len(jobs)} synthetic LAFAN1-layout clips, {args.seconds:g} s each at 30 fps, solver {args.solver}, "
-              f"self-collision avoidance {'off' if args.no_self_collision else 'on'}")
+        print(
+            f"{len(jobs)} synthetic LAFAN1-layout clips, {args.seconds:g} s each at 30 fps, solver {args.solver}, "
+            f"self-collision avoidance {'off' if args.no_self_collision else 'on'}"
+        )
         for workers in args.jobs:
             wall, frames, results = run(jobs, workers, folder / "lib.h5", config)
             rate = frames / wall
-            print(f"\njobs={workers}: {frames:,} source frames in {wall:.1f} s = {rate:,.0f} frames/s end to end "
-                  f"({rate / workers:,.0f} per worker); all LAFAN1 would take {LAFAN1_FRAMES / rate / 60:.1f} min")
+            print(
+                f"\njobs={workers}: {frames:,} source frames in {wall:.1f} s = {rate:,.0f} frames/s end to end "
+                f"({rate / workers:,.0f} per worker); all LAFAN1 would take {LAFAN1_FRAMES / rate / 60:.1f} min"
+            )
             total = {s: sum(r.times.get(s, 0.0) for r in results) for s in (*STAGES, "write")}
             busy = sum(total.values())
-            print("  per-stage time per source frame (ms, summed over workers; write in the parent):")
+            print(
+                "  per-stage time per source frame (ms, summed over workers; write in the parent):"
+            )
             for stage, seconds in total.items():
-                print(f"    {stage:12s} {1e3 * seconds / frames:7.3f}  ({100 * seconds / busy:4.1f}%)")
+                print(
+                    f"    {stage:12s} {1e3 * seconds / frames:7.3f}  ({100 * seconds / busy:4.1f}%)"
+                )
         qualities = [r.traj.quality for r in results]
         print("\nquality over clips (mean / worst):")
         for key, label in QUALITY:

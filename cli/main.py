@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import typer
 
-from stubborn.cli.eval import evaluate, export, play
-from stubborn.cli.motion import export_motion, import_motion, inspect_motion
-from stubborn.cli.retarget import retarget
-from stubborn.cli.sim2sim import sim2sim
-from stubborn.cli.train import train
+from .eval import evaluate, export, play
+from .motion import export_motion, import_motion, inspect_motion
+from .retarget import retarget
+from .sim2sim import sim2sim
+from .train import train
 
 app = typer.Typer(
     no_args_is_help=True,

@@ -10,7 +10,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from stubborn.cli.common import console, user_errors
+from .common import console, user_errors
 
 
 @user_errors
@@ -43,7 +43,7 @@ def sim2sim(
     model builder, and nothing from the checkpoint: observation layout, joint order, gains,
     default pose, action scale and policy rate come from the ONNX metadata. Reports the metrics of
     `stubborn eval` (MPBPE, MPJPE, MPJVE, Δacc, success) on each clip from its first frame."""
-    from stubborn.trainer.sim2sim import Sim2Sim
+    from ..trainer.sim2sim import Sim2Sim
 
     if out is not None and out.suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"{out}: output must end in .mp4 or .gif")
@@ -122,8 +122,8 @@ def _print(results, policy: Path, motions: Path, layout: str) -> None:
 def _render(recording, sim, out: Path, width: int, height: int) -> None:
     import torch
 
-    from stubborn.motionlib.render import render_qpos
-    from stubborn.trainer.evaluate import ghost_qpos
+    from ..motionlib.render import render_qpos
+    from ..trainer.evaluate import ghost_qpos
 
     robot_q, ref_q = recording
     f32 = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731

@@ -5,58 +5,103 @@ from __future__ import annotations
 import contextlib
 import logging
 from pathlib import Path
-from typing import Optional
 
 import typer
 
-from stubborn.cli.common import console, require_library, user_errors
+from .common import console, require_library, user_errors
 
 
 @user_errors
 def train(
-    motions: Optional[Path] = typer.Option(None, "--motions", help="Motion library (.h5) at 50 Hz; "
-                                           "on --resume, default the checkpoint's"),
-    num_envs: Optional[int] = typer.Option(None, "--num-envs", help="Parallel envs (default 4096)"),
-    max_iterations: Optional[int] = typer.Option(
-        None, "--max-iterations", help="Train until this many PPO iterations are done in total, "
-        "counting those of a resumed checkpoint (default 30000)"),
-    run_dir: Optional[Path] = typer.Option(None, "--run-dir", help="Output folder: config.yaml, "
-                                           "checkpoints, TensorBoard logs (default runs/stubborn, or the "
-                                           "resumed checkpoint's folder)"),
-    resume: Optional[Path] = typer.Option(None, "--resume", help="Continue from this checkpoint: its "
-                                          "configuration, networks, optimizer, iteration and AdpS weights; "
-                                          "options given here override its configuration"),
-    no_pt: bool = typer.Option(False, "--no-pt", help="Hard termination instead of probabilistic "
-                               "(the paper's w/o PT ablation)"),
-    hard_warmup: Optional[int] = typer.Option(None, "--hard-warmup", help="Hard termination for the first "
-                                              "N iterations, PT after (not in the paper; default 0)"),
-    no_adaptive_sampling: bool = typer.Option(False, "--no-adaptive-sampling", help="Uniform start "
-                                              "frames (the paper's w/o AdpS ablation)"),
-    no_domain_rand: bool = typer.Option(False, "--no-domain-rand", help="Nominal physics, no action delay"),
+    motions: Path | None = typer.Option(
+        None,
+        "--motions",
+        help="Motion library (.h5) at 50 Hz; on --resume, default the checkpoint's",
+    ),
+    num_envs: int | None = typer.Option(None, "--num-envs", help="Parallel envs (default 4096)"),
+    max_iterations: int | None = typer.Option(
+        None,
+        "--max-iterations",
+        help="Train until this many PPO iterations are done in total, "
+        "counting those of a resumed checkpoint (default 30000)",
+    ),
+    run_dir: Path | None = typer.Option(
+        None,
+        "--run-dir",
+        help="Output folder: config.yaml, "
+        "checkpoints, TensorBoard logs (default runs/stubborn, or the "
+        "resumed checkpoint's folder)",
+    ),
+    resume: Path | None = typer.Option(
+        None,
+        "--resume",
+        help="Continue from this checkpoint: its "
+        "configuration, networks, optimizer, iteration and AdpS weights; "
+        "options given here override its configuration",
+    ),
+    no_pt: bool = typer.Option(
+        False,
+        "--no-pt",
+        help="Hard termination instead of probabilistic (the paper's w/o PT ablation)",
+    ),
+    hard_warmup: int | None = typer.Option(
+        None,
+        "--hard-warmup",
+        help="Hard termination for the first N iterations, PT after (not in the paper; default 0)",
+    ),
+    no_adaptive_sampling: bool = typer.Option(
+        False, "--no-adaptive-sampling", help="Uniform start frames (the paper's w/o AdpS ablation)"
+    ),
+    no_domain_rand: bool = typer.Option(
+        False, "--no-domain-rand", help="Nominal physics, no action delay"
+    ),
     no_push: bool = typer.Option(False, "--no-push", help="No random pushes"),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Random seed (default 1)"),
-    device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:K: policy, "
-                                         "env tensors and, with the warp backend, physics "
-                                         "(default cpu)"),
-    backend: Optional[str] = typer.Option(None, "--backend", help="Physics: cpu (MuJoCo), "
-                                          "warp (MuJoCo Warp, needs the gpu extra) or auto "
-                                          "(warp on a CUDA device, cpu otherwise) (default auto)"),
-    threads: Optional[int] = typer.Option(None, "--threads", help="Physics threads of the cpu "
-                                          "backend (default: the cores this process may use)"),
-    max_minutes: Optional[float] = typer.Option(None, "--max-minutes", help="Stop (with a checkpoint) "
-                                                "after this many minutes of this invocation"),
-    save_interval: Optional[int] = typer.Option(None, "--save-interval", help="Iterations between "
-                                                "checkpoints (default 500)"),
+    seed: int | None = typer.Option(None, "--seed", help="Random seed (default 1)"),
+    device: str | None = typer.Option(
+        None,
+        "--device",
+        help="cpu, cuda or cuda:K: policy, "
+        "env tensors and, with the warp backend, physics "
+        "(default cpu)",
+    ),
+    backend: str | None = typer.Option(
+        None,
+        "--backend",
+        help="Physics: cpu (MuJoCo), "
+        "warp (MuJoCo Warp, needs the gpu extra) or auto "
+        "(warp on a CUDA device, cpu otherwise) (default auto)",
+    ),
+    threads: int | None = typer.Option(
+        None,
+        "--threads",
+        help="Physics threads of the cpu backend (default: the cores this process may use)",
+    ),
+    max_minutes: float | None = typer.Option(
+        None,
+        "--max-minutes",
+        help="Stop (with a checkpoint) after this many minutes of this invocation",
+    ),
+    save_interval: int | None = typer.Option(
+        None, "--save-interval", help="Iterations between checkpoints (default 500)"
+    ),
     actor_anchor_pos: bool = typer.Option(
-        False, "--actor-anchor-pos", help="The actor also reads the anchor position relative to the "
-        "reference, with the world root height (BeyondMimic's layout; needs a state estimator)"),
-    overrides: Optional[list[str]] = typer.Option(None, "--set", help="Any configuration field, e.g. "
-                                        "--set env.termination.p_term=0.01 (repeatable; see config.yaml)"),
+        False,
+        "--actor-anchor-pos",
+        help="The actor also reads the anchor position relative to the "
+        "reference, with the world root height (BeyondMimic's layout; needs a state estimator)",
+    ),
+    overrides: list[str] | None = typer.Option(
+        None,
+        "--set",
+        help="Any configuration field, e.g. "
+        "--set env.termination.p_term=0.01 (repeatable; see config.yaml)",
+    ),
 ) -> None:
     """Train a tracking policy with probabilistic termination and adaptive sampling (rsl-rl PPO)."""
-    from stubborn.trainer.backend import resolve_backend
-    from stubborn.trainer.config import TrainCfg, apply_overrides
-    from stubborn.trainer.train import config_from_checkpoint, train as run_training
+    from ..trainer.backend import resolve_backend
+    from ..trainer.config import TrainCfg, apply_overrides
+    from ..trainer.train import config_from_checkpoint
+    from ..trainer.train import train as run_training
 
     if resume is None and motions is None:
         raise ValueError("--motions LIB.h5 is required (unless --resume gives a checkpoint)")
@@ -94,12 +139,21 @@ def train(
     cfg = apply_overrides(cfg, sets + list(overrides or []))
     require_library(cfg.motions)
     term = cfg.env.termination
-    pt = "off (hard termination)" if not term.probabilistic else (
-        f"on after {term.hard_warmup_iterations} iterations of hard termination" if term.hard_warmup_iterations else "on")
+    pt = (
+        "off (hard termination)"
+        if not term.probabilistic
+        else (
+            f"on after {term.hard_warmup_iterations} iterations of hard termination"
+            if term.hard_warmup_iterations
+            else "on"
+        )
+    )
     physics = resolve_backend(cfg.env.backend, cfg.runner.device)
-    console.print(f"training on {cfg.motions}: {cfg.env.num_envs} envs ({physics} physics), "
-                  f"PT {pt}, AdpS "
-                  f"{'on' if cfg.env.sampling.enabled else 'off'}, outputs in {cfg.run_dir}")
+    console.print(
+        f"training on {cfg.motions}: {cfg.env.num_envs} envs ({physics} physics), "
+        f"PT {pt}, AdpS "
+        f"{'on' if cfg.env.sampling.enabled else 'off'}, outputs in {cfg.run_dir}"
+    )
     with _progress_on_console():
         run_training(cfg, resume=resume)
 

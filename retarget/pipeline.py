@@ -67,8 +67,12 @@ def decimate(human: HumanMotion, max_fps: float) -> HumanMotion:
     factor = int(np.ceil(human.fps / max_fps - 1e-9))
     if factor <= 1:
         return human
-    return replace(human, fps=human.fps / factor, joint_pos_w=human.joint_pos_w[::factor],
-                   joint_quat_w=human.joint_quat_w[::factor])
+    return replace(
+        human,
+        fps=human.fps / factor,
+        joint_pos_w=human.joint_pos_w[::factor],
+        joint_quat_w=human.joint_quat_w[::factor],
+    )
 
 
 def _floor_model(robot) -> mujoco.MjModel:
@@ -129,7 +133,16 @@ class Retargeter:
             raise IKError(human.source_file, "IK produced NaN/Inf", frame=frame)
         t2 = time.perf_counter()
         blend = blend_frames(self.config.contact, human.fps)
-        qpos, lift = cleanup(qpos, targets, self.robot, self.scanner, self.replant, human.fps, self.config.cleanup, blend)
+        qpos, lift = cleanup(
+            qpos,
+            targets,
+            self.robot,
+            self.scanner,
+            self.replant,
+            human.fps,
+            self.config.cleanup,
+            blend,
+        )
         t3 = time.perf_counter()
         quality = quality_report(qpos, targets, self.robot, human.fps, lift, fk=self.replant.fk)
         traj = RobotTrajectory(

@@ -32,10 +32,14 @@ def write_library(path, clips, height=None, yaw=0.0, shift=(0.0, 0.0, 0.0)):
     with LibraryWriter(path, overwrite=True, fps=FPS) as w:
         for name, T, speed in clips:
             t = np.arange(T) / FPS
-            root = np.stack([speed * t, 0.05 * np.sin(3 * t), np.full(T, height)], 1) @ rot.T + np.array(shift)
+            root = np.stack(
+                [speed * t, 0.05 * np.sin(3 * t), np.full(T, height)], 1
+            ) @ rot.T + np.array(shift)
             psi = yaw + 0.3 * np.sin(t)
             quat = np.stack([np.cos(psi / 2), 0 * t, 0 * t, np.sin(psi / 2)], 1)
-            joints = ROBOT.default_joint_pos + 0.15 * np.sin(2 * np.pi * t)[:, None] * np.linspace(-1, 1, 29)
+            joints = ROBOT.default_joint_pos + 0.15 * np.sin(2 * np.pi * t)[:, None] * np.linspace(
+                -1, 1, 29
+            )
             w.add(RobotTrajectory(name, FPS, root, quat, joints))
     return str(path)
 
@@ -117,7 +121,9 @@ def test_clip_end_and_t_max_are_time_outs(libs):
         assert torch.equal(dones, extras["time_outs"])
         # exactly the envs whose reference reached the last frame of its clip
         assert torch.equal(dones, env.frames_left[frame_before + 1] == 0)
-        assert bool((env.frames_left[env.frame] > 0).all())  # new episodes never start on a last frame
+        assert bool(
+            (env.frames_left[env.frame] > 0).all()
+        )  # new episodes never start on a last frame
 
     cfg = quiet_cfg(12, episode_length=5)
     cfg.sampling.t_max = 5
@@ -127,7 +133,9 @@ def test_clip_end_and_t_max_are_time_outs(libs):
         length_before, frame_before = env.episode_length_buf.clone(), env.frame.clone()
         _, _, dones, extras = env.step(torch.zeros(12, env.num_actions))
         assert torch.equal(dones, extras["time_outs"])
-        assert torch.equal(dones, (length_before + 1 >= 5) | (env.frames_left[frame_before + 1] == 0))
+        assert torch.equal(
+            dones, (length_before + 1 >= 5) | (env.frames_left[frame_before + 1] == 0)
+        )
 
 
 # ---------------------------------------------------------------------------------- invariance
@@ -139,7 +147,9 @@ def perturbed_state(env: TrackingEnv, gen: torch.Generator):
     n, J = env.num_envs, env.num_actions
     pos = ref.root_pos + 0.1 * torch.randn(n, 3, generator=gen)
     quat = quat_mul(quat_from_yaw(0.4 * torch.randn(n, generator=gen)), ref.root_quat)
-    tilt = torch.nn.functional.normalize(torch.cat([torch.ones(n, 1), 0.1 * torch.randn(n, 3, generator=gen)], 1))
+    tilt = torch.nn.functional.normalize(
+        torch.cat([torch.ones(n, 1), 0.1 * torch.randn(n, 3, generator=gen)], 1)
+    )
     quat = quat_mul(tilt, quat)
     joints = ref.tracking.joint_pos + 0.2 * torch.randn(n, J, generator=gen)
     lin = ref.root_lin_vel + 0.3 * torch.randn(n, 3, generator=gen)
@@ -165,7 +175,9 @@ def test_observations_and_rewards_invariant_to_world_yaw_and_shift(libs):
     ]
     outputs = []
     for env, (p, q, v) in zip(envs, states):
-        env.backend.set_state(torch.arange(8), torch.cat([p, q, joints], 1), torch.cat([v, ang_b, jv], 1))
+        env.backend.set_state(
+            torch.arange(8), torch.cat([p, q, joints], 1), torch.cat([v, ang_b, jv], 1)
+        )
         env.actions = 0.1 * torch.ones(8, env.num_actions)
         robot, ref, rewards, term = env.evaluate()
         obs = env.compute_observations(robot, ref)
@@ -187,14 +199,25 @@ def test_tracking_rewards_are_one_at_the_reference_state(libs):
     env.reset(torch.arange(6), start_frames=frames)
     ref = env.reference(env.frame)
     qpos = torch.cat([ref.root_pos, ref.root_quat, ref.tracking.joint_pos], 1)
-    qvel = torch.cat([ref.root_lin_vel, quat_rotate_inverse(ref.root_quat, ref.root_ang_vel), ref.tracking.joint_vel], 1)
+    qvel = torch.cat(
+        [
+            ref.root_lin_vel,
+            quat_rotate_inverse(ref.root_quat, ref.root_ang_vel),
+            ref.tracking.joint_vel,
+        ],
+        1,
+    )
     env.backend.set_state(torch.arange(6), qpos, qvel)
     robot, ref, rewards, term = env.evaluate()
     dt = cfg.rewards.dt
     r = cfg.rewards
-    for key, weight in [("joint_pos", r.joint_pos.weight), ("joint_vel", r.joint_vel.weight),
-                        ("body_lin_vel", r.body_lin_vel.weight), ("body_ang_vel", r.body_ang_vel.weight),
-                        ("body_pos_rel", r.body_pos_rel.weight)]:
+    for key, weight in [
+        ("joint_pos", r.joint_pos.weight),
+        ("joint_vel", r.joint_vel.weight),
+        ("body_lin_vel", r.body_lin_vel.weight),
+        ("body_ang_vel", r.body_ang_vel.weight),
+        ("body_pos_rel", r.body_pos_rel.weight),
+    ]:
         torch.testing.assert_close(rewards[key], torch.full((6,), weight * dt), atol=1e-5, rtol=0)
     assert float(rewards["action_rate"].abs().max()) == 0.0
     assert float(rewards["undesired_contacts"].abs().max()) == 0.0
@@ -233,7 +256,9 @@ def test_backend_kinematics_match_mujoco_and_params_apply():
     mujoco.mj_forward(m, d)
     ids = [m.body(b).id for b in be.body_names]
     np.testing.assert_allclose(be.body_pos_w[1].numpy(), d.xpos[ids], atol=1e-5)
-    np.testing.assert_allclose(np.abs((be.body_quat_w[1].numpy() * d.xquat[ids]).sum(-1)), 1.0, atol=1e-5)
+    np.testing.assert_allclose(
+        np.abs((be.body_quat_w[1].numpy() * d.xquat[ids]).sum(-1)), 1.0, atol=1e-5
+    )
     vel = np.zeros((len(ids), 6))
     for k, b in enumerate(ids):
         mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_XBODY, b, vel[k], 0)
@@ -258,7 +283,13 @@ def test_reset_orientation_noise_is_zyx_euler():
     from stubborn.trainer.env import _quat_from_rpy
 
     rpy = torch.randn(50, 3, dtype=torch.float64)
-    axis = lambda i, a: torch.cat([torch.cos(a / 2)[:, None], torch.eye(3, dtype=a.dtype)[i] * torch.sin(a / 2)[:, None]], 1)  # noqa: E731
+
+    def axis(i, a):
+        return torch.cat(
+            [torch.cos(a / 2)[:, None], torch.eye(3, dtype=a.dtype)[i] * torch.sin(a / 2)[:, None]],
+            1,
+        )
+
     expected = quat_mul(axis(2, rpy[:, 2]), quat_mul(axis(1, rpy[:, 1]), axis(0, rpy[:, 0])))
     torch.testing.assert_close(_quat_from_rpy(rpy), expected)
 
@@ -282,7 +313,9 @@ def expected_terms(env: TrackingEnv) -> dict[str, torch.Tensor]:
 
     def aligned(root_pos, root_quat, pos_w, quat_w):
         yaw_t = rz(root_quat).transpose(1, 2)[:, None]
-        return (yaw_t @ (pos_w - root_pos[:, None])[..., None])[..., 0], yaw_t @ quat_to_matrix(quat_w)
+        return (yaw_t @ (pos_w - root_pos[:, None])[..., None])[..., 0], yaw_t @ quat_to_matrix(
+            quat_w
+        )
 
     p, R = aligned(q[:, :3], q[:, 3:7], be.body_pos_w, be.body_quat_w)
     # the reference's world bodies: its yaw-aligned table rotated back by its own heading
@@ -319,7 +352,9 @@ def test_every_named_observation_slice_holds_its_term(libs, actor_anchor_pos):
     env = TrackingEnv(cfg, libs["base"], seed=0)
     env.reset(torch.arange(6), start_frames=torch.tensor([0, 7, 20, 50, 85, 110]))
     pos, quat, joints, lin, ang_b, jv = perturbed_state(env, torch.Generator().manual_seed(3))
-    env.backend.set_state(torch.arange(6), torch.cat([pos, quat, joints], 1), torch.cat([lin, ang_b, jv], 1))
+    env.backend.set_state(
+        torch.arange(6), torch.cat([pos, quat, joints], 1), torch.cat([lin, ang_b, jv], 1)
+    )
     for _ in range(3):  # some steps so that contact forces and actions are not all zero
         env.step(0.3 * torch.randn(6, env.num_actions, generator=torch.Generator().manual_seed(4)))
     robot, ref, _, _ = env.evaluate()
@@ -328,15 +363,24 @@ def test_every_named_observation_slice_holds_its_term(libs, actor_anchor_pos):
     assert set(expected) == {f.name for f in dc.fields(ObservationsCfg) if "func" in f.metadata}
     actor_names = [n for n, _ in env.obs_layout["actor"]]
     assert ("anchor_pos" in actor_names) == actor_anchor_pos
-    assert {"body_pos", "base_lin_vel", "contacts"}.isdisjoint(actor_names)  # privileged: critic only
+    assert {"body_pos", "base_lin_vel", "contacts"}.isdisjoint(
+        actor_names
+    )  # privileged: critic only
     assert obs["actor"].shape[1] == (160 if actor_anchor_pos else 157)
-    assert [n for n, _ in env.obs_layout["critic"]] == list(expected) and obs["critic"].shape[1] == 319
+    assert [n for n, _ in env.obs_layout["critic"]] == list(expected) and obs["critic"].shape[
+        1
+    ] == 319
     assert float(expected["contacts"].sum()) > 0 and float(expected["actions"].abs().sum()) > 0
     for group in ("actor", "critic"):
         col = 0
         for name, size in env.obs_layout[group]:
-            torch.testing.assert_close(obs[group][:, col:col + size], expected[name], atol=1e-5, rtol=1e-5,
-                                       msg=f"{group} columns {col}:{col + size} ({name})")
+            torch.testing.assert_close(
+                obs[group][:, col : col + size],
+                expected[name],
+                atol=1e-5,
+                rtol=1e-5,
+                msg=f"{group} columns {col}:{col + size} ({name})",
+            )
             col += size
         assert col == obs[group].shape[1]
 
@@ -349,15 +393,19 @@ def test_actor_noise_follows_the_terms(libs):
     robot, ref, _, _ = env.evaluate()
     clean = torch.cat([expected_terms(env)[n] for n, _ in env.obs_layout["actor"]], 1)
     obs = env.compute_observations(robot, ref)
-    torch.testing.assert_close(obs["critic"], torch.cat([expected_terms(env)[n] for n, _ in
-                                                         env.obs_layout["critic"]], 1), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(
+        obs["critic"],
+        torch.cat([expected_terms(env)[n] for n, _ in env.obs_layout["critic"]], 1),
+        atol=1e-5,
+        rtol=1e-5,
+    )
     dev = (obs["actor"] - clean).abs().amax(0)
     col = 0
     for name, size in env.obs_layout["actor"]:
         a = getattr(cfg.observations, name).noise
-        assert float(dev[col:col + size].max()) <= a + 1e-5, name
+        assert float(dev[col : col + size].max()) <= a + 1e-5, name
         if a > 0:
-            assert float(dev[col:col + size].min()) > 0.5 * a, name  # 64 draws reach near a
+            assert float(dev[col : col + size].min()) > 0.5 * a, name  # 64 draws reach near a
         col += size
 
 

@@ -17,13 +17,14 @@ import onnxruntime as ort
 import pytest
 import torch
 from tensordict import TensorDict
+from test_env import ROBOT, write_library
 from typer.testing import CliRunner
 
 from stubborn.cli.main import app
 from stubborn.trainer.backend import MujocoCpuBackend
+from stubborn.trainer.checkpoint import inference_policy, load_checkpoint, read_checkpoint
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
-from stubborn.trainer.checkpoint import inference_policy, load_checkpoint, read_checkpoint
 from stubborn.trainer.evaluate import Evaluator, RecoveryProbe, ghost_qpos
 from stubborn.trainer.recovery import (
     FallenTest,
@@ -36,8 +37,6 @@ from stubborn.trainer.recovery import (
 )
 from stubborn.trainer.torch_math import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse
 from stubborn.trainer.train import StubbornRunner, train
-
-from test_env import ROBOT, write_library
 
 CLIPS = [("walk", 60, 0.4), ("sway", 40, 0.0), ("short", 12, 0.2)]
 
@@ -417,7 +416,9 @@ def test_export_cli_writes_onnx_matching_the_torch_policy(ckpt, tmp_path):
     session = ort.InferenceSession(str(out))
     gen = torch.Generator().manual_seed(1)
     for batch in (1, 16):
-        obs = 2.0 * torch.randn(batch, sum(map(int, meta["observation_dims"].split(","))), generator=gen)
+        obs = 2.0 * torch.randn(
+            batch, sum(map(int, meta["observation_dims"].split(","))), generator=gen
+        )
         with torch.inference_mode():
             expected = policy(TensorDict({"actor": obs}, batch_size=[batch])).numpy()
         got = session.run(["actions"], {"obs": obs.numpy()})[0]

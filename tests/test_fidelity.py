@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from stubborn.motionlib.robot import robot_geometry
 from stubborn.retarget.post import fidelity as F
 
@@ -92,11 +93,15 @@ def test_mesh_model_uses_urdf_geometry_and_excludes_only_nearest_geometric_ances
     m = scanner.model
     import mujoco
 
-    types = [m.geom_type[g] for g in range(m.ngeom) if m.geom_conaffinity[g] and m.geom_bodyid[g] > 0]
+    types = [
+        m.geom_type[g] for g in range(m.ngeom) if m.geom_conaffinity[g] and m.geom_bodyid[g] > 0
+    ]
     assert types.count(mujoco.mjtGeom.mjGEOM_MESH) == 24
     assert types.count(mujoco.mjtGeom.mjGEOM_SPHERE) == 8
     assert types.count(mujoco.mjtGeom.mjGEOM_CYLINDER) == 4
-    excluded = {tuple(sorted((m.body(s >> 16).name, m.body(s & 0xFFFF).name))) for s in m.exclude_signature}
+    excluded = {
+        tuple(sorted((m.body(s >> 16).name, m.body(s & 0xFFFF).name))) for s in m.exclude_signature
+    }
     # the hip pitch link's parent (pelvis) carries its geometry on a fixed child: excluded
     assert tuple(sorted(("pelvis_contour_link", "left_hip_pitch_link"))) in excluded
     # the torso's nearest ancestor with geometry is the pelvis (the waist links have none)
@@ -118,15 +123,22 @@ def test_scan_default_pose_is_clear_and_crossed_legs_and_sunk_root_are_found(sca
     assert 0.0 <= scan.foot_low["left"][0] < 0.01  # the default pose stands on its sole spheres
     assert scan.self_depth[1] > 0.05
     names_hit = {scanner.model.body(int(b)).name for b in scan.self_pair[1]}
-    assert names_hit <= {"left_hip_yaw_link", "right_hip_yaw_link", "left_knee_link", "right_knee_link"}
-    assert scan.floor_depth[2] == pytest.approx(-scan.foot_low["left"][2], abs=1e-6) and scan.floor_depth[2] > 0.04
+    assert names_hit <= {
+        "left_hip_yaw_link",
+        "right_hip_yaw_link",
+        "left_knee_link",
+        "right_knee_link",
+    }
+    assert (
+        scan.floor_depth[2] == pytest.approx(-scan.foot_low["left"][2], abs=1e-6)
+        and scan.floor_depth[2] > 0.04
+    )
 
 
 def test_report_of_a_retargeted_walk(scanner):
     """End to end on a synthetic walk: the figures exist, are finite, and a plain walk scores well."""
     from stubborn.retarget.io import to_human_motion
     from stubborn.retarget.pipeline import Retargeter
-
     from tests.fixtures.synthetic import make_lafan1_walk
 
     human = to_human_motion(make_lafan1_walk(3.0, 30.0, seed=2), name="walk")

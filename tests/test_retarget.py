@@ -86,19 +86,25 @@ def test_lafan1_offsets_follow_the_documented_convention():
     # +90 deg (x down, y left, z forward).
     elbow = Q.from_matrix(np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]]))  # Ry(+90)
     hanging = Q.from_matrix(np.array([-U, -L, -F]).T)
-    assert abs(np.dot(Q.mul(hanging, offsets["left_elbow_link"]), elbow)) == pytest.approx(1.0, abs=1e-6)
+    assert abs(np.dot(Q.mul(hanging, offsets["left_elbow_link"]), elbow)) == pytest.approx(
+        1.0, abs=1e-6
+    )
 
 
 def test_smpl_offsets_in_the_t_pose():
     """SMPL zero pose facing +x: every joint frame is the identity; legs/trunk map to the G1's zero
     pose, the arms to the G1's arms raised sideways (shoulder roll +-90 deg, elbow straight)."""
     T = 1
-    pos, quat = smpl_forward_kinematics(np.zeros((T, 3)), ROOT_ORIENT_FACING_X[None], np.zeros((T, 63)))
+    pos, quat = smpl_forward_kinematics(
+        np.zeros((T, 3)), ROOT_ORIENT_FACING_X[None], np.zeros((T, 63))
+    )
     assert np.allclose(np.abs(quat[..., 0]), 1.0, atol=1e-9)
     offsets = {b.robot: b.offset for b in load_body_map("smpl").bodies}
     rx = lambda a: Q.from_axis_angle(np.array([a, 0.0, 0.0]))  # noqa: E731
     ry90 = Q.from_axis_angle(np.array([0.0, np.pi / 2, 0.0]))
-    assert np.allclose(offsets["pelvis"], [1, 0, 0, 0]) and np.allclose(offsets["left_ankle_roll_link"], [1, 0, 0, 0])
+    assert np.allclose(offsets["pelvis"], [1, 0, 0, 0]) and np.allclose(
+        offsets["left_ankle_roll_link"], [1, 0, 0, 0]
+    )
     assert abs(np.dot(offsets["left_shoulder_yaw_link"], rx(np.pi / 2))) == pytest.approx(1.0)
     assert abs(np.dot(offsets["right_shoulder_yaw_link"], rx(-np.pi / 2))) == pytest.approx(1.0)
     assert abs(np.dot(offsets["left_elbow_link"], Q.mul(rx(np.pi / 2), ry90))) == pytest.approx(1.0)
@@ -126,7 +132,9 @@ def test_chain_scales_come_from_segment_lengths(walk_human, tmp_path):
     bmap = load_body_map("lafan1")
     scales = chain_scales(bmap, walk_human, robot)
     # Legs: (hip roll -> knee -> ankle roll of the G1) / (LAFAN1 thigh 43.5 + shin 42.37 cm).
-    g1_leg = robot.distance("left_hip_roll_link", "left_knee_link") + robot.distance("left_knee_link", "left_ankle_roll_link")
+    g1_leg = robot.distance("left_hip_roll_link", "left_knee_link") + robot.distance(
+        "left_knee_link", "left_ankle_roll_link"
+    )
     assert scales["leg"] == pytest.approx(g1_leg / 0.8587, rel=1e-3)
     assert 0.5 < scales["arm"] < 0.8 and 0.6 < scales["trunk"] < 0.9
     text = bmap.path.read_text().replace('name = "arm"\n', 'name = "arm"\noverride = 0.5\n')
@@ -140,8 +148,14 @@ def test_twist_flips_are_detected_on_a_leg_convention_mismatch(walk_human):
     feet are flipped, the trunk and arms (same convention as LAFAN1) are not."""
     offsets, flipped = calibrated_offsets(walk_human, load_body_map("lafan1"))
     assert sorted(flipped) == sorted(
-        ["left_hip_yaw_link", "right_hip_yaw_link", "left_knee_link", "right_knee_link",
-         "left_ankle_roll_link", "right_ankle_roll_link"]
+        [
+            "left_hip_yaw_link",
+            "right_hip_yaw_link",
+            "left_knee_link",
+            "right_knee_link",
+            "left_ankle_roll_link",
+            "right_ankle_roll_link",
+        ]
     )
     foot = walk_human.index("LeftToe")
     k = [b.robot for b in load_body_map("lafan1").bodies].index("left_ankle_roll_link")
@@ -159,7 +173,9 @@ def test_contact_hysteresis():
     speed = np.zeros_like(height)
     # enters below 3 cm, stays up to 5 cm, leaves above it, re-enters only below 3 cm
     assert C.detect(height, speed, params).tolist() == [False, True, True, True, False, False, True]
-    assert not C.detect(np.zeros(3), np.full(3, 1.0), params).any()  # too fast: sliding, not planted
+    assert not C.detect(
+        np.zeros(3), np.full(3, 1.0), params
+    ).any()  # too fast: sliding, not planted
 
 
 def test_walk_quality_meets_the_targets(walk_human, retargeter):
@@ -181,7 +197,9 @@ def test_root_lowered_where_a_straight_leg_cannot_reach_its_heel_strike():
     # seed 1 lands a heel with the knee straight at frame 4: without lowering the root that
     # heel hangs 8.5 mm above the floor
     human = to_human_motion(make_varied_clip(5.0, 30.0, seed=1), name="reach")
-    unlowered = Retargeter(RetargetConfig(cleanup=CleanupParams(reach_passes=0))).retarget(human)[0].quality
+    unlowered = (
+        Retargeter(RetargetConfig(cleanup=CleanupParams(reach_passes=0))).retarget(human)[0].quality
+    )
     lowered = Retargeter().retarget(human)[0].quality
     assert unlowered["foot_float_max_mm"] > 6.0
     assert lowered["foot_float_max_mm"] < 5.0  # the issue's target
@@ -281,16 +299,27 @@ def test_one_clip_naming_rule(tmp_path):
     assert clip_name(link, tmp_path / "lib") == "walks/linked"
     assert clip_name(target, tmp_path / "lib") == "walk1_subject1"
     assert clip_name(target) == "walk1_subject1"
-    npz = write_smplh_npz(tmp_path / "lib" / "CMU" / "01_01_poses.npz", *make_amass_walk(1.0, 30.0), fps=30.0)
-    assert read_amass(npz, root_dir=tmp_path / "lib").name == clip_name(npz, tmp_path / "lib") == "CMU/01_01_poses"
+    npz = write_smplh_npz(
+        tmp_path / "lib" / "CMU" / "01_01_poses.npz", *make_amass_walk(1.0, 30.0), fps=30.0
+    )
+    assert (
+        read_amass(npz, root_dir=tmp_path / "lib").name
+        == clip_name(npz, tmp_path / "lib")
+        == "CMU/01_01_poses"
+    )
 
 
 def test_every_output_constant_is_in_the_run_record(walk_human):
     """The record a library stores is asdict(RetargetConfig): its fields decide the output."""
     record = dataclasses.asdict(RetargetConfig())
-    assert record["contact"]["planted_percentile"] == 5.0 and record["calibration"]["flip_below"] == -0.3
+    assert (
+        record["contact"]["planted_percentile"] == 5.0
+        and record["calibration"]["flip_below"] == -0.3
+    )
     assert record["cleanup"]["replant"]["iterations"] == 3 and record["ik"]["backtracks"] == 4
-    flip_all = RetargetConfig(calibration=CalibrationParams(flip_below=2.0))  # every cosine is below 2
+    flip_all = RetargetConfig(
+        calibration=CalibrationParams(flip_below=2.0)
+    )  # every cosine is below 2
     bmap = load_body_map("lafan1")
     _, flipped = calibrated_offsets(walk_human, bmap, flip_all.calibration)
     assert len(flipped) == len(bmap.bodies)
@@ -299,8 +328,20 @@ def test_every_output_constant_is_in_the_run_record(walk_human):
 def test_amass_files_go_through_the_same_pipeline(tmp_path):
     walk = make_amass_walk(2.0, 120.0)
     (tmp_path / "CMU" / "01").mkdir(parents=True)
-    write_smplh_npz(tmp_path / "CMU" / "01" / "01_01_poses.npz", walk.trans, walk.root_orient, walk.pose_body, 120.0)
-    write_smplx_npz(tmp_path / "CMU" / "01" / "01_02_stageii.npz", walk.trans, walk.root_orient, walk.pose_body, 120.0)
+    write_smplh_npz(
+        tmp_path / "CMU" / "01" / "01_01_poses.npz",
+        walk.trans,
+        walk.root_orient,
+        walk.pose_body,
+        120.0,
+    )
+    write_smplx_npz(
+        tmp_path / "CMU" / "01" / "01_02_stageii.npz",
+        walk.trans,
+        walk.root_orient,
+        walk.pose_body,
+        120.0,
+    )
     write_shape_npz(tmp_path / "CMU" / "01" / "shape.npz")
     files = find_motion_files([tmp_path])
     jobs = [ClipJob(f, clip_name(f, root)) for f, root in files]
@@ -313,7 +354,9 @@ def test_amass_files_go_through_the_same_pipeline(tmp_path):
         assert res.traj.fps == 60.0  # decimated from 120 Hz before the IK
         assert q["twist_flips"] == 0 and q["joint_limit_violations"] == 0
         assert q["floor_penetration_max_mm"] <= 5.0 and q["foot_slide_mean_cm_s"] <= 3.0
-    np.testing.assert_allclose(results["CMU/01/01_01_poses"].traj.joint_pos, results["CMU/01/01_02_stageii"].traj.joint_pos)
+    np.testing.assert_allclose(
+        results["CMU/01/01_01_poses"].traj.joint_pos, results["CMU/01/01_02_stageii"].traj.joint_pos
+    )
 
 
 def test_worker_processes_give_the_same_library_rows(tmp_path):
@@ -330,7 +373,9 @@ def test_read_motion_forces_a_format(tmp_path):
     assert read_motion(path, "w", "bvh").num_frames == 60
     with pytest.raises(ValueError, match="unknown motion format"):
         read_motion(path, "w")
-    assert "MOTION" in format_bvh(["Hips"], np.array([-1]), np.zeros((1, 3)), [("Xposition",)], 0.1, np.zeros((1, 1)))
+    assert "MOTION" in format_bvh(
+        ["Hips"], np.array([-1]), np.zeros((1, 3)), [("Xposition",)], 0.1, np.zeros((1, 1))
+    )
 
 
 def test_placo_backend_gives_a_clean_trajectory(walk_human):

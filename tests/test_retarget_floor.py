@@ -6,13 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from stubborn.motionlib import quat as Q
 from stubborn.motionlib.robot import robot_geometry
 from stubborn.retarget.io import read_motion, to_human_motion
 from stubborn.retarget.mapping import ContactParams, build_targets, load_body_map
 from stubborn.retarget.mapping import contacts as C
 from stubborn.retarget.mapping import planting as P
-
 from tests.fixtures.synthetic import make_lafan1_walk
 
 
@@ -35,14 +35,24 @@ def test_resting_detection_uses_its_own_thresholds():
     height = np.array([0.3, 0.10, 0.13, 0.14, 0.2, 0.13, 0.10])
     speed = np.full(7, 0.1)
     # a knee 10-14 cm above the floor rests (a foot joint would not: above 3 cm)
-    assert C.detect(height, speed, params, resting=True).tolist() == [False, True, True, True, False, False, True]
+    assert C.detect(height, speed, params, resting=True).tolist() == [
+        False,
+        True,
+        True,
+        True,
+        False,
+        False,
+        True,
+    ]
     assert not C.detect(height, speed, params).any()
     assert not C.detect(np.zeros(3), np.full(3, 1.0), params, resting=True).any()  # sliding
 
 
 def test_sole_down_tells_a_standing_foot_from_one_on_its_instep():
     flat = np.array([[1.0, 0.0, 0.0, 0.0]])
-    pitched = Q.from_matrix(np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]]))[None]  # 180 deg
+    pitched = Q.from_matrix(np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]]))[
+        None
+    ]  # 180 deg
     tilted = np.array([[np.cos(0.3), 0.0, np.sin(0.3), 0.0]])  # 34 deg toe-down: still on the sole
     got = P.sole_down(np.concatenate([flat, pitched, tilted]), ContactParams())
     assert got.tolist() == [True, False, True]
@@ -60,8 +70,17 @@ def test_swing_foot_targets_clear_the_floor_as_high_as_the_scaled_human_foot():
         toe = human.joint_pos_w[:, human.index(bmap.contact[f"{foot}_toe"]), 2]
         swing = ~P.fade_weights(targets.contact[foot], 2)[1].astype(bool)
         assert swing.sum() > 20
-        lowest = np.min([Q.rotate(targets.quat[:, k], np.broadcast_to(c, (len(heel), 3)))[:, 2]
-                         for c in sole.centres], axis=0) + targets.pos[:, k, 2] - sole.radius
+        lowest = (
+            np.min(
+                [
+                    Q.rotate(targets.quat[:, k], np.broadcast_to(c, (len(heel), 3)))[:, 2]
+                    for c in sole.centres
+                ],
+                axis=0,
+            )
+            + targets.pos[:, k, 2]
+            - sole.radius
+        )
         # the human rises: above each joint's lowest height over the clip (its planted height or
         # higher), so this bound is looser than the one the targets use
         rise = np.minimum(heel - heel.min(), toe - toe.min())

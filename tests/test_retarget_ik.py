@@ -42,8 +42,13 @@ def _random_poses(model, n: int, seed: int = 0):
 def test_gap_limit_is_minks_bound_per_step_and_pushes_out_of_penetration(ik_model):
     model, pairs = ik_model
     ours = GapLimit(model, pairs, GAIN, MARGIN, DETECT)
-    theirs = mink.CollisionAvoidanceLimit(model, pairs, gain=GAIN, minimum_distance_from_collisions=MARGIN,
-                                          collision_detection_distance=DETECT)
+    theirs = mink.CollisionAvoidanceLimit(
+        model,
+        pairs,
+        gain=GAIN,
+        minimum_distance_from_collisions=MARGIN,
+        collision_detection_distance=DETECT,
+    )
     assert ours.geom_id_pairs == theirs.geom_id_pairs
     dt = 1.0 / 30.0
     outside = inside = 0
@@ -86,9 +91,14 @@ def test_backends_return_an_ik_solution(backend):
     bmap = load_body_map("lafan1")
     human = to_human_motion(make_varied_clip(0.5, 30.0, seed=3), name="short")
     targets = build_targets(human, bmap, robot)
-    solution = backend(robot, tuple(b.robot for b in bmap.bodies), IKParams()).solve(targets, human.fps)
+    solution = backend(robot, tuple(b.robot for b in bmap.bodies), IKParams()).solve(
+        targets, human.fps
+    )
     assert isinstance(solution, IKSolution)
-    assert solution.qpos.shape == (human.num_frames, robot.model.nq) and np.isfinite(solution.qpos).all()
+    assert (
+        solution.qpos.shape == (human.num_frames, robot.model.nq)
+        and np.isfinite(solution.qpos).all()
+    )
     assert solution.first_frame_iters >= 1 and solution.iterations >= human.num_frames - 1
 
 

@@ -57,11 +57,15 @@ _POINTS = {
 }
 # Joints moved sinusoidally (amplitude rad, frequency Hz); the legs follow the pelvis.
 _UPPER = {
-    "waist_yaw_joint": (0.3, 0.5), "waist_pitch_joint": (0.15, 0.4),
-    "left_shoulder_pitch_joint": (0.6, 0.6), "right_shoulder_pitch_joint": (0.6, 0.7),
+    "waist_yaw_joint": (0.3, 0.5),
+    "waist_pitch_joint": (0.15, 0.4),
+    "left_shoulder_pitch_joint": (0.6, 0.6),
+    "right_shoulder_pitch_joint": (0.6, 0.7),
     # shoulder roll small enough that the hands pass the hips without touching them (URDF meshes)
-    "left_shoulder_roll_joint": (0.05, 0.5), "right_shoulder_roll_joint": (0.05, 0.45),
-    "left_elbow_joint": (0.4, 0.8), "right_elbow_joint": (0.4, 0.75),
+    "left_shoulder_roll_joint": (0.05, 0.5),
+    "right_shoulder_roll_joint": (0.05, 0.45),
+    "left_elbow_joint": (0.4, 0.8),
+    "right_elbow_joint": (0.4, 0.75),
 }
 
 
@@ -79,7 +83,9 @@ def known_g1_motion() -> np.ndarray:
         qpos[:, robot.joint_qpos[cfg.joint_names.index(name)]] += amp * np.sin(2 * np.pi * hz * t)
     # Legs: re-solved so that both feet keep their default-pose placement.
     fk = BatchedFK(robot.model, cfg)
-    pos, quat = fk(robot.default_qpos[None, :3], robot.default_qpos[None, 3:7], cfg.default_joint_pos[None])
+    pos, quat = fk(
+        robot.default_qpos[None, :3], robot.default_qpos[None, 3:7], cfg.default_joint_pos[None]
+    )
     names = fk.body_names
     feet = tuple(robot.soles[f].body for f in ("left", "right"))
     T = len(t)
@@ -87,9 +93,15 @@ def known_g1_motion() -> np.ndarray:
         bodies=feet,
         pos=np.stack([np.tile(pos[0, names.index(b)], (T, 1)) for b in feet], axis=1),
         quat=np.stack([np.tile(quat[0, names.index(b)], (T, 1)) for b in feet], axis=1),
-        position_weight=np.ones((T, 2)), orientation_weight=np.ones(2), keypoints=np.zeros((T, 2, 3)),
-        local_points=np.zeros((2, 3)), contact={"left": np.ones(T, bool), "right": np.ones(T, bool)},
-        anchor_state={"left": np.full(T, C.FLAT), "right": np.full(T, C.FLAT)}, ground=0.0, scales={}, flipped=[],
+        position_weight=np.ones((T, 2)),
+        orientation_weight=np.ones(2),
+        keypoints=np.zeros((T, 2, 3)),
+        local_points=np.zeros((2, 3)),
+        contact={"left": np.ones(T, bool), "right": np.ones(T, bool)},
+        anchor_state={"left": np.full(T, C.FLAT), "right": np.full(T, C.FLAT)},
+        ground=0.0,
+        scales={},
+        flipped=[],
     )
     replant = LegReplanter(robot)
     for _ in range(5):
@@ -136,7 +148,11 @@ def _write(path, names, p_h, q_h) -> None:
     """HumanMotion-convention world poses (T, J, 3) m / (T, J, 4) -> LAFAN1 BVH (Y-up cm, ZYX)."""
     skel = lafan1_skeleton()
     C_ = Y_UP_TO_Z_UP
-    R_h = Rotation.from_quat(Q.wxyz_to_xyzw(q_h.reshape(-1, 4))).as_matrix().reshape(*q_h.shape[:2], 3, 3)
+    R_h = (
+        Rotation.from_quat(Q.wxyz_to_xyzw(q_h.reshape(-1, 4)))
+        .as_matrix()
+        .reshape(*q_h.shape[:2], 3, 3)
+    )
     R_f = C_.T @ R_h @ C_  # the file's world orientations (Y-up)
     p_f = p_h @ C_ * 100.0  # p_f = C^T p_h, cm
     offsets = np.zeros((len(names), 3))
@@ -146,12 +162,22 @@ def _write(path, names, p_h, q_h) -> None:
             local = R_f[:, j]
         else:
             rel = np.einsum("tji,tj->ti", R_f[:, parent], p_f[:, j] - p_f[:, parent])
-            offsets[j] = rel.mean(axis=0)  # constant offsets: the G1's relations are rigid or nearly
+            offsets[j] = rel.mean(
+                axis=0
+            )  # constant offsets: the G1's relations are rigid or nearly
             local = np.swapaxes(R_f[:, parent], 1, 2) @ R_f[:, j]
         euler = Rotation.from_matrix(local).as_euler("ZYX", degrees=True)
         columns.append(np.unwrap(euler, period=360.0, axis=0))
     offsets[0] = p_f[0, 0]
-    write_bvh(path, names, skel.parents, offsets, skel.channels, 1.0 / FPS, np.concatenate(columns, axis=1))
+    write_bvh(
+        path,
+        names,
+        skel.parents,
+        offsets,
+        skel.channels,
+        1.0 / FPS,
+        np.concatenate(columns, axis=1),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -201,7 +227,9 @@ def test_planted_feet_stay_planted_and_on_the_floor(roundtrip):
     pos, quat = fk(traj.root_pos, traj.root_quat, traj.joint_pos)
     for foot, sole in robot.soles.items():
         b = fk.body_names.index(sole.body)
-        centre = pos[:, b] + Q.rotate(quat[:, b], np.broadcast_to(sole.anchors["flat"], pos[:, b].shape))
+        centre = pos[:, b] + Q.rotate(
+            quat[:, b], np.broadcast_to(sole.anchors["flat"], pos[:, b].shape)
+        )
         speed = np.linalg.norm(np.diff(centre[:, :2], axis=0), axis=1) * FPS
         assert speed.max() < 0.03, foot
         assert np.abs(centre[:, 2] - sole.radius).max() < 0.005, foot

@@ -6,14 +6,13 @@ from __future__ import annotations
 import pytest
 import torch
 import yaml
+from test_env import write_library
 from typer.testing import CliRunner
 
 from stubborn.cli.main import app
-from stubborn.trainer.config import TrainCfg, apply_overrides, from_dict, to_dict
 from stubborn.trainer.checkpoint import CheckpointMismatch, load_checkpoint
+from stubborn.trainer.config import TrainCfg, apply_overrides, from_dict, to_dict
 from stubborn.trainer.train import StubbornRunner, train
-
-from test_env import write_library
 
 
 @pytest.fixture(scope="module")
@@ -37,29 +36,52 @@ def tiny_cfg(lib: str, run_dir, **runner) -> TrainCfg:
 def test_cli_trains_two_iterations_then_resumes(lib, tmp_path):
     run = tmp_path / "run"
     cli = CliRunner()
-    args = ["train", "--motions", lib, "--num-envs", "4", "--max-iterations", "2", "--run-dir", str(run),
-            "--set", "runner.num_steps_per_env=12", "--set", "policy.actor_hidden_dims=[32, 32]",
-            "--set", "policy.critic_hidden_dims=[32, 32]", "--no-pt"]
+    args = [
+        "train",
+        "--motions",
+        lib,
+        "--num-envs",
+        "4",
+        "--max-iterations",
+        "2",
+        "--run-dir",
+        str(run),
+        "--set",
+        "runner.num_steps_per_env=12",
+        "--set",
+        "policy.actor_hidden_dims=[32, 32]",
+        "--set",
+        "policy.critic_hidden_dims=[32, 32]",
+        "--no-pt",
+    ]
     result = cli.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "it 2/2" in result.output
     written = yaml.safe_load((run / "config.yaml").read_text())
-    assert written["env"]["num_envs"] == 4 and written["env"]["termination"]["probabilistic"] is False
+    assert (
+        written["env"]["num_envs"] == 4 and written["env"]["termination"]["probabilistic"] is False
+    )
     first = load_checkpoint(run / "model_2.pt")
     assert first["iter"] == 2
     assert first["obs_layout"]["actor"][0] == ("command", 58)
     assert "anchor_pos" not in dict(first["obs_layout"]["actor"])  # proprioceptive by default
     assert "anchor_pos" in dict(first["obs_layout"]["critic"])
     weights = first["sampler"]["weights"]
-    assert float(weights.min()) < 1.0  # 24 steps on 20-30 frame clips: episodes ended and updated AdpS
+    assert (
+        float(weights.min()) < 1.0
+    )  # 24 steps on 20-30 frame clips: episodes ended and updated AdpS
     assert list(run.glob("events.out.tfevents.*"))
 
-    result = cli.invoke(app, ["train", "--resume", str(run / "model_2.pt"), "--max-iterations", "4"])
+    result = cli.invoke(
+        app, ["train", "--resume", str(run / "model_2.pt"), "--max-iterations", "4"]
+    )
     assert result.exit_code == 0, result.output
     assert "resumed" in result.output and "it 3/4" in result.output and "it 2/" not in result.output
     second = load_checkpoint(run / "model_4.pt")
     assert second["iter"] == 4
-    assert second["config"]["env"]["termination"]["probabilistic"] is False  # the checkpoint's config
+    assert (
+        second["config"]["env"]["termination"]["probabilistic"] is False
+    )  # the checkpoint's config
     # Adam's step count continued from the first run's (2 iterations x 5 epochs x 4 mini-batches)
     steps = [s["step"] for s in second["optimizer_state_dict"]["state"].values()]
     assert float(steps[0]) == 4 * 5 * 4
@@ -102,7 +124,12 @@ def test_hard_warmup_switches_to_pt_after_its_iterations(lib, tmp_path, monkeypa
     monkeypatch.setattr(env_module.TrackingEnv, "step", recording)
     train(cfg)
     assert rules == [False] * 24 + [True] * 12  # 12 steps per iteration
-    assert load_checkpoint(tmp_path / "model_3.pt")["config"]["env"]["termination"]["hard_warmup_iterations"] == 2
+    assert (
+        load_checkpoint(tmp_path / "model_3.pt")["config"]["env"]["termination"][
+            "hard_warmup_iterations"
+        ]
+        == 2
+    )
 
 
 def test_ctrl_c_saves_a_checkpoint_and_returns(lib, tmp_path, monkeypatch):
@@ -126,8 +153,15 @@ def test_ctrl_c_saves_a_checkpoint_and_returns(lib, tmp_path, monkeypatch):
 
 
 def test_config_overrides_round_trip():
-    cfg = apply_overrides(TrainCfg(), ["env.domain_rand.friction=[0.5, 0.9]", "env.termination.p_term=0.01",
-                                       "runner.device=cuda", "env.push.enabled=false"])
+    cfg = apply_overrides(
+        TrainCfg(),
+        [
+            "env.domain_rand.friction=[0.5, 0.9]",
+            "env.termination.p_term=0.01",
+            "runner.device=cuda",
+            "env.push.enabled=false",
+        ],
+    )
     assert cfg.env.domain_rand.friction == (0.5, 0.9) and cfg.env.termination.p_term == 0.01
     assert cfg.runner.device == "cuda" and cfg.env.push.enabled is False
     assert from_dict(TrainCfg, yaml.safe_load(yaml.safe_dump(to_dict(cfg)))) == cfg
@@ -148,9 +182,13 @@ def test_cli_refuses_bad_input(lib, tmp_path):
 
     with h5py.File(slow, "r+") as h:  # pretend it was written at 30 Hz
         h.attrs["fps"] = 30.0
-    result = cli.invoke(app, ["train", "--motions", slow, "--num-envs", "4", "--run-dir", str(tmp_path / "r")])
+    result = cli.invoke(
+        app, ["train", "--motions", slow, "--num-envs", "4", "--run-dir", str(tmp_path / "r")]
+    )
     assert result.exit_code == 2 and "30.0 Hz" in result.output
-    result = cli.invoke(app, ["train", "--motions", lib, "--set", "env.nope=1", "--run-dir", str(tmp_path / "r")])
+    result = cli.invoke(
+        app, ["train", "--motions", lib, "--set", "env.nope=1", "--run-dir", str(tmp_path / "r")]
+    )
     assert result.exit_code == 2 and "env.nope" in result.output
 
 
@@ -207,8 +245,12 @@ def test_checkpoint_from_a_cuda_machine_resumes_on_cpu(lib, tmp_path):
     cfg = tiny_cfg(lib, tmp_path / "a", max_iterations=1)
     train(cfg)
     state = load_checkpoint(tmp_path / "a" / "model_1.pt")
-    state["rng"] = {**state["rng"], "env": torch.arange(16, dtype=torch.uint8), "env_device": "cuda",
-                    "cuda": [torch.arange(16, dtype=torch.uint8)]}
+    state["rng"] = {
+        **state["rng"],
+        "env": torch.arange(16, dtype=torch.uint8),
+        "env_device": "cuda",
+        "cuda": [torch.arange(16, dtype=torch.uint8)],
+    }
     gpu = tmp_path / "gpu.pt"
     _cuda_tagged_save(state, gpu)
     if not torch.cuda.is_available():
@@ -226,8 +268,10 @@ def test_checkpoint_from_a_cuda_machine_resumes_on_cpu(lib, tmp_path):
     assert runner.current_learning_iteration == 2
 
     # The same file through `stubborn train --resume` on this machine.
-    result = CliRunner().invoke(app, ["train", "--resume", str(gpu), "--max-iterations", "2",
-                                      "--run-dir", str(tmp_path / "b")])
+    result = CliRunner().invoke(
+        app,
+        ["train", "--resume", str(gpu), "--max-iterations", "2", "--run-dir", str(tmp_path / "b")],
+    )
     assert result.exit_code == 0, result.output
     assert load_checkpoint(tmp_path / "b" / "model_2.pt")["rng"]["env_device"] == "cpu"
 
@@ -256,6 +300,8 @@ def test_progress_goes_through_logging_and_the_trainer_never_imports_the_cli(lib
         train(cfg)
     lines = [r.getMessage() for r in caplog.records if r.name == "stubborn.trainer.train"]
     assert [line.split()[1] for line in lines if line.startswith("it ")] == ["1/2", "2/2"]
-    code = ("import sys, stubborn.trainer.train, stubborn.trainer.sim2sim; "
-            "sys.exit(any(m.startswith('stubborn.cli') for m in sys.modules))")
+    code = (
+        "import sys, stubborn.trainer.train, stubborn.trainer.sim2sim; "
+        "sys.exit(any(m.startswith('stubborn.cli') for m in sys.modules))"
+    )
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0

@@ -64,9 +64,13 @@ def test_quat_rotate_mul_conj_agree_with_matrices():
     v = torch.randn(64, 3, generator=g, dtype=F64)
     ra, rb = quat_to_matrix(a), quat_to_matrix(b)
     torch.testing.assert_close(quat_rotate(a, v), (ra @ v[..., None])[..., 0])
-    torch.testing.assert_close(quat_rotate_inverse(a, v), (ra.transpose(-1, -2) @ v[..., None])[..., 0])
+    torch.testing.assert_close(
+        quat_rotate_inverse(a, v), (ra.transpose(-1, -2) @ v[..., None])[..., 0]
+    )
     torch.testing.assert_close(quat_to_matrix(quat_mul(a, b)), ra @ rb)
-    torch.testing.assert_close(quat_mul(a, quat_conj(a)), torch.tensor([1.0, 0, 0, 0], dtype=F64).expand(64, 4))
+    torch.testing.assert_close(
+        quat_mul(a, quat_conj(a)), torch.tensor([1.0, 0, 0, 0], dtype=F64).expand(64, 4)
+    )
     # broadcasting a root quaternion (N, 1, 4) over bodies (N, B, 3)
     vb = torch.randn(64, 5, 3, generator=g, dtype=F64)
     torch.testing.assert_close(quat_rotate(a[:, None], vb), (ra[:, None] @ vb[..., None])[..., 0])
@@ -123,7 +127,9 @@ def random_world(g: torch.Generator, n: int = 32, b: int = 6) -> dict[str, torch
     }
 
 
-def move_world(world: dict[str, torch.Tensor], alpha: torch.Tensor, shift: torch.Tensor) -> dict[str, torch.Tensor]:
+def move_world(
+    world: dict[str, torch.Tensor], alpha: torch.Tensor, shift: torch.Tensor
+) -> dict[str, torch.Tensor]:
     """Rotate everything about world z by alpha (N,) and then translate by shift (N, 3)."""
     qz = quat_from_yaw(alpha)
     out = dict(world)
@@ -138,7 +144,9 @@ def move_world(world: dict[str, torch.Tensor], alpha: torch.Tensor, shift: torch
 
 def random_drift(n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """Headings (N,) rad anywhere in (-10, 10) and shifts (N, 3) of a few metres."""
-    return torch.rand(n, generator=g, dtype=F64) * 20 - 10, torch.randn(n, 3, generator=g, dtype=F64) * 3
+    return torch.rand(n, generator=g, dtype=F64) * 20 - 10, torch.randn(
+        n, 3, generator=g, dtype=F64
+    ) * 3
 
 
 def test_yaw_align_invariant_to_world_yaw_and_shift():
@@ -147,19 +155,28 @@ def test_yaw_align_invariant_to_world_yaw_and_shift():
     n = w["root_pos_w"].shape[0]
     moved = move_world(w, *random_drift(n, g))
     p, q = yaw_align(w["root_pos_w"], w["root_quat_w"], w["body_pos_w"], w["body_quat_w"])
-    p2, q2 = yaw_align(moved["root_pos_w"], moved["root_quat_w"], moved["body_pos_w"], moved["body_quat_w"])
+    p2, q2 = yaw_align(
+        moved["root_pos_w"], moved["root_quat_w"], moved["body_pos_w"], moved["body_quat_w"]
+    )
     torch.testing.assert_close(p2, p)
     assert same_rotation(q2, q)
     torch.testing.assert_close(
-        to_yaw_frame(moved["root_quat_w"], moved["body_lin_vel_w"]), to_yaw_frame(w["root_quat_w"], w["body_lin_vel_w"])
+        to_yaw_frame(moved["root_quat_w"], moved["body_lin_vel_w"]),
+        to_yaw_frame(w["root_quat_w"], w["body_lin_vel_w"]),
     )
     # the root itself keeps pitch and roll only: R_tilde_B = Ry(theta) Rx(phi), zero yaw
-    _, q_root = yaw_align(w["root_pos_w"], w["root_quat_w"], w["root_pos_w"][:, None], w["root_quat_w"][:, None])
-    torch.testing.assert_close(yaw_from_quat(q_root[:, 0]), torch.zeros(n, dtype=F64), atol=1e-9, rtol=0)
+    _, q_root = yaw_align(
+        w["root_pos_w"], w["root_quat_w"], w["root_pos_w"][:, None], w["root_quat_w"][:, None]
+    )
+    torch.testing.assert_close(
+        yaw_from_quat(q_root[:, 0]), torch.zeros(n, dtype=F64), atol=1e-9, rtol=0
+    )
     torch.testing.assert_close(projected_gravity(q_root[:, 0]), projected_gravity(w["root_quat_w"]))
     # (N, 3) vectors as well as (N, B, 3)
     v = torch.randn(n, 3, generator=g, dtype=F64)
-    torch.testing.assert_close(to_yaw_frame(w["root_quat_w"], v), to_yaw_frame(w["root_quat_w"], v[:, None])[:, 0])
+    torch.testing.assert_close(
+        to_yaw_frame(w["root_quat_w"], v), to_yaw_frame(w["root_quat_w"], v[:, None])[:, 0]
+    )
 
 
 # ---------------------------------------------------------------- termination (paper Eqs. (1)-(3))
@@ -187,7 +204,9 @@ def test_pt_survival_is_geometric():
         k += 1
         ids = alive.nonzero()[:, 0]  # only the envs still running, as in a real rollout
         # every env has the same state, so the first len(ids) rows serve (a view, no gather)
-        out = probabilistic_termination(cfg, **{key: v[: len(ids)] for key, v in inputs.items()}, generator=g)
+        out = probabilistic_termination(
+            cfg, **{key: v[: len(ids)] for key, v in inputs.items()}, generator=g
+        )
         assert out.unstable.all()
         done = ids[out.terminated]
         steps[done] = k
@@ -223,8 +242,10 @@ def test_pt_orientation_error_ignores_heading_and_catches_tilt():
     literal full-rotation reading flags the heading offset."""
     g = gen(9)
     n = 500
-    ref_q = quat_mul(quat_from_yaw(torch.rand(n, generator=g, dtype=F64) * 6.3),
-                     quat_axis(0, 0.3 * torch.randn(n, generator=g, dtype=F64)))  # tilted, any heading
+    ref_q = quat_mul(
+        quat_from_yaw(torch.rand(n, generator=g, dtype=F64) * 6.3),
+        quat_axis(0, 0.3 * torch.randn(n, generator=g, dtype=F64)),
+    )  # tilted, any heading
     turned = quat_mul(quat_from_yaw(torch.full((n,), math.radians(120.0), dtype=F64)), ref_q)
     z = torch.full((n,), 0.76, dtype=F64)
     cfg = TerminationCfg(p_term=1.0)
@@ -239,8 +260,11 @@ def test_pt_orientation_error_ignores_heading_and_catches_tilt():
     axis_angle = torch.rand(n, generator=g, dtype=F64) * 6.3
     tilt = torch.zeros(n, 4, dtype=F64)
     half = math.radians(100.0) / 2
-    tilt[:, 0], tilt[:, 1], tilt[:, 2] = math.cos(half), math.sin(half) * torch.cos(axis_angle), \
-        math.sin(half) * torch.sin(axis_angle)
+    tilt[:, 0], tilt[:, 1], tilt[:, 2] = (
+        math.cos(half),
+        math.sin(half) * torch.cos(axis_angle),
+        math.sin(half) * torch.sin(axis_angle),
+    )
     upright = quat_from_yaw(torch.rand(n, generator=g, dtype=F64) * 6.3)
     fallen = quat_mul(quat_from_yaw(torch.rand(n, generator=g, dtype=F64) * 6.3), tilt)
     out = probabilistic_termination(cfg, z, z, upright, fallen)
@@ -271,11 +295,19 @@ def test_pt_reproducible_with_seed():
 
 def test_hard_warmup_then_pt():
     cfg = TerminationCfg(hard_warmup_iterations=3)
-    assert [termination_at(cfg, it).probabilistic for it in range(5)] == [False, False, False, True, True]
+    assert [termination_at(cfg, it).probabilistic for it in range(5)] == [
+        False,
+        False,
+        False,
+        True,
+        True,
+    ]
     inputs = root_inputs(100, dz=0.5)  # all unstable: hard termination ends every episode at once
     assert probabilistic_termination(termination_at(cfg, 0), **inputs).terminated.all()
     assert termination_at(TerminationCfg(), 0) == TerminationCfg()  # the paper: PT from the start
-    assert not termination_at(TerminationCfg(probabilistic=False, hard_warmup_iterations=3), 9).probabilistic
+    assert not termination_at(
+        TerminationCfg(probabilistic=False, hard_warmup_iterations=3), 9
+    ).probabilistic
 
 
 # ---------------------------------------------------------------- adaptive sampling (Eqs. (4)-(6))
@@ -325,7 +357,10 @@ def test_adps_paper_increments_exact():
     expected[49:52] += 0.10
     torch.testing.assert_close(s.weights, expected)
     torch.testing.assert_close(
-        s.weights.double(), 0.5 + reference_increments(60, cfg, t0, length, err, reached), atol=1e-6, rtol=0
+        s.weights.double(),
+        0.5 + reference_increments(60, cfg, t0, length, err, reached),
+        atol=1e-6,
+        rtol=0,
     )
 
 
@@ -385,7 +420,7 @@ def test_adps_batched_update_equals_sum_then_clip():
 
 def test_adps_rejects_bad_episodes():
     s = AdaptiveSampler(20, AdaptiveSamplingCfg(t_max=10))
-    ok = dict(mean_err=torch.tensor([0.0]), reached_tmax=torch.tensor([False]))
+    ok = {"mean_err": torch.tensor([0.0]), "reached_tmax": torch.tensor([False])}
     for t0, T in ((15, 6), (0, 0), (0, 11), (-1, 3)):
         with pytest.raises(ValueError):
             s.update(torch.tensor([t0]), torch.tensor([T]), **ok)
@@ -448,7 +483,9 @@ def test_episode_error_tracker_mean_eq4():
         tr.add(torch.tensor(e))
     torch.testing.assert_close(tr.finish(torch.tensor([0, 1])), torch.tensor([0.2, 2.0]))
     tr.add(torch.tensor([0.5, 0.7, 0.9]))
-    torch.testing.assert_close(tr.finish(torch.tensor([0, 1, 2])), torch.tensor([0.5, 0.7, 0.9 / 4]))
+    torch.testing.assert_close(
+        tr.finish(torch.tensor([0, 1, 2])), torch.tensor([0.5, 0.7, 0.9 / 4])
+    )
 
 
 def test_keypoint_error_value_and_invariance():
@@ -497,7 +534,9 @@ def test_rewards_at_reference_equal_weights(scale_by_dt):
     r = compute_rewards(cfg, RewardInputs(states(w), states(ref), *no_action_or_contacts(n)))
     scale = cfg.dt if scale_by_dt else 1.0
     for name in TRACKING:
-        torch.testing.assert_close(r[name], torch.full((n,), getattr(cfg, name).weight * scale, dtype=F64))
+        torch.testing.assert_close(
+            r[name], torch.full((n,), getattr(cfg, name).weight * scale, dtype=F64)
+        )
     assert torch.all(r["action_rate"] == 0) and torch.all(r["undesired_contacts"] == 0)
     torch.testing.assert_close(r["total"], torch.full((n,), 3.5 * scale, dtype=F64))
 
@@ -514,7 +553,9 @@ def test_rewards_known_error_exact_values():
     robot.body_pos[0, 0, 1] = 0.1  # mean: 0.005
     action, prev = z(29), z(29)
     action[0, :2] = torch.tensor([1.0, 2.0], dtype=F64)  # ||a_t - a_{t-1}||^2 = 5
-    forces = torch.tensor([[[0.5, 0, 0], [0, 2.0, 0], [0, 0, 1.0], [3.0, 4.0, 0]]], dtype=F64)  # 2 above 1 N
+    forces = torch.tensor(
+        [[[0.5, 0, 0], [0, 2.0, 0], [0, 0, 1.0], [3.0, 4.0, 0]]], dtype=F64
+    )  # 2 above 1 N
     r = compute_rewards(cfg, RewardInputs(robot, ref, action, prev, forces))
     expected = {
         "joint_pos": math.exp(-0.02 / 29 / 0.1),
@@ -536,7 +577,9 @@ def test_rewards_known_error_exact_values():
     assert r_sum["joint_pos"].item() == pytest.approx(math.exp(-0.02 / 0.1), rel=1e-12)
     assert r_sum["joint_vel"].item() == pytest.approx(0.5 * math.exp(-1.0 / 5), rel=1e-12)
     with pytest.raises(ValueError, match="joint_error"):
-        compute_rewards(RewardCfg(joint_error="max"), RewardInputs(robot, ref, action, prev, forces))
+        compute_rewards(
+            RewardCfg(joint_error="max"), RewardInputs(robot, ref, action, prev, forces)
+        )
 
 
 def test_rewards_invariant_to_drift():
@@ -545,12 +588,21 @@ def test_rewards_invariant_to_drift():
     w_robot = random_world(g)
     # a reference close to the robot (same root, small body and joint errors), so that every
     # tracking term lies well inside (0, weight dt) and the comparison below is not 0 == 0
-    noise = {"body_pos_w": 0.03, "body_lin_vel_w": 0.2, "body_ang_vel_w": 0.3, "joint_pos": 0.03, "joint_vel": 0.2}
+    noise = {
+        "body_pos_w": 0.03,
+        "body_lin_vel_w": 0.2,
+        "body_ang_vel_w": 0.3,
+        "joint_pos": 0.03,
+        "joint_vel": 0.2,
+    }
     w_ref = dict(w_robot)
     for key, scale in noise.items():
         w_ref[key] = w_robot[key] + scale * torch.randn(w_robot[key].shape, generator=g, dtype=F64)
     n = w_robot["root_pos_w"].shape[0]
-    action, prev = torch.randn(n, 29, generator=g, dtype=F64), torch.randn(n, 29, generator=g, dtype=F64)
+    action, prev = (
+        torch.randn(n, 29, generator=g, dtype=F64),
+        torch.randn(n, 29, generator=g, dtype=F64),
+    )
     forces = torch.randn(n, 4, 3, generator=g, dtype=F64)
 
     def rewards(robot, ref):
@@ -561,12 +613,16 @@ def test_rewards_invariant_to_drift():
     # the same world motion for both, then independent drifts of robot and reference
     alpha, shift = random_drift(n, g)
     common = rewards(move_world(w_robot, alpha, shift), move_world(w_ref, alpha, shift))
-    drift = rewards(move_world(w_robot, *random_drift(n, g)), move_world(w_ref, *random_drift(n, g)))
+    drift = rewards(
+        move_world(w_robot, *random_drift(n, g)), move_world(w_ref, *random_drift(n, g))
+    )
     for name in base:
         torch.testing.assert_close(common[name], base[name])
         torch.testing.assert_close(drift[name], base[name])
     for name in TRACKING:
-        assert torch.all(base[name] > 0.05 * cfg.dt) and torch.all(base[name] < getattr(cfg, name).weight * cfg.dt)
+        assert torch.all(base[name] > 0.05 * cfg.dt) and torch.all(
+            base[name] < getattr(cfg, name).weight * cfg.dt
+        )
 
 
 def test_reward_terms_are_the_table_rows_and_configurable():
@@ -575,12 +631,25 @@ def test_reward_terms_are_the_table_rows_and_configurable():
 
     names = [name for name, _, _ in reward_terms(RewardCfg())]
     assert names == [*TRACKING, "action_rate", "undesired_contacts"]
-    assert [t.weight for _, _, t in reward_terms(RewardCfg())] == [1.0, 0.5, 0.5, 0.5, 1.0, -0.01, -1.0]
-    cfg = apply_overrides(TrainCfg(), ["env.rewards.joint_pos.weight=2.0", "env.rewards.body_pos_rel.param=0.04"])
+    assert [t.weight for _, _, t in reward_terms(RewardCfg())] == [
+        1.0,
+        0.5,
+        0.5,
+        0.5,
+        1.0,
+        -0.01,
+        -1.0,
+    ]
+    cfg = apply_overrides(
+        TrainCfg(), ["env.rewards.joint_pos.weight=2.0", "env.rewards.body_pos_rel.param=0.04"]
+    )
     w = random_world(gen(14))
     n = w["root_pos_w"].shape[0]
     ref = dict(w, joint_pos=w["joint_pos"] + 0.1)
     inputs = RewardInputs(states(w), states(ref), *no_action_or_contacts(n))
     base, changed = compute_rewards(RewardCfg(), inputs), compute_rewards(cfg.env.rewards, inputs)
     torch.testing.assert_close(changed["joint_pos"], 2.0 * base["joint_pos"])
-    assert cfg.env.rewards.body_pos_rel.param == 0.04 and cfg.env.rewards.contact_force_threshold == 1.0
+    assert (
+        cfg.env.rewards.body_pos_rel.param == 0.04
+        and cfg.env.rewards.contact_force_threshold == 1.0
+    )

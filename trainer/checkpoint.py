@@ -36,8 +36,7 @@ from rsl_rl.models import MLPModel
 from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
-from stubborn.motionlib.robot import RobotConfig, load_robot_config
-
+from ..motionlib.robot import RobotConfig, load_robot_config
 from .config import TrainCfg, from_dict, rsl_rl_config, to_dict
 from .observations import Dims, obs_layout
 

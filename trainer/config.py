@@ -179,12 +179,21 @@ class TrainCfg:
         if env.num_envs < 1 or env.episode_length < 1:
             raise ValueError("env.num_envs and env.episode_length must be positive")
         if env.sampling.t_max != env.episode_length:
-            raise ValueError(f"env.sampling.t_max ({env.sampling.t_max}) must equal env.episode_length "
-                             f"({env.episode_length}): T_max is the same in paper Eqs. (5)-(6)")
+            raise ValueError(
+                f"env.sampling.t_max ({env.sampling.t_max}) must equal env.episode_length "
+                f"({env.episode_length}): T_max is the same in paper Eqs. (5)-(6)"
+            )
         if self.runner.num_steps_per_env * env.num_envs < self.algorithm.num_mini_batches:
             raise ValueError("fewer samples per iteration than PPO mini-batches")
-        for name in ("friction", "action_delay_s", "kp_kd_scale", "armature_scale", "link_mass_scale",
-                     "base_mass_add", "base_com_add"):
+        for name in (
+            "friction",
+            "action_delay_s",
+            "kp_kd_scale",
+            "armature_scale",
+            "link_mass_scale",
+            "base_mass_add",
+            "base_com_add",
+        ):
             lo, hi = getattr(env.domain_rand, name)
             if not lo <= hi:
                 raise ValueError(f"env.domain_rand.{name}: low {lo} > high {hi}")
@@ -195,15 +204,23 @@ class TrainCfg:
         if env.termination.hard_warmup_iterations < 0:
             raise ValueError("env.termination.hard_warmup_iterations must be >= 0")
         if env.rewards.joint_error not in ("mean", "sum"):
-            raise ValueError(f"env.rewards.joint_error must be 'mean' or 'sum', got {env.rewards.joint_error!r}")
+            raise ValueError(
+                f"env.rewards.joint_error must be 'mean' or 'sum', got {env.rewards.joint_error!r}"
+            )
         if env.termination.orientation_error not in ("tilt", "full"):
-            raise ValueError("env.termination.orientation_error must be 'tilt' or 'full', "
-                             f"got {env.termination.orientation_error!r}")
+            raise ValueError(
+                "env.termination.orientation_error must be 'tilt' or 'full', "
+                f"got {env.termination.orientation_error!r}"
+            )
         obs = env.observations
         terms = [f.name for f in dataclasses.fields(obs) if "func" in f.metadata]
         if not any(getattr(obs, name).actor for name in terms):
             raise ValueError("env.observations: no term is in the actor group")
-        if env.termination.p_term < 0 or env.termination.p_term > 1 or not math.isfinite(env.termination.p_term):
+        if (
+            env.termination.p_term < 0
+            or env.termination.p_term > 1
+            or not math.isfinite(env.termination.p_term)
+        ):
             raise ValueError("env.termination.p_term must lie in [0, 1]")
 
 
@@ -290,15 +307,24 @@ def dump_yaml(cfg: TrainCfg) -> str:
 def rsl_rl_config(cfg: TrainCfg) -> dict:
     """The ``train_cfg`` dict rsl-rl 5.5.1's ``OnPolicyRunner`` reads."""
     p = cfg.policy
-    model = {"class_name": "MLPModel", "activation": p.activation,
-             "obs_normalization": p.obs_normalization}
+    model = {
+        "class_name": "MLPModel",
+        "activation": p.activation,
+        "obs_normalization": p.obs_normalization,
+    }
     return {
         "num_steps_per_env": cfg.runner.num_steps_per_env,
         "save_interval": cfg.runner.save_interval,
         "obs_groups": {"actor": ["actor"], "critic": ["critic"]},
-        "actor": {**model, "hidden_dims": list(p.actor_hidden_dims),
-                  "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": p.init_std,
-                                       "std_type": "scalar"}},
+        "actor": {
+            **model,
+            "hidden_dims": list(p.actor_hidden_dims),
+            "distribution_cfg": {
+                "class_name": "GaussianDistribution",
+                "init_std": p.init_std,
+                "std_type": "scalar",
+            },
+        },
         "critic": {**model, "hidden_dims": list(p.critic_hidden_dims)},
         "algorithm": {"class_name": "PPO", **to_dict(cfg.algorithm)},
         "check_for_nan": True,

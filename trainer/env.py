@@ -48,10 +48,9 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from stubborn.motionlib.library import MotionLibrary
-from stubborn.motionlib.robot import RobotConfig, load_robot_config
-from stubborn.motionlib.trajectory import FRAME_FIELDS
-
+from ..motionlib.library import MotionLibrary
+from ..motionlib.robot import RobotConfig, load_robot_config
+from ..motionlib.trajectory import FRAME_FIELDS
 from .backend import PhysicsBackend, PhysicsParams, make_backend
 from .config import EnvCfg
 from .observations import (
@@ -114,16 +113,28 @@ class TrackingEnv(VecEnv):
         self.step_dt = robot.policy_dt
         self.gen = torch.Generator(device=self.device).manual_seed(seed)
 
-        lib = motions if isinstance(motions, MotionLibrary) else MotionLibrary.open(
-            motions, fields=FRAME_FIELDS, bodies=list(robot.tracked_bodies), device=str(self.device),
-            expected_fingerprint=robot.fingerprint)
+        lib = (
+            motions
+            if isinstance(motions, MotionLibrary)
+            else MotionLibrary.open(
+                motions,
+                fields=FRAME_FIELDS,
+                bodies=list(robot.tracked_bodies),
+                device=str(self.device),
+                expected_fingerprint=robot.fingerprint,
+            )
+        )
         if abs(lib.fps * self.step_dt - 1.0) > 1e-6:
-            raise ValueError(f"{lib.path}: the library is at {lib.fps} Hz; the trainer needs one frame per "
-                             f"policy step ({1 / self.step_dt:g} Hz): rebuild it at that rate")
+            raise ValueError(
+                f"{lib.path}: the library is at {lib.fps} Hz; the trainer needs one frame per "
+                f"policy step ({1 / self.step_dt:g} Hz): rebuild it at that rate"
+            )
         if lib.joint_names != list(robot.joint_names):
             raise ValueError(f"{lib.path}: joint names differ from the robot configuration")
         if lib.body_names != list(robot.tracked_bodies):
-            raise ValueError(f"{lib.path}: open the library with bodies={list(robot.tracked_bodies)}")
+            raise ValueError(
+                f"{lib.path}: open the library with bodies={list(robot.tracked_bodies)}"
+            )
         self.library_path = str(lib.path)
         self.library_fingerprint = lib.fingerprint  # the robot the library was made for
         self.library_id = library_id(lib)
@@ -134,12 +145,24 @@ class TrackingEnv(VecEnv):
         self._build_reference_table(lib)
 
         self.backend = backend or make_backend(
-            cfg.backend, robot, N, robot.tracked_bodies, self.device,
-            base_body=cfg.domain_rand.base_body, max_qvel=cfg.max_qvel, nthread=cfg.nthread,
-            nconmax=cfg.nconmax, njmax=cfg.njmax)
+            cfg.backend,
+            robot,
+            N,
+            robot.tracked_bodies,
+            self.device,
+            base_body=cfg.domain_rand.base_body,
+            max_qvel=cfg.max_qvel,
+            nthread=cfg.nthread,
+            nconmax=cfg.nconmax,
+            njmax=cfg.njmax,
+        )
         self.body_names = self.backend.body_names
         self.anchor = self.body_names.index(robot.anchor_body)
-        undesired = [i for i, b in enumerate(self.backend.contact_body_names) if b not in robot.allowed_contacts]
+        undesired = [
+            i
+            for i, b in enumerate(self.backend.contact_body_names)
+            if b not in robot.allowed_contacts
+        ]
         self.undesired_contacts = torch.tensor(undesired, device=self.device)
         dims = Dims(J, len(self.body_names), len(self.backend.contact_body_names))
         self.obs_terms = observation_terms(cfg.observations, dims)
@@ -147,7 +170,7 @@ class TrackingEnv(VecEnv):
         """Group -> [(term, columns)] in concatenation order (what checkpoints and ONNX record)."""
         self._noise_scale = noise_scale(cfg.observations, dims, self.device)
 
-        f32 = dict(dtype=torch.float32, device=self.device)
+        f32 = {"dtype": torch.float32, "device": self.device}
         self.default_joint_pos = torch.as_tensor(robot.default_joint_pos, **f32)
         self.action_scale = torch.as_tensor(robot.action_scale, **f32)
         self.joint_limits = self.backend.joint_limits.to(self.device)
@@ -155,11 +178,12 @@ class TrackingEnv(VecEnv):
         # paper Algorithm 1: AdpS over all reference frames; a clip's last frame cannot start one,
         # nor (by default) a frame whose source stands above the floor (library flat_ground).
         starts = valid_starts(self.frames_left, lib.flat_ground, cfg.sampling)
-        self.sampler = AdaptiveSampler(self.num_frames, cfg.sampling, self.device,
-                                       valid_start_mask=starts)
+        self.sampler = AdaptiveSampler(
+            self.num_frames, cfg.sampling, self.device, valid_start_mask=starts
+        )
         self.tracker = EpisodeErrorTracker(N, self.device)
 
-        long = dict(dtype=torch.long, device=self.device)
+        long = {"dtype": torch.long, "device": self.device}
         self.frame = torch.zeros(N, **long)
         self.start_frame = torch.zeros(N, **long)
         self.episode_length_buf = torch.zeros(N, **long)
@@ -190,12 +214,18 @@ class TrackingEnv(VecEnv):
         for start in range(0, lib.num_frames, chunk):
             idx = torch.arange(start, min(start + chunk, lib.num_frames), device=self.device)
             g = lib.gather(idx)
-            p_tilde, q_tilde = yaw_align(g["root_pos"], g["root_quat"], g["body_pos_w"], g["body_quat_w"])
+            p_tilde, q_tilde = yaw_align(
+                g["root_pos"], g["root_quat"], g["body_pos_w"], g["body_quat_w"]
+            )
             cols = {
-                "root_pos": g["root_pos"], "root_quat": g["root_quat"],
-                "root_lin_vel": g["body_lin_vel_w"][:, root], "root_ang_vel": g["body_ang_vel_w"][:, root],
-                "joint_pos": g["joint_pos"], "joint_vel": g["joint_vel"],
-                "body_pos": p_tilde, "body_quat": q_tilde,
+                "root_pos": g["root_pos"],
+                "root_quat": g["root_quat"],
+                "root_lin_vel": g["body_lin_vel_w"][:, root],
+                "root_ang_vel": g["body_ang_vel_w"][:, root],
+                "joint_pos": g["joint_pos"],
+                "joint_vel": g["joint_vel"],
+                "body_pos": p_tilde,
+                "body_quat": q_tilde,
                 "body_lin_vel": to_yaw_frame(g["root_quat"], g["body_lin_vel_w"]),
                 "body_ang_vel": to_yaw_frame(g["root_quat"], g["body_ang_vel_w"]),
             }
@@ -214,17 +244,33 @@ class TrackingEnv(VecEnv):
         rows = self._ref_table.index_select(0, frames)
         n = rows.shape[0]
         f = {k: rows[:, a:b].view(n, *shape) for k, (a, b, shape) in self._ref_fields.items()}
-        tracking = TrackingState(f["joint_pos"], f["joint_vel"], f["body_pos"], f["body_quat"],
-                                 f["body_lin_vel"], f["body_ang_vel"])
-        return _Reference(f["root_pos"], f["root_quat"], f["root_lin_vel"], f["root_ang_vel"], tracking)
+        tracking = TrackingState(
+            f["joint_pos"],
+            f["joint_vel"],
+            f["body_pos"],
+            f["body_quat"],
+            f["body_lin_vel"],
+            f["body_ang_vel"],
+        )
+        return _Reference(
+            f["root_pos"], f["root_quat"], f["root_lin_vel"], f["root_ang_vel"], tracking
+        )
 
     # -------------------------------------------------------------------------------- evaluation
     def robot_tracking_state(self) -> TrackingState:
         """The robot's :class:`TrackingState` at the backend's current state (paper Appendix)."""
         be = self.backend
         q, v = be.qpos, be.qvel
-        return TrackingState.from_world(q[:, :3], q[:, 3:7], be.body_pos_w, be.body_quat_w,
-                                        be.body_lin_vel_w, be.body_ang_vel_w, q[:, 7:], v[:, 6:])
+        return TrackingState.from_world(
+            q[:, :3],
+            q[:, 3:7],
+            be.body_pos_w,
+            be.body_quat_w,
+            be.body_lin_vel_w,
+            be.body_ang_vel_w,
+            q[:, 7:],
+            v[:, 6:],
+        )
 
     def evaluate(self) -> tuple[TrackingState, _Reference, dict[str, torch.Tensor], TerminationOut]:
         """Robot state, reference, weighted reward terms and PT outcome at the current state/frames."""
@@ -233,22 +279,38 @@ class TrackingEnv(VecEnv):
         q = self.backend.qpos
         contacts = self.backend.contact_forces.index_select(1, self.undesired_contacts)
         # paper Table: reward terms.
-        rewards = compute_rewards(self.cfg.rewards, RewardInputs(robot, ref.tracking, self.actions,
-                                                                 self.prev_actions, contacts))
+        rewards = compute_rewards(
+            self.cfg.rewards,
+            RewardInputs(robot, ref.tracking, self.actions, self.prev_actions, contacts),
+        )
         # paper Eqs. (1)-(2): PT on the root height (world) and orientation errors.
-        term = probabilistic_termination(self.termination, ref.root_pos[:, 2], q[:, 2], ref.root_quat,
-                                         q[:, 3:7], generator=self.gen)
+        term = probabilistic_termination(
+            self.termination,
+            ref.root_pos[:, 2],
+            q[:, 2],
+            ref.root_quat,
+            q[:, 3:7],
+            generator=self.gen,
+        )
         return robot, ref, rewards, term
 
     def obs_inputs(self, robot: TrackingState, ref: _Reference) -> ObsInputs:
         """What the observation terms read at the current state."""
         q, v = self.backend.qpos, self.backend.qvel
         return ObsInputs(
-            robot=robot, ref=ref.tracking, root_pos_w=q[:, :3], root_quat_w=q[:, 3:7],
-            root_lin_vel_w=v[:, :3], root_ang_vel_b=v[:, 3:6], ref_root_pos_w=ref.root_pos,
-            default_joint_pos=self.default_joint_pos, last_action=self.actions,
+            robot=robot,
+            ref=ref.tracking,
+            root_pos_w=q[:, :3],
+            root_quat_w=q[:, 3:7],
+            root_lin_vel_w=v[:, :3],
+            root_ang_vel_b=v[:, 3:6],
+            ref_root_pos_w=ref.root_pos,
+            default_joint_pos=self.default_joint_pos,
+            last_action=self.actions,
             contact_forces=self.backend.contact_forces,
-            contact_threshold=self.cfg.rewards.contact_force_threshold, anchor=self.anchor)
+            contact_threshold=self.cfg.rewards.contact_force_threshold,
+            anchor=self.anchor,
+        )
 
     def compute_observations(self, robot: TrackingState, ref: _Reference) -> TensorDict:
         """The observation groups (:mod:`~stubborn.trainer.observations`) at the current state;
@@ -296,21 +358,31 @@ class TrackingEnv(VecEnv):
         self.e_kp = keypoint_error(robot.body_pos, ref.tracking.body_pos)
 
         log = {f"/reward/{k}": v.mean() for k, v in rewards.items()}
-        log.update({
-            "/tracking/keypoint_error": self.e_kp.mean(),
-            "/tracking/joint_pos_error": (robot.joint_pos - ref.tracking.joint_pos).abs().mean(),
-            "/tracking/root_height_error": term.err_z.abs().mean(),
-            "/tracking/root_ori_error": term.err_quat.mean(),
-            "/tracking/unstable_fraction": term.unstable.float().mean(),
-            "/termination/pt_per_1000_steps": terminated.float().sum() * (1000.0 / N),
-        })
+        log.update(
+            {
+                "/tracking/keypoint_error": self.e_kp.mean(),
+                "/tracking/joint_pos_error": (robot.joint_pos - ref.tracking.joint_pos)
+                .abs()
+                .mean(),
+                "/tracking/root_height_error": term.err_z.abs().mean(),
+                "/tracking/root_ori_error": term.err_quat.mean(),
+                "/tracking/unstable_fraction": term.unstable.float().mean(),
+                "/termination/pt_per_1000_steps": terminated.float().sum() * (1000.0 / N),
+            }
+        )
         env_ids = dones.nonzero().squeeze(-1)
         if len(env_ids) > 0:
             log["/episode/length"] = self.episode_length_buf[env_ids].float().mean()
             n_div = int(diverged.sum())
             self.num_diverged += n_div
-            log.update(self.reset(env_ids, finished=True, reached_tmax=(t_max | clip_end)[env_ids],
-                                  diverged=diverged[env_ids]))
+            log.update(
+                self.reset(
+                    env_ids,
+                    finished=True,
+                    reached_tmax=(t_max | clip_end)[env_ids],
+                    diverged=diverged[env_ids],
+                )
+            )
             robot, ref = self.robot_tracking_state(), self.reference(self.frame)
             self.e_kp = keypoint_error(robot.body_pos, ref.tracking.body_pos)
         log["/physics/diverged_resets_total"] = float(self.num_diverged)
@@ -339,7 +411,9 @@ class TrackingEnv(VecEnv):
     def _uniform(self, n: int, half_widths) -> torch.Tensor:
         """(n, len(half_widths)) samples of U(-a, a) per column."""
         a = torch.as_tensor(half_widths, dtype=torch.float32, device=self.device)
-        return (torch.rand(n, len(half_widths), generator=self.gen, device=self.device) * 2.0 - 1.0) * a
+        return (
+            torch.rand(n, len(half_widths), generator=self.gen, device=self.device) * 2.0 - 1.0
+        ) * a
 
     def _range(self, shape, bounds: tuple[float, float]) -> torch.Tensor:
         lo, hi = bounds
@@ -365,11 +439,21 @@ class TrackingEnv(VecEnv):
         e_bar = self.tracker.finish(env_ids)
         if finished:
             ok = ~diverged
-            self.sampler.update(self.start_frame[env_ids][ok], self.episode_length_buf[env_ids][ok],
-                                e_bar[ok], reached_tmax[ok])
-            log["/episode/mean_keypoint_error"] = e_bar[ok].mean() if bool(ok.any()) else torch.tensor(0.0)
+            self.sampler.update(
+                self.start_frame[env_ids][ok],
+                self.episode_length_buf[env_ids][ok],
+                e_bar[ok],
+                reached_tmax[ok],
+            )
+            log["/episode/mean_keypoint_error"] = (
+                e_bar[ok].mean() if bool(ok.any()) else torch.tensor(0.0)
+            )
         E = len(env_ids)
-        t0 = self.sampler.sample(E, generator=self.gen) if start_frames is None else start_frames.to(self.device)
+        t0 = (
+            self.sampler.sample(E, generator=self.gen)
+            if start_frames is None
+            else start_frames.to(self.device)
+        )
         self.frame[env_ids] = t0
         self.start_frame[env_ids] = t0
         self.episode_length_buf[env_ids] = 0
@@ -384,7 +468,9 @@ class TrackingEnv(VecEnv):
         if dr.enabled:
             self.backend.set_params(env_ids, self._sample_params(E))
             # Uniform delay in seconds, quantized to whole substeps (what the simulator can apply).
-            self.delay[env_ids] = torch.round(self._range(E, dr.action_delay_s) / self.backend.sim_dt).long()
+            self.delay[env_ids] = torch.round(
+                self._range(E, dr.action_delay_s) / self.backend.sim_dt
+            ).long()
         if not finished:
             robot = self.robot_tracking_state()
             ref = self.reference(self.frame)
@@ -400,7 +486,9 @@ class TrackingEnv(VecEnv):
         rpy = self._uniform(E, (c.roll_pitch, c.roll_pitch, c.yaw))
         quat = quat_mul(_quat_from_rpy(rpy), ref.root_quat)  # world-frame perturbation
         lin = ref.root_lin_vel + self._uniform(E, (c.lin_vel_xy, c.lin_vel_xy, c.lin_vel_z))
-        ang = ref.root_ang_vel + self._uniform(E, (c.ang_vel_roll_pitch, c.ang_vel_roll_pitch, c.ang_vel_yaw))
+        ang = ref.root_ang_vel + self._uniform(
+            E, (c.ang_vel_roll_pitch, c.ang_vel_roll_pitch, c.ang_vel_yaw)
+        )
         joints = ref.tracking.joint_pos + self._uniform(E, (c.joint_pos,) * self.num_actions)
         joints = joints.clamp(self.joint_limits[:, 0], self.joint_limits[:, 1])
         qpos = torch.cat([pos, quat, joints], dim=1)
@@ -446,9 +534,12 @@ def _quat_from_rpy(rpy: torch.Tensor) -> torch.Tensor:
     """Rz(yaw) Ry(pitch) Rx(roll) as quaternions (E, 4) wxyz, rpy (E, 3) rad (closed form)."""
     c, s = torch.cos(0.5 * rpy).unbind(-1), torch.sin(0.5 * rpy).unbind(-1)
     (cr, cp, cy), (sr, sp, sy) = c, s
-    return torch.stack((
-        cy * cp * cr + sy * sp * sr,
-        cy * cp * sr - sy * sp * cr,
-        cy * sp * cr + sy * cp * sr,
-        sy * cp * cr - cy * sp * sr,
-    ), dim=-1)
+    return torch.stack(
+        (
+            cy * cp * cr + sy * sp * sr,
+            cy * cp * sr - sy * sp * cr,
+            cy * sp * cr + sy * cp * sr,
+            sy * cp * cr - cy * sp * sr,
+        ),
+        dim=-1,
+    )

@@ -50,19 +50,18 @@ import io
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import torch
 from tensordict import TensorDict
 
-from stubborn.motionlib.library import LibraryError, MotionLibrary
-from stubborn.motionlib.robot import load_robot_config
-
+from ..motionlib.library import LibraryError, MotionLibrary
+from ..motionlib.robot import load_robot_config
 from .backend import PhysicsBackend, drop_and_settle
-from .config import EnvCfg, ResetCfg, TrainCfg, from_dict
 from .checkpoint import check_compatible, inference_policy, read_checkpoint
+from .config import EnvCfg, ResetCfg, TrainCfg, from_dict
 from .env import TrackingEnv
 from .recovery import (
     FallenTest,

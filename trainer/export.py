@@ -41,8 +41,7 @@ import onnx
 import torch
 from rsl_rl.modules import EmpiricalNormalization
 
-from stubborn.motionlib.robot import RobotConfig, load_robot_config
-
+from ..motionlib.robot import RobotConfig, load_robot_config
 from .checkpoint import checkpoint_config, inference_policy, read_checkpoint
 from .observations import Dims, layout_kind
 
@@ -98,7 +97,9 @@ def _csv(values) -> str:
     return ",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in values)
 
 
-def export_onnx(checkpoint: str | Path, out: str | Path, robot: RobotConfig | None = None) -> dict[str, str]:
+def export_onnx(
+    checkpoint: str | Path, out: str | Path, robot: RobotConfig | None = None
+) -> dict[str, str]:
     """Write the checkpoint's policy to ``out`` (one self-contained .onnx file, written atomically,
     dynamic batch size, opset 18); returns the metadata written."""
     robot = robot or load_robot_config()
@@ -110,9 +111,16 @@ def export_onnx(checkpoint: str | Path, out: str | Path, robot: RobotConfig | No
     logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        program = torch.onnx.export(module, (torch.zeros(1, obs_dim),), input_names=["obs"],
-                                    output_names=["actions"], dynamic_shapes=({0: torch.export.Dim("batch")},),
-                                    opset_version=18, dynamo=True, verbose=False)
+        program = torch.onnx.export(
+            module,
+            (torch.zeros(1, obs_dim),),
+            input_names=["obs"],
+            output_names=["actions"],
+            dynamic_shapes=({0: torch.export.Dim("batch")},),
+            opset_version=18,
+            dynamo=True,
+            verbose=False,
+        )
     model = program.model_proto  # weights inline: one file, as deployment stacks load it
     metadata = policy_metadata(state, checkpoint, robot)
     for key, value in metadata.items():

@@ -40,8 +40,9 @@ Gaps in the table and the choices made here:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import torch
 
@@ -58,8 +59,11 @@ class RewardTermCfg:
     the force threshold (N) of the contact term, unused by the action rate."""
 
 
-def _term(func: Callable[[RewardInputs, RewardCfg, float], torch.Tensor], weight: float,
-          param: float = 0.0) -> RewardTermCfg:
+def _term(
+    func: Callable[[RewardInputs, RewardCfg, float], torch.Tensor],
+    weight: float,
+    param: float = 0.0,
+) -> RewardTermCfg:
     return field(default_factory=lambda: RewardTermCfg(weight, param), metadata={"func": func})
 
 
@@ -184,8 +188,11 @@ class RewardCfg:
 
 def reward_terms(cfg: RewardCfg) -> list[tuple[str, Callable, RewardTermCfg]]:
     """(name, function, weight and constant) of every row, in table order."""
-    return [(f.name, f.metadata["func"], getattr(cfg, f.name)) for f in dataclasses.fields(cfg)
-            if "func" in f.metadata]
+    return [
+        (f.name, f.metadata["func"], getattr(cfg, f.name))
+        for f in dataclasses.fields(cfg)
+        if "func" in f.metadata
+    ]
 
 
 def compute_rewards(cfg: RewardCfg, inputs: RewardInputs) -> dict[str, torch.Tensor]:
@@ -195,7 +202,9 @@ def compute_rewards(cfg: RewardCfg, inputs: RewardInputs) -> dict[str, torch.Ten
     tracking terms lie in (0, weight (x dt)].
     """
     scale = cfg.dt if cfg.scale_by_dt else 1.0
-    terms = {name: (term.weight * scale) * func(inputs, cfg, term.param)
-             for name, func, term in reward_terms(cfg)}
+    terms = {
+        name: (term.weight * scale) * func(inputs, cfg, term.param)
+        for name, func, term in reward_terms(cfg)
+    }
     terms["total"] = torch.stack(list(terms.values())).sum(dim=0)
     return terms

@@ -32,10 +32,9 @@ import numpy as np
 import onnx
 import torch
 
-from stubborn.motionlib.library import MotionLibrary
-from stubborn.motionlib.robot import RobotConfig, build_mj_model, load_robot_config
-from stubborn.motionlib.trajectory import FRAME_FIELDS
-
+from ..motionlib.library import MotionLibrary
+from ..motionlib.robot import RobotConfig, build_mj_model, load_robot_config
+from ..motionlib.trajectory import FRAME_FIELDS
 from .evaluate import SUCCESS_HEIGHT, ClipResult
 from .observations import ObsInputs, term_functions
 from .rewards import TrackingState

@@ -74,8 +74,9 @@ def termination_at(cfg: TerminationCfg, iteration: int) -> TerminationCfg:
     return cfg
 
 
-def root_orientation_error(cfg: TerminationCfg, ref_root_quat: torch.Tensor,
-                           root_quat: torch.Tensor) -> torch.Tensor:
+def root_orientation_error(
+    cfg: TerminationCfg, ref_root_quat: torch.Tensor, root_quat: torch.Tensor
+) -> torch.Tensor:
     """e^q_root (N,) rad in [0, pi] of root orientations (N, 4) wxyz, world frame.
 
     "tilt": angle(g_ref, g) = atan2(||g_ref x g||, <g_ref, g>) with g = R^T (0, 0, -1) the gravity
@@ -87,8 +88,9 @@ def root_orientation_error(cfg: TerminationCfg, ref_root_quat: torch.Tensor,
     if cfg.orientation_error == "tilt":
         g_ref, g = projected_gravity(ref_root_quat), projected_gravity(root_quat)
         return torch.atan2(torch.linalg.cross(g_ref, g).norm(dim=-1), (g_ref * g).sum(dim=-1))
-    raise ValueError(f"termination.orientation_error must be 'tilt' or 'full', "
-                     f"got {cfg.orientation_error!r}")
+    raise ValueError(
+        f"termination.orientation_error must be 'tilt' or 'full', got {cfg.orientation_error!r}"
+    )
 
 
 def probabilistic_termination(

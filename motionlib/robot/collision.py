@@ -52,8 +52,11 @@ def _excluded_bodies(model: mujoco.MjModel) -> set[tuple[int, int]]:
     """Body pairs (a < b) that never collide: within one rigid group, and a group against the
     nearest ancestor group with collision geometry."""
     rigid = _rigid_owner(model)
-    has_geom = {int(rigid[model.geom_bodyid[g]]) for g in range(model.ngeom)
-                if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0}
+    has_geom = {
+        int(rigid[model.geom_bodyid[g]])
+        for g in range(model.ngeom)
+        if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0
+    }
     groups: dict[int, list[int]] = {}
     for b in range(1, model.nbody):
         groups.setdefault(int(rigid[b]), []).append(b)
@@ -71,10 +74,12 @@ def _excluded_bodies(model: mujoco.MjModel) -> set[tuple[int, int]]:
 def self_collision_pairs(model: mujoco.MjModel) -> list[tuple[int, int]]:
     """Geom id pairs (g1 < g2) of `urdf_collision_model()` that may collide with each other."""
     excluded = {tuple(sorted((int(s >> 16), int(s & 0xFFFF)))) for s in model.exclude_signature}
-    geoms = [g for g in range(model.ngeom) if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0]
+    geoms = [
+        g for g in range(model.ngeom) if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0
+    ]
     pairs = []
     for i, a in enumerate(geoms):
-        for b in geoms[i + 1:]:
+        for b in geoms[i + 1 :]:
             ba, bb = int(model.geom_bodyid[a]), int(model.geom_bodyid[b])
             if ba != bb and (min(ba, bb), max(ba, bb)) not in excluded:
                 pairs.append((a, b))

@@ -19,19 +19,42 @@ def _avoided_pairs() -> tuple[tuple[str, str], ...]:
     """The body pairs real motion capture brings into contact (measured on LAFAN1 with the URDF's
     collision meshes): hands and forearms against the pelvis, hips, thighs, torso, head and the
     other hand; the upper arms against the torso and, crouching, the thigh; leg against leg; thigh,
-    knee and foot against the pelvis and the hip. Every pair that may collide costs about 3x the IK time (mostly pairs that never meet)."""
+    knee and foot against the pelvis and the hip. Every pair that may collide costs about 3x the
+    IK time (mostly pairs that never meet)."""
     pairs = []
     for s, o in (("left", "right"), ("right", "left")):
-        hand = (f"{s}_elbow_link", f"{s}_wrist_roll_link", f"{s}_wrist_pitch_link", f"{s}_wrist_yaw_link")
-        near = ("pelvis_contour_link", f"{s}_hip_pitch_link", f"{s}_hip_roll_link", f"{s}_hip_yaw_link",
-                f"{s}_knee_link", "torso_link")
+        hand = (
+            f"{s}_elbow_link",
+            f"{s}_wrist_roll_link",
+            f"{s}_wrist_pitch_link",
+            f"{s}_wrist_yaw_link",
+        )
+        near = (
+            "pelvis_contour_link",
+            f"{s}_hip_pitch_link",
+            f"{s}_hip_roll_link",
+            f"{s}_hip_yaw_link",
+            f"{s}_knee_link",
+            "torso_link",
+        )
         pairs += [(h, t) for h in hand for t in near]
-        pairs += [(f"{s}_shoulder_yaw_link", t) for t in (f"{s}_hip_yaw_link", f"{s}_hip_roll_link", f"{s}_knee_link")]
-        pairs += [(h, f"{o}_wrist_yaw_link") for h in hand[1:3]] + [(f"{s}_wrist_yaw_link", f"{o}_wrist_yaw_link")]
-        pairs += [(f"{s}_wrist_yaw_link", "head_link"), (f"{s}_shoulder_yaw_link", "torso_link"),
-                  (f"{s}_ankle_pitch_link", f"{o}_knee_link"), (f"{s}_ankle_roll_link", f"{o}_knee_link"),
-                  (f"{s}_hip_roll_link", "pelvis_contour_link"), (f"{s}_knee_link", "pelvis_contour_link"),
-                  (f"{s}_ankle_roll_link", f"{s}_hip_roll_link"), (f"{s}_ankle_pitch_link", f"{s}_hip_roll_link")]
+        pairs += [
+            (f"{s}_shoulder_yaw_link", t)
+            for t in (f"{s}_hip_yaw_link", f"{s}_hip_roll_link", f"{s}_knee_link")
+        ]
+        pairs += [(h, f"{o}_wrist_yaw_link") for h in hand[1:3]] + [
+            (f"{s}_wrist_yaw_link", f"{o}_wrist_yaw_link")
+        ]
+        pairs += [
+            (f"{s}_wrist_yaw_link", "head_link"),
+            (f"{s}_shoulder_yaw_link", "torso_link"),
+            (f"{s}_ankle_pitch_link", f"{o}_knee_link"),
+            (f"{s}_ankle_roll_link", f"{o}_knee_link"),
+            (f"{s}_hip_roll_link", "pelvis_contour_link"),
+            (f"{s}_knee_link", "pelvis_contour_link"),
+            (f"{s}_ankle_roll_link", f"{s}_hip_roll_link"),
+            (f"{s}_ankle_pitch_link", f"{s}_hip_roll_link"),
+        ]
     pairs += [("left_knee_link", "right_knee_link"), ("left_hip_yaw_link", "right_hip_yaw_link")]
     return tuple(pairs)
 

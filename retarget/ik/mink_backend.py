@@ -44,9 +44,11 @@ from .mink_tasks import BodyPosesTask
 class MinkIK:
     """The mink `IKSolver` (module docstring)."""
 
-    def __init__(self, robot: RobotGeometry, body_names: tuple[str, ...], params: IKParams = IKParams()):
+    def __init__(
+        self, robot: RobotGeometry, body_names: tuple[str, ...], params: IKParams | None = None
+    ):
         self.robot = robot
-        self.params = params
+        self.params = params = params if params is not None else IKParams()
         # The URDF's own collision geometry: what the IK keeps apart is what a mesh check measures.
         model = copy.deepcopy(urdf_collision_model(robot.cfg))
         self.configuration = mink.Configuration(model, robot.default_qpos)
@@ -64,7 +66,10 @@ class MinkIK:
         feet = {model.body(sole.body).id for sole in robot.soles.values()}
         allowed = None
         if params.collision_bodies:
-            allowed = {tuple(sorted((model.body(a).id, model.body(b).id))) for a, b in params.collision_bodies}
+            allowed = {
+                tuple(sorted((model.body(a).id, model.body(b).id)))
+                for a, b in params.collision_bodies
+            }
         pairs = []
         for a, b in self_collision_pairs(model) if params.collision else []:
             bodies = tuple(sorted((int(model.geom_bodyid[a]), int(model.geom_bodyid[b]))))
@@ -80,14 +85,24 @@ class MinkIK:
                 collision_detection_distance=params.collision_detect,
             )
             self.limits.append(self.self_limit)
-            self._pair_dofs = [_chain_dofs(model, model.geom_bodyid[g1]) | _chain_dofs(model, model.geom_bodyid[g2])
-                               for g1, g2 in self.self_limit.geom_id_pairs]
+            self._pair_dofs = [
+                _chain_dofs(model, model.geom_bodyid[g1])
+                | _chain_dofs(model, model.geom_bodyid[g2])
+                for g1, g2 in self.self_limit.geom_id_pairs
+            ]
         # The floor against every robot collision geom: knees, hands, pelvis rest on it, not in it.
         floor = model.geom(robot.floor_geom).id
-        robot_geoms = [g for g in range(model.ngeom) if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0]
+        robot_geoms = [
+            g for g in range(model.ngeom) if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0
+        ]
         self.limits.append(
-            GapLimit(model, [([floor], robot_geoms)], gain=params.collision_gain,
-                     minimum_distance_from_collisions=0.0, collision_detection_distance=params.floor_detect)
+            GapLimit(
+                model,
+                [([floor], robot_geoms)],
+                gain=params.collision_gain,
+                minimum_distance_from_collisions=0.0,
+                collision_detection_distance=params.floor_detect,
+            )
         )
 
     def _set_targets(self, targets: IKTargets, t: int) -> None:
@@ -98,11 +113,20 @@ class MinkIK:
         conf = self.configuration
         for i in range(iters):
             try:
-                v = mink.solve_ik(conf, self.tasks, dt, "daqp", damping=self.params.damping, limits=limits)
+                v = mink.solve_ik(
+                    conf, self.tasks, dt, "daqp", damping=self.params.damping, limits=limits
+                )
             except mink.NoSolutionFound:
                 # Pushing every pair out at once can conflict with the joint ranges: this step
                 # then keeps the ranges and speeds only, and the next one separates again.
-                v = mink.solve_ik(conf, self.tasks, dt, "daqp", damping=self.params.damping, limits=self.limits[:2])
+                v = mink.solve_ik(
+                    conf,
+                    self.tasks,
+                    dt,
+                    "daqp",
+                    damping=self.params.damping,
+                    limits=self.limits[:2],
+                )
             self._step(v, dt)
             if np.abs(v).max() * dt < tol:
                 return i + 1

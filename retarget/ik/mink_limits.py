@@ -26,11 +26,22 @@ class GapLimit(mink.CollisionAvoidanceLimit):
     Pairs (`geom_id_pairs`: adjacent and welded bodies excluded) and rows are mink's.
     """
 
-    def __init__(self, model: mujoco.MjModel, geom_pairs, gain: float,
-                 minimum_distance_from_collisions: float, collision_detection_distance: float):
-        super().__init__(model, geom_pairs, gain=gain, broadphase=False,
-                         minimum_distance_from_collisions=minimum_distance_from_collisions,
-                         collision_detection_distance=collision_detection_distance)
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        geom_pairs,
+        gain: float,
+        minimum_distance_from_collisions: float,
+        collision_detection_distance: float,
+    ):
+        super().__init__(
+            model,
+            geom_pairs,
+            gain=gain,
+            broadphase=False,
+            minimum_distance_from_collisions=minimum_distance_from_collisions,
+            collision_detection_distance=collision_detection_distance,
+        )
         pairs = np.array(self.geom_id_pairs, dtype=int).reshape(-1, 2)
         rbound = model.geom_rbound
         bounded = (rbound[pairs[:, 0]] > 0.0) & (rbound[pairs[:, 1]] > 0.0)
@@ -56,13 +67,16 @@ class GapLimit(mink.CollisionAvoidanceLimit):
         # a geom against a plane: its bounding sphere within `distance` of the plane (normal: z
         # axis of the plane frame), or no bounding sphere at all
         normal = data.geom_xmat[self._plane].reshape(-1, 3, 3)[:, :, 2]
-        height = np.einsum("ij,ij->i", normal, data.geom_xpos[self._other] - data.geom_xpos[self._plane])
+        height = np.einsum(
+            "ij,ij->i", normal, data.geom_xpos[self._other] - data.geom_xpos[self._plane]
+        )
         r = self.model.geom_rbound[self._other]
         close = (r <= 0.0) | (height - r <= distance)
         return np.sort(np.concatenate([self._unbounded[close], near]))
 
-    def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float
-                                ) -> mink.Constraint:
+    def compute_qp_inequalities(
+        self, configuration: mink.Configuration, dt: float
+    ) -> mink.Constraint:
         model, data = self.model, configuration.data
         reach = self.collision_detection_distance
         rows, h = [], []
@@ -73,8 +87,9 @@ class GapLimit(mink.CollisionAvoidanceLimit):
             dist = mujoco.mj_geomDistance(model, data, g1, g2, reach, self.fromto)
             if dist >= reach - 1e-12:
                 continue
-            row = compute_contact_normal_jacobian(model, data, g1, g2, self.fromto, self._normal,
-                                                  *self._jac)
+            row = compute_contact_normal_jacobian(
+                model, data, g1, g2, self.fromto, self._normal, *self._jac
+            )
             rows.append(-row if dist >= 0 else row)  # -(distance gradient): flips when d < 0
             h.append(self.gain * (dist - self.minimum_distance_from_collisions))
         if not rows:  # only the pairs within reach become rows: a small QP

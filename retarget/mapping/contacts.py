@@ -65,19 +65,23 @@ def planted_height(tracks: list[np.ndarray], fps: float, params: ContactParams) 
     return float(np.percentile(z, params.fallback_percentile))
 
 
-def detect(height: np.ndarray, speed: np.ndarray, params: ContactParams, resting: bool = False
-           ) -> np.ndarray:
+def detect(
+    height: np.ndarray, speed: np.ndarray, params: ContactParams, resting: bool = False
+) -> np.ndarray:
     """(T,) bool contact of one joint with hysteresis; height (T,) m above planted, speed (T,) m/s.
     resting: the thresholds of any segment resting on the floor (rest_*) instead of a foot's."""
     p = params
-    h_on, h_off, v_on, v_off = ((p.rest_height_on, p.rest_height_off, p.rest_speed_on, p.rest_speed_off)
-                                if resting else (p.height_on, p.height_off, p.speed_on, p.speed_off))
+    h_on, h_off, v_on, v_off = (
+        (p.rest_height_on, p.rest_height_off, p.rest_speed_on, p.rest_speed_off)
+        if resting
+        else (p.height_on, p.height_off, p.speed_on, p.speed_off)
+    )
     enter = (height < h_on) & (speed < v_on)
     leave = (height > h_off) | (speed > v_off)
     out = np.empty(len(height), dtype=bool)
     state = False
-    for t, (e, l) in enumerate(zip(enter.tolist(), leave.tolist())):
-        state = (state and not l) or (not state and e)
+    for t, (e, lv) in enumerate(zip(enter.tolist(), leave.tolist())):
+        state = (state and not lv) or (not state and e)
         out[t] = state
     return out
 

@@ -24,10 +24,14 @@ def blend_frames(params: ContactParams, fps: float) -> int:
     return max(1, int(round(params.blend_time * fps)))
 
 
-
 def plant_foot(
-    pos: np.ndarray, quat: np.ndarray, state: np.ndarray, sole: Sole, fps: float,
-    params: ContactParams, ground: np.ndarray | None = None,
+    pos: np.ndarray,
+    quat: np.ndarray,
+    state: np.ndarray,
+    sole: Sole,
+    fps: float,
+    params: ContactParams,
+    ground: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Planted foot body targets: pos (T, 3) m and quat (T, 4) wxyz from the raw ones.
 
@@ -50,7 +54,11 @@ def plant_foot(
         if t == 0 or state[t - 1] == NONE or ANCHOR[int(state[t - 1])] != ANCHOR[s]:
             # The held point changes: start from the pose actually reached (the planted one if the
             # contact goes on), so the target does not jump.
-            base_p, base_q = (out_p[t - 1], out_q[t - 1]) if t > 0 and state[t - 1] != NONE else (pos[t], quat[t])
+            base_p, base_q = (
+                (out_p[t - 1], out_q[t - 1])
+                if t > 0 and state[t - 1] != NONE
+                else (pos[t], quat[t])
+            )
             anchor_w = base_p + Q.rotate(base_q, anchors[s])
             anchor_w[2] = ground[t] + sole.radius
         out_p[t], out_q[t] = anchor_w - rotated[s][t], pivot_q[t]
@@ -100,8 +108,9 @@ def _blend(pos, quat, new_p, new_q, contact, frames) -> tuple[np.ndarray, np.nda
     return new_p, new_q
 
 
-def hold_resting(pos: np.ndarray, quat: np.ndarray, rest: np.ndarray, fps: float, params: ContactParams
-                 ) -> np.ndarray:
+def hold_resting(
+    pos: np.ndarray, quat: np.ndarray, rest: np.ndarray, fps: float, params: ContactParams
+) -> np.ndarray:
     """pos (T, 3) m of a body target held still (horizontally) over each resting segment
     rest (T,) bool, at where the segment starts; blended out around it like a planted foot."""
     out = pos.copy()
@@ -127,9 +136,11 @@ def lift_above_floor(
     """pos (T, 3) raised where a contact sphere of the foot pose would be below z = clearance (T,) m
     (the ground under the foot, plus any swing clearance above it)."""
     T = len(pos)
-    lowest = np.min(
-        [Q.rotate(quat, np.broadcast_to(c, (T, 3)))[:, 2] for c in sole.centres], axis=0
-    ) + pos[:, 2] - sole.radius
+    lowest = (
+        np.min([Q.rotate(quat, np.broadcast_to(c, (T, 3)))[:, 2] for c in sole.centres], axis=0)
+        + pos[:, 2]
+        - sole.radius
+    )
     out = pos.copy()
     out[:, 2] += np.maximum(0.0, clearance - lowest)
     return out

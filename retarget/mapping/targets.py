@@ -30,7 +30,8 @@ class IKTargets:
     """Targets of K robot bodies over T frames, and what the cleanup and quality report need.
 
     bodies: (K,) robot body names; pos (T, K, 3) m body-origin targets; quat (T, K, 4) wxyz;
-    position_weight (T, K) (feet weigh more while in contact), orientation_weight (K,); keypoints (T, K, 3) m: the scaled human points the
+    position_weight (T, K) (feet weigh more while in contact), orientation_weight (K,);
+    keypoints (T, K, 3) m: the scaled human points the
     bodies' matched points (local_points (K, 3) m in body frames) should reach; contact: foot ->
     (T,) bool; anchor_state: foot -> (T,) int (contacts.NONE/FLAT/TOE/HEEL); ground (m, human z
     mapped to the floor); scales: chain -> factor; flipped: bodies whose offset was turned;
@@ -69,11 +70,14 @@ def build_targets(
     human: HumanMotion,
     bmap: BodyMap,
     robot: RobotGeometry,
-    params: C.ContactParams = C.ContactParams(),
-    calibration: CalibrationParams = CalibrationParams(),
-    support_params: SupportParams = SupportParams(),
+    params: C.ContactParams | None = None,
+    calibration: CalibrationParams | None = None,
+    support_params: SupportParams | None = None,
 ) -> IKTargets:
-    """All IK targets of a clip (see the module docstring)."""
+    """All IK targets of a clip (see the module docstring); params default to their dataclasses'."""
+    params = params if params is not None else C.ContactParams()
+    calibration = calibration if calibration is not None else CalibrationParams()
+    support_params = support_params if support_params is not None else SupportParams()
     bmap.check(human)
     fps = human.fps
     offsets, flipped = calibrated_offsets(human, bmap, calibration)
@@ -82,7 +86,8 @@ def build_targets(
 
     track = {k: human.joint_pos_w[:, human.index(j)] for k, j in bmap.contact.items()}
     planted = {
-        part: C.planted_height([track[f"{foot}_{part}"] for foot in FEET], fps, params) for part in ("heel", "toe")
+        part: C.planted_height([track[f"{foot}_{part}"] for foot in FEET], fps, params)
+        for part in ("heel", "toe")
     }
     # The human height that maps to the robot's floor: a planted heel (ankle) lands at the robot's
     # ankle height above its sole.
@@ -103,7 +108,9 @@ def build_targets(
     keypoints = np.empty((T, K, 3))
     local = np.stack([robot.local_point(b.robot, b.point_at) for b in bmap.bodies])
     for k, body in enumerate(bmap.bodies):
-        q = Q.normalize(Q.mul(human.joint_quat_w[:, human.index(body.orientation_joint)], offsets[k]))
+        q = Q.normalize(
+            Q.mul(human.joint_quat_w[:, human.index(body.orientation_joint)], offsets[k])
+        )
         keypoints[:, k] = scaled[:, human.index(body.joint)]
         quat[:, k] = q
         pos[:, k] = keypoints[:, k] - Q.rotate(q, np.broadcast_to(local[k], (T, 3)))
@@ -115,7 +122,9 @@ def build_targets(
     resting = {}
     for k, body in enumerate(bmap.bodies):
         p = human.joint_pos_w[:, human.index(body.joint)]
-        resting[k] = C.detect(p[:, 2] - planted["toe"], C.horizontal_speed(p, fps), params, resting=True)
+        resting[k] = C.detect(
+            p[:, 2] - planted["toe"], C.horizontal_speed(p, fps), params, resting=True
+        )
     for foot in FEET:
         k = next(i for i, b in enumerate(bmap.bodies) if b.foot == foot)
         flags, rise = {}, {}
@@ -133,7 +142,9 @@ def build_targets(
             pos[:, k], quat[:, k], anchor_state[foot], sole, fps, params, g
         )
         # what the scaled human foot clears: the smaller rise of its two joints
-        lift = params.swing_clearance * s_root * np.maximum(np.minimum(rise["heel"], rise["toe"]), 0.0)
+        lift = (
+            params.swing_clearance * s_root * np.maximum(np.minimum(rise["heel"], rise["toe"]), 0.0)
+        )
         # faded in over a few frames around each contact, so the IK can land the foot
         fade = max(1, round(params.clearance_fade * fps))
         clearance = lift * (1.0 - P.fade_weights(contact[foot], fade)[1])

@@ -76,25 +76,60 @@ class Keypoints:
 
 
 _ROBOT_KEYPOINTS = (
-    "left_hip_roll_link", "right_hip_roll_link",
-    "left_knee_link", "left_ankle_roll_link", "left_shoulder_roll_link", "left_elbow_link",
+    "left_hip_roll_link",
+    "right_hip_roll_link",
+    "left_knee_link",
+    "left_ankle_roll_link",
+    "left_shoulder_roll_link",
+    "left_elbow_link",
     "left_wrist_yaw_link",
-    "right_knee_link", "right_ankle_roll_link", "right_shoulder_roll_link", "right_elbow_link",
+    "right_knee_link",
+    "right_ankle_roll_link",
+    "right_shoulder_roll_link",
+    "right_elbow_link",
     "right_wrist_yaw_link",
 )
 LAFAN1_KEYPOINTS = Keypoints(
-    human=("LeftUpLeg", "RightUpLeg", "LeftLeg", "LeftFoot", "LeftArm", "LeftForeArm", "LeftHand",
-           "RightLeg", "RightFoot", "RightArm", "RightForeArm", "RightHand"),
+    human=(
+        "LeftUpLeg",
+        "RightUpLeg",
+        "LeftLeg",
+        "LeftFoot",
+        "LeftArm",
+        "LeftForeArm",
+        "LeftHand",
+        "RightLeg",
+        "RightFoot",
+        "RightArm",
+        "RightForeArm",
+        "RightHand",
+    ),
     robot=_ROBOT_KEYPOINTS,
-    feet={"left": ("LeftFoot", "LeftToe", "left_ankle_roll_link"),
-          "right": ("RightFoot", "RightToe", "right_ankle_roll_link")},
+    feet={
+        "left": ("LeftFoot", "LeftToe", "left_ankle_roll_link"),
+        "right": ("RightFoot", "RightToe", "right_ankle_roll_link"),
+    },
 )
 SMPL_KEYPOINTS = Keypoints(
-    human=("L_Hip", "R_Hip", "L_Knee", "L_Ankle", "L_Shoulder", "L_Elbow", "L_Wrist",
-           "R_Knee", "R_Ankle", "R_Shoulder", "R_Elbow", "R_Wrist"),
+    human=(
+        "L_Hip",
+        "R_Hip",
+        "L_Knee",
+        "L_Ankle",
+        "L_Shoulder",
+        "L_Elbow",
+        "L_Wrist",
+        "R_Knee",
+        "R_Ankle",
+        "R_Shoulder",
+        "R_Elbow",
+        "R_Wrist",
+    ),
     robot=_ROBOT_KEYPOINTS,
-    feet={"left": ("L_Ankle", "L_Foot", "left_ankle_roll_link"),
-          "right": ("R_Ankle", "R_Foot", "right_ankle_roll_link")},
+    feet={
+        "left": ("L_Ankle", "L_Foot", "left_ankle_roll_link"),
+        "right": ("R_Ankle", "R_Foot", "right_ankle_roll_link"),
+    },
 )
 
 
@@ -129,7 +164,9 @@ class GeometryScanner:
         self.model = urdf_collision_model(self.cfg)
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self.floor = next(g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE)
+        self.floor = next(
+            g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE
+        )
         self.joint_qpos = np.array([m.joint(n).qposadr[0] for n in self.cfg.joint_names])
         self.keypoint_ids = np.array([m.body(b).id for b in keypoints.robot])
         self.feet = {}
@@ -226,21 +263,41 @@ def runs(mask: np.ndarray) -> int:
 
 def jerk_mean(joint_pos: np.ndarray, fps: float) -> float:
     """Mean |third difference| * fps^3 (rad/s^3) of joints (T, J)."""
-    return float(np.abs(np.diff(joint_pos, n=3, axis=0)).mean() * fps**3) if len(joint_pos) > 3 else 0.0
+    return (
+        float(np.abs(np.diff(joint_pos, n=3, axis=0)).mean() * fps**3)
+        if len(joint_pos) > 3
+        else 0.0
+    )
 
 
 def speed_figures(joint_pos: np.ndarray, fps: float, limit: np.ndarray, fraction: float) -> dict:
     """Frames (%) above fraction x limit (J,), the longest such run and the max speed / limit."""
     if len(joint_pos) < 2:
-        return {"joint_speed_over_pct": 0.0, "joint_speed_over_run": 0.0, "joint_speed_ratio_max": 0.0}
+        return {
+            "joint_speed_over_pct": 0.0,
+            "joint_speed_over_run": 0.0,
+            "joint_speed_ratio_max": 0.0,
+        }
     ratio = np.abs(np.diff(joint_pos, axis=0)) * fps / limit
     over = (ratio > fraction).any(axis=1)
-    return {"joint_speed_over_pct": 100 * float(over.mean()), "joint_speed_over_run": float(runs(over)),
-            "joint_speed_ratio_max": float(ratio.max())}
+    return {
+        "joint_speed_over_pct": 100 * float(over.mean()),
+        "joint_speed_over_run": float(runs(over)),
+        "joint_speed_ratio_max": float(ratio.max()),
+    }
 
 
-def foot_figures(ankle: np.ndarray, toe: np.ndarray, low: np.ndarray, centre: np.ndarray, fps: float,
-                 floor: float, any_low: np.ndarray, scale: float, p: FidelityParams) -> tuple:
+def foot_figures(
+    ankle: np.ndarray,
+    toe: np.ndarray,
+    low: np.ndarray,
+    centre: np.ndarray,
+    fps: float,
+    floor: float,
+    any_low: np.ndarray,
+    scale: float,
+    p: FidelityParams,
+) -> tuple:
     """One foot: planted-frame slide speeds (n,) m/s and swing-frame drag flags (m,) bool.
 
     ankle, toe (T, 3) m human tracks; low (T,) m robot foot lowest point; centre (T, 3) m its
@@ -251,8 +308,10 @@ def foot_figures(ankle: np.ndarray, toe: np.ndarray, low: np.ndarray, centre: np
     planted = slow_a & slow_t & (low < p.plant_height)
     slide = horizontal_speed(centre, fps)[planted]
     fast = (~slow_a) & (~slow_t) & any_low
-    rise = np.minimum(ankle[:, 2] - planted_height(ankle[:, 2], slow_a, p.planted_percentile),
-                      toe[:, 2] - planted_height(toe[:, 2], slow_t, p.planted_percentile))
+    rise = np.minimum(
+        ankle[:, 2] - planted_height(ankle[:, 2], slow_a, p.planted_percentile),
+        toe[:, 2] - planted_height(toe[:, 2], slow_t, p.planted_percentile),
+    )
     drag = low[fast] < scale * rise[fast] - p.drag_tol
     return slide, drag
 
@@ -273,8 +332,13 @@ def resample_points(x: np.ndarray, fps: float, new_fps: float) -> np.ndarray:
 # The report
 
 
-def fidelity_report(human: HumanMotion, traj: RobotTrajectory, scanner: GeometryScanner,
-                    keypoints: Keypoints | None = None, params: FidelityParams = FidelityParams()) -> dict:
+def fidelity_report(
+    human: HumanMotion,
+    traj: RobotTrajectory,
+    scanner: GeometryScanner,
+    keypoints: Keypoints | None = None,
+    params: FidelityParams = FidelityParams(),
+) -> dict:
     """All figures of the module docstring for one clip, as a flat dict of floats."""
     p = params
     kp = keypoints or keypoints_for(human.source_format)
@@ -282,19 +346,26 @@ def fidelity_report(human: HumanMotion, traj: RobotTrajectory, scanner: Geometry
     src = resample_points(human.joint_pos_w, human.fps, p.fps)
     T = min(len(src), robot.num_frames)
     src = src[:T]
-    robot = dataclasses.replace(robot, root_pos=robot.root_pos[:T], root_quat=robot.root_quat[:T],
-                                joint_pos=robot.joint_pos[:T])
+    robot = dataclasses.replace(
+        robot,
+        root_pos=robot.root_pos[:T],
+        root_quat=robot.root_quat[:T],
+        joint_pos=robot.joint_pos[:T],
+    )
     scan = scanner(scanner.qpos(robot))
     idx = [human.index(j) for j in kp.human]
     err, scale = keypoint_errors(src[:, idx], scan.body_pos)
 
     # Human floor level and low frames, from the mocap alone.
     planted = {}
-    for side, (ankle, toe, _) in kp.feet.items():
+    for ankle, toe, _ in kp.feet.values():
         for j in (ankle, toe):
             z = src[:, human.index(j), 2]
-            planted[j] = planted_height(z, horizontal_speed(src[:, human.index(j)], p.fps) < p.slow_speed,
-                                        p.planted_percentile)
+            planted[j] = planted_height(
+                z,
+                horizontal_speed(src[:, human.index(j)], p.fps) < p.slow_speed,
+                p.planted_percentile,
+            )
     floor = min(planted.values())
     any_low = (src[..., 2] - floor).min(axis=1) < p.swing_floor
     hip_mid = 0.5 * (src[:, idx[0], 2] + src[:, idx[1], 2]) - floor
@@ -303,16 +374,27 @@ def fidelity_report(human: HumanMotion, traj: RobotTrajectory, scanner: Geometry
 
     slides, drags = [], []
     for side, (ankle, toe, _) in kp.feet.items():
-        s, dr = foot_figures(src[:, human.index(ankle)], src[:, human.index(toe)], scan.foot_low[side],
-                             scan.foot_centre[side], p.fps, floor, any_low, scale, p)
+        s, dr = foot_figures(
+            src[:, human.index(ankle)],
+            src[:, human.index(toe)],
+            scan.foot_low[side],
+            scan.foot_centre[side],
+            p.fps,
+            floor,
+            any_low,
+            scale,
+            p,
+        )
         slides.append(s)
         drags.append(dr)
     slide, drag = np.concatenate(slides), np.concatenate(drags)
 
     def seg(mask: np.ndarray, key: str) -> dict:
         e = err[mask]
-        return {f"keypoint_err_{key}_mean_mm": 1e3 * float(e.mean()) if e.size else 0.0,
-                f"keypoint_err_{key}_p95_mm": 1e3 * float(np.percentile(e, 95)) if e.size else 0.0}
+        return {
+            f"keypoint_err_{key}_mean_mm": 1e3 * float(e.mean()) if e.size else 0.0,
+            f"keypoint_err_{key}_p95_mm": 1e3 * float(np.percentile(e, 95)) if e.size else 0.0,
+        }
 
     over = scan.self_depth > p.self_depth
     report = {
@@ -334,13 +416,17 @@ def fidelity_report(human: HumanMotion, traj: RobotTrajectory, scanner: Geometry
     return report
 
 
-def worst_self_pairs(scan: GeometryScan, model: mujoco.MjModel, depth: float, top: int = 3) -> list[tuple]:
+def worst_self_pairs(
+    scan: GeometryScan, model: mujoco.MjModel, depth: float, top: int = 3
+) -> list[tuple]:
     """(body a, body b, frames) of the pairs most often deeper than `depth`, most frequent first."""
     sel = scan.self_depth > depth
     pairs, counts = np.unique(np.sort(scan.self_pair[sel], axis=1), axis=0, return_counts=True)
     order = np.argsort(-counts)[:top]
-    return [(model.body(int(pairs[i, 0])).name, model.body(int(pairs[i, 1])).name, int(counts[i]))
-            for i in order]
+    return [
+        (model.body(int(pairs[i, 0])).name, model.body(int(pairs[i, 1])).name, int(counts[i]))
+        for i in order
+    ]
 
 
 def _rest_leg_length(human: HumanMotion, kp: Keypoints) -> float:

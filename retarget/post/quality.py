@@ -30,7 +30,11 @@ from ..mapping import ANCHOR, NONE, IKTargets
 
 
 def quality_report(
-    qpos: np.ndarray, targets: IKTargets, robot: RobotGeometry, fps: float, lift: np.ndarray,
+    qpos: np.ndarray,
+    targets: IKTargets,
+    robot: RobotGeometry,
+    fps: float,
+    lift: np.ndarray,
     fk: BatchedFK | None = None,
 ) -> dict[str, float]:
     """The report for qpos (T, nq) at fps; ``fk`` a BatchedFK of robot.model to reuse (building one
@@ -61,7 +65,9 @@ def quality_report(
         anchor = np.zeros((T, 3))
         for s, name in ANCHOR.items():
             sel = state == s
-            anchor[sel] = foot_pos[foot][sel] + Q.rotate(foot_quat[foot][sel], np.broadcast_to(sole.anchors[name], (sel.sum(), 3)))
+            anchor[sel] = foot_pos[foot][sel] + Q.rotate(
+                foot_quat[foot][sel], np.broadcast_to(sole.anchors[name], (sel.sum(), 3))
+            )
         held = np.array([ANCHOR.get(int(s), "") for s in state])
         same = (held[1:] == held[:-1]) & (state[1:] != NONE)
         slides.append(np.linalg.norm(np.diff(anchor[:, :2], axis=0), axis=-1)[same] * fps)
@@ -88,9 +94,10 @@ def quality_report(
     report.update({f"scale_{k}": v for k, v in targets.scales.items()})
     if targets.support is not None:
         sup = targets.support
-        report.update(support_boxes=float(len(sup.boxes)),
-                      support_height_max_m=max((b.top for b in sup.boxes), default=0.0),
-                      not_flat_pct=100 * float(np.mean(~sup.flat_ground)),
-                      not_flat_segments=float(len(sup.segments())))
+        report.update(
+            support_boxes=float(len(sup.boxes)),
+            support_height_max_m=max((b.top for b in sup.boxes), default=0.0),
+            not_flat_pct=100 * float(np.mean(~sup.flat_ground)),
+            not_flat_segments=float(len(sup.segments())),
+        )
     return report
-

@@ -174,20 +174,18 @@ def _rate(r: dict) -> str:
     )
 
 
-def print_report(report) -> None:
-    """Per-clip table, overall line, recovery summaries and speed of an :class:`EvalReport`."""
-    caption = (
-        "MPBPE mm, MPJPE 1e-3 rad, MPJVE 1e-3 rad/s, Δacc rad/s², |Δz| = max root height error m"
-    )
+def tracking_table(title: str, clips) -> Table:
+    """The per-clip tracking table (eval, sim2sim): one row per :class:`ClipResult`."""
     table = Table(
-        title=f"{Path(report.checkpoint).name} on {Path(report.library).name} (nominal)",
+        title=title,
         title_justify="left",
-        caption=caption,
+        caption="MPBPE mm, MPJPE 1e-3 rad, MPJVE 1e-3 rad/s, Δacc rad/s², "
+        "|Δz| = max root height error m",
         caption_justify="left",
     )
     for name in ("clip", "frames", "MPBPE", "MPJPE", "MPJVE", "Δacc", "|Δz|", "success"):
         table.add_column(name, justify="left" if name == "clip" else "right")
-    for c in report.clips:
+    for c in clips:
         table.add_row(
             c.clip,
             str(c.frames),
@@ -200,6 +198,14 @@ def print_report(report) -> None:
             if c.success
             else ("[red]diverged[/]" if c.diverged else "[red]fell[/]"),
         )
+    return table
+
+
+def print_report(report) -> None:
+    """Per-clip table, overall line, recovery summaries and speed of an :class:`EvalReport`."""
+    table = tracking_table(
+        f"{Path(report.checkpoint).name} on {Path(report.library).name} (nominal)", report.clips
+    )
     print_table(table)
     out = lambda text: console.print(text, highlight=False, soft_wrap=True)  # noqa: E731
     o = report.overall()

@@ -8,9 +8,9 @@ import math
 from pathlib import Path
 
 import typer
-from rich.table import Table
 
-from .common import console, user_errors
+from .common import console, print_table, user_errors
+from .eval import tracking_table
 
 
 @user_errors
@@ -84,29 +84,10 @@ def sim2sim(
 
 
 def _print(results, policy: Path, motions: Path, layout: str) -> None:
-    table = Table(
-        title=f"{policy.name} ({layout} observations) in MuJoCo on {motions.name}",
-        title_justify="left",
-        caption="MPBPE mm, MPJPE 1e-3 rad, MPJVE 1e-3 rad/s, Δacc rad/s², "
-        "|Δz| = max root height error m",
-        caption_justify="left",
+    table = tracking_table(
+        f"{policy.name} ({layout} observations) in MuJoCo on {motions.name}", results
     )
-    for name in ("clip", "frames", "MPBPE", "MPJPE", "MPJVE", "Δacc", "|Δz|", "success"):
-        table.add_column(name, justify="left" if name == "clip" else "right")
-    for c in results:
-        table.add_row(
-            c.clip,
-            str(c.frames),
-            f"{c.mpbpe_mm:.1f}",
-            f"{c.mpjpe_mrad:.1f}",
-            f"{c.mpjve_mrad_s:.1f}",
-            f"{c.delta_acc_rad_s2:.2f}",
-            f"{c.max_root_height_error_m:.3f}",
-            "[green]yes[/]"
-            if c.success
-            else ("[red]diverged[/]" if c.diverged else "[red]fell[/]"),
-        )
-    console.print(table)
+    print_table(table)
     n = len(results)
     mean = lambda key: sum(getattr(c, key) for c in results) / n  # noqa: E731
     console.print(

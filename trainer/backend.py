@@ -174,6 +174,51 @@ class PhysicsBackend(ABC):
         was rolled back to the step's start; the caller must :meth:`set_state` them."""
 
 
+class StoredStateBackend(PhysicsBackend):
+    """The read side of :class:`PhysicsBackend` served from tensors that a backend keeps current
+    after every ``set_state``/``step``: ``_qpos`` (N, 7 + J), ``_qvel`` (N, 6 + J), ``_bodies`` =
+    (pos (N, B, 3), quat (N, B, 4), lin_vel (N, B, 3), ang_vel (N, B, 3)), ``_contact`` (N, C, 3),
+    ``_diverged`` (N,). Both MuJoCo backends store their state this way."""
+
+    _qpos: torch.Tensor
+    _qvel: torch.Tensor
+    _bodies: tuple[torch.Tensor, ...] | list[torch.Tensor]
+    _contact: torch.Tensor
+    _diverged: torch.Tensor
+
+    @property
+    def qpos(self) -> torch.Tensor:
+        return self._qpos
+
+    @property
+    def qvel(self) -> torch.Tensor:
+        return self._qvel
+
+    @property
+    def body_pos_w(self) -> torch.Tensor:
+        return self._bodies[0]
+
+    @property
+    def body_quat_w(self) -> torch.Tensor:
+        return self._bodies[1]
+
+    @property
+    def body_lin_vel_w(self) -> torch.Tensor:
+        return self._bodies[2]
+
+    @property
+    def body_ang_vel_w(self) -> torch.Tensor:
+        return self._bodies[3]
+
+    @property
+    def contact_forces(self) -> torch.Tensor:
+        return self._contact
+
+    @property
+    def diverged(self) -> torch.Tensor:
+        return self._diverged
+
+
 def build_training_spec(robot: RobotConfig) -> mujoco.MjSpec:
     """The model of :func:`build_mj_spec` without anything that only rendering needs.
 
@@ -236,7 +281,7 @@ _FRAME_SENSORS = (
 _STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
 
 
-class MujocoCpuBackend(PhysicsBackend):
+class MujocoCpuBackend(StoredStateBackend):
     """MuJoCo on the CPU through ``mujoco.rollout`` (see the module docstring for the design).
 
     Args:
@@ -350,14 +395,6 @@ class MujocoCpuBackend(PhysicsBackend):
     def _torch(self, array: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(array).to(self.device, torch.float32)
 
-    @property
-    def qpos(self) -> torch.Tensor:
-        return self._qpos
-
-    @property
-    def qvel(self) -> torch.Tensor:
-        return self._qvel
-
     def _sync_state(self, env_ids: np.ndarray | None = None) -> None:
         """Mirror the float64 MuJoCo states into the float32 tensors that are read."""
         if env_ids is None:
@@ -367,30 +404,6 @@ class MujocoCpuBackend(PhysicsBackend):
             idx = torch.as_tensor(env_ids, device=self.device)
             self._qpos[idx] = self._torch(self._state[env_ids, self._qpos_cols])
             self._qvel[idx] = self._torch(self._state[env_ids, self._qvel_cols])
-
-    @property
-    def body_pos_w(self) -> torch.Tensor:
-        return self._bodies[0]
-
-    @property
-    def body_quat_w(self) -> torch.Tensor:
-        return self._bodies[1]
-
-    @property
-    def body_lin_vel_w(self) -> torch.Tensor:
-        return self._bodies[2]
-
-    @property
-    def body_ang_vel_w(self) -> torch.Tensor:
-        return self._bodies[3]
-
-    @property
-    def contact_forces(self) -> torch.Tensor:
-        return self._contact
-
-    @property
-    def diverged(self) -> torch.Tensor:
-        return self._diverged
 
     def _refresh_kinematics(self, env_ids: np.ndarray) -> None:
         """Frame sensors at the current state of ``env_ids`` (one kinematics-only rollout step)."""

@@ -50,8 +50,8 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
 
 from ..motionlib.robot import RobotConfig
 from .backend import (
-    PhysicsBackend,
     PhysicsParams,
+    StoredStateBackend,
     add_contact_sensors,
     build_training_spec,
     collision_bodies,
@@ -84,7 +84,7 @@ def warp_device(device: torch.device | str) -> str:
     return "cpu"
 
 
-class MujocoWarpBackend(PhysicsBackend):
+class MujocoWarpBackend(StoredStateBackend):
     """MuJoCo Warp, all envs in one batched model (see the module docstring for the design).
 
     Args:
@@ -246,38 +246,6 @@ class MujocoWarpBackend(PhysicsBackend):
             lin + torch.cross(ang, lever, dim=-1),
             ang,
         )
-
-    @property
-    def qpos(self) -> torch.Tensor:
-        return self._qpos
-
-    @property
-    def qvel(self) -> torch.Tensor:
-        return self._qvel
-
-    @property
-    def body_pos_w(self) -> torch.Tensor:
-        return self._bodies[0]
-
-    @property
-    def body_quat_w(self) -> torch.Tensor:
-        return self._bodies[1]
-
-    @property
-    def body_lin_vel_w(self) -> torch.Tensor:
-        return self._bodies[2]
-
-    @property
-    def body_ang_vel_w(self) -> torch.Tensor:
-        return self._bodies[3]
-
-    @property
-    def contact_forces(self) -> torch.Tensor:
-        return self._contact
-
-    @property
-    def diverged(self) -> torch.Tensor:
-        return self._diverged
 
     # -- stepping --------------------------------------------------------------------------------
     def step(self, joint_targets: torch.Tensor) -> None:

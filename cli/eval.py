@@ -15,6 +15,9 @@ _CHECKPOINT = typer.Argument(..., help="Checkpoint written by `stubborn train` (
 _MOTIONS = typer.Option(
     None, "--motions", help="Motion library (.h5); default the one the policy was trained on"
 )
+_NO_VERIFY = typer.Option(
+    False, "--no-verify", help="Skip the library's value checks when opening it (faster)"
+)
 
 
 def _tests(
@@ -56,6 +59,7 @@ def evaluate(
         None, "--clip", help="Evaluate only this clip (repeatable)"
     ),
     num_envs: int = typer.Option(256, "--num-envs", help="Trials simulated in parallel"),
+    no_verify: bool = _NO_VERIFY,
     threads: int | None = typer.Option(
         None, "--threads", help="Physics threads (default the training run's)"
     ),
@@ -148,6 +152,7 @@ def evaluate(
         threads=threads,
         device=device,
         success_height=success_height,
+        verify=not no_verify,
     )
     if json_out is not None:
         _write_atomic(json_out, report.to_json())
@@ -333,6 +338,7 @@ def play(
     ),
     width: int = typer.Option(640, "--width"),
     height: int = typer.Option(480, "--height"),
+    no_verify: bool = _NO_VERIFY,
     max_seconds: float | None = typer.Option(
         None, "--max-seconds", help="Render at most this much of the clip"
     ),
@@ -352,7 +358,13 @@ def play(
         raise ValueError(f"{out}: output must end in .mp4 or .gif")
     test = None if push is None else PushTest(push, time_s=push_time, seed=seed)
     report = evaluate_checkpoint(
-        checkpoint, motions, clips=[clip], push=test, num_envs=1, record=True
+        checkpoint,
+        motions,
+        clips=[clip],
+        push=test,
+        num_envs=1,
+        record=True,
+        verify=not no_verify,
     )
     robot_q, ref_q = report.trajectories[clip]
     ghost = ghost_qpos(robot_q, ref_q, ghost_offset)

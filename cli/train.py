@@ -84,6 +84,9 @@ def train(
     save_interval: int | None = typer.Option(
         None, "--save-interval", help="Iterations between checkpoints (default 500)"
     ),
+    no_verify: bool = typer.Option(
+        False, "--no-verify", help="Skip the library's value checks when opening it (faster)"
+    ),
     actor_anchor_pos: bool = typer.Option(
         False,
         "--actor-anchor-pos",
@@ -134,6 +137,7 @@ def train(
         "env.domain_rand.enabled": False if no_domain_rand else None,
         "env.push.enabled": False if no_push else None,
         "env.observations.anchor_pos.actor": True if actor_anchor_pos else None,
+        "env.verify_library": False if no_verify else None,
     }
     sets = [f"{k}={_yaml(v)}" for k, v in given.items() if v is not None]
     cfg = apply_overrides(cfg, sets + list(overrides or []))

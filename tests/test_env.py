@@ -423,3 +423,19 @@ def test_perfect_tracking_with_a_heading_offset_is_stable(libs):
     robot, ref, rewards, term = env.evaluate()
     assert not bool(term.unstable.any()) and float(term.err_quat.max()) < 1e-3
     torch.testing.assert_close(robot.body_pos, ref.tracking.body_pos, atol=1e-5, rtol=0)
+
+
+def test_library_value_checks_can_be_skipped(tmp_path):
+    """A joint angle far outside its range (written behind the writer's back) stops the env at
+    open; ``verify_library=False`` (``stubborn train --no-verify``) opens it anyway."""
+    import h5py
+
+    from stubborn.motionlib.library import LibraryError
+
+    path = write_library(tmp_path / "bad.h5", [("walk", 40, 0.3)])
+    with h5py.File(path, "r+") as h:
+        h["frames/joint_pos"][7, 3] = 40.0  # rad: far outside the knee's range
+    with pytest.raises(LibraryError, match="frame 7"):
+        TrackingEnv(quiet_cfg(2), path)
+    env = TrackingEnv(quiet_cfg(2, verify_library=False), path)
+    assert env.num_envs == 2

@@ -94,6 +94,9 @@ class DomainRandCfg:
 
 @dataclass
 class EnvCfg:
+    verify_library: bool = True
+    """Check the library's values when it is opened (joint limits, unit quaternions, velocities
+    against positions; ``--no-verify`` skips it: about 2 s per 800k frames)."""
     num_envs: int = 4096
     """BeyondMimic's count; CPU runs use a few hundred (``--num-envs``)."""
     episode_length: int = 1000

@@ -122,6 +122,7 @@ class TrackingEnv(VecEnv):
                 bodies=list(robot.tracked_bodies),
                 device=str(self.device),
                 expected_fingerprint=robot.fingerprint,
+                verify=cfg.verify_library,
             )
         )
         if abs(lib.fps * self.step_dt - 1.0) > 1e-6:

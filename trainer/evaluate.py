@@ -773,6 +773,7 @@ def evaluate_checkpoint(
     device: str = "cpu",
     success_height: float = SUCCESS_HEIGHT,
     record: bool = False,
+    verify: bool = True,
 ) -> EvalReport:
     """Evaluate a checkpoint's deterministic policy on a library (default the one it was trained
     on), all clips or the named ones: the nominal rollouts and, if asked, the push and fallen-start
@@ -798,6 +799,7 @@ def evaluate_checkpoint(
     n_clips = len(header.clips) if clip_ids is None else len(clip_ids)
     n_trials = n_clips * max(1, push.trials if push else 1, fallen.trials if fallen else 1)
     cfg = from_dict(TrainCfg, state["config"])
+    cfg.env.verify_library = verify
     evaluator = Evaluator(
         cfg.env,
         str(motions),

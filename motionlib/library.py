@@ -166,8 +166,10 @@ def _model_joint_limits(model, robot: RobotConfig) -> np.ndarray:
 
 
 def _digest(clip_columns: dict[str, list]) -> str:
-    """sha256 of the clip table (HDF5 cannot checksum its variable-length strings)."""
-    doc = [[k, [_plain(v) for v in clip_columns[k]]] for k in _CLIP_COLUMNS]
+    """sha256 of the clip table (HDF5 cannot checksum its variable-length strings), the support
+    boxes of schema 2 included."""
+    keys = [*_CLIP_COLUMNS, *(["support"] if "support" in clip_columns else [])]
+    doc = [[k, [_plain(v) for v in clip_columns[k]]] for k in keys]
     return hashlib.sha256(json.dumps(doc).encode()).hexdigest()
 
 
@@ -188,6 +190,8 @@ def _read_columns(h: h5py.File) -> dict[str, list]:
             out[k] = (g[k].asstr()[...] if _CLIP_COLUMNS[k] is _STR else g[k][...]).tolist()
         except OSError as exc:
             raise _Damaged([(0, g[k].shape[0] - 1)], str(exc), f"clips/{k}") from None
+    if "support" in g:  # schema 2
+        out["support"] = g["support"].asstr()[...].tolist()
     return out
 
 

@@ -136,6 +136,12 @@ def test_damaged_clip_table_is_reported(long_lib, tmp_path):
         h["clips/name"][0] = "z"
     with pytest.raises(LibraryError, match="clip table is damaged"):
         MotionLibrary.open(fresh, fields=())
+    # The support boxes (schema 2) are strings too: the digest covers them.
+    boxed = write_lib(tmp_path / "boxed.h5", walk_trajectory("a"))
+    with h5py.File(boxed, "r+") as h:
+        h["clips/support"][0] = '[{"lo": [0, 0], "hi": [1, 1], "top": 0.5, "frames": [[0, 9]]}]'
+    with pytest.raises(LibraryError, match="clip table is damaged"):
+        MotionLibrary.open(boxed, fields=())
 
 
 def test_library_without_checksums_opens_and_value_checks_catch_a_wild_joint(long_lib, tmp_path):

@@ -173,6 +173,7 @@ def _as_schema_1(src: Path, dst: Path) -> None:
         for key in ("frames/flat_ground", "frames/source_keypoints", "clips/support"):
             del h[key]
         h.attrs["schema_version"] = 1
+        del h.attrs["digest"]  # schema-1 libraries predate the clip-table digest
 
 
 def test_schema_1_library_reads_as_all_flat_and_appends(library, step, tmp_path):

@@ -89,12 +89,26 @@ class BatchedFK:
         return ((q @ S).reshape(-1, 3, 4) * q[:, None, :]).sum(-1)
 
     def __call__(
-        self, root_pos: np.ndarray, root_quat: np.ndarray, joint_pos: np.ndarray
+        self, root_pos: np.ndarray, root_quat: np.ndarray, joint_pos: np.ndarray,
+        bodies: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """root_pos (T, 3) m, root_quat (T, 4) wxyz, joint_pos (T, J) rad ->
-        body_pos_w (T, B, 3) m and body_quat_w (T, B, 4) wxyz, world frame."""
-        pos, quat, _, _ = self._run(root_pos, root_quat, joint_pos)
+        body_pos_w (T, B, 3) m and body_quat_w (T, B, 4) wxyz, world frame.
+
+        bodies: indices (this class's, world excluded) of the bodies needed; only they and their
+        ancestors are computed (the others are NaN): the legs alone cost a third of the tree."""
+        order = None if bodies is None else self.chain(bodies)
+        pos, quat, _, _ = self._run(root_pos, root_quat, joint_pos, order=order)
         return pos, quat
+
+    def chain(self, bodies) -> np.ndarray:
+        """Sorted indices of `bodies` and all their ancestors, the root excluded."""
+        keep = set()
+        for b in np.atleast_1d(bodies).tolist():
+            while b > 0 and b not in keep:
+                keep.add(b)
+                b = int(self.parent[b])
+        return np.array(sorted(keep), dtype=int)
 
     def with_velocities(
         self,
@@ -111,13 +125,19 @@ class BatchedFK:
         return self._run(root_pos, root_quat, joint_pos, root_lin_vel, root_ang_vel, joint_vel)
 
     def _run(
-        self, root_pos, root_quat, joint_pos, root_lin_vel=None, root_ang_vel=None, joint_vel=None
+        self, root_pos, root_quat, joint_pos, root_lin_vel=None, root_ang_vel=None, joint_vel=None,
+        order=None,
     ):
         T = root_pos.shape[0]
         B = len(self.body_names)
         vel = root_lin_vel is not None
-        pos = np.empty((T, B, 3))
-        quat = np.empty((T, B, 4))
+        if order is None:
+            order = range(1, B)
+            pos = np.empty((T, B, 3))
+            quat = np.empty((T, B, 4))
+        else:
+            pos = np.full((T, B, 3), np.nan)
+            quat = np.full((T, B, 4), np.nan)
         pos[:, 0] = root_pos
         quat[:, 0] = Q.normalize(root_quat)
         if vel:
@@ -127,7 +147,7 @@ class BatchedFK:
             ang[:, 0] = root_ang_vel
         half = 0.5 * joint_pos
         cos_h, sin_h = np.cos(half), np.sin(half)
-        for b in range(1, B):
+        for b in order:
             p = self.parent[b]
             qp = quat[:, p]
             pos[:, b] = pos[:, p] + self._rotate_const(qp, self.s_offset[b])

@@ -53,6 +53,7 @@ class LegReplanter:
                 hi=model.jnt_range[joints, 1].copy(),
             )
         self._w = np.array([1.0, 1.0, 1.0, *[params.orientation_weight] * 3])
+        self._bodies = np.array([leg.body for leg in self.legs.values()])  # FK of the legs only
 
     def _goals(self, targets: IKTargets, sel: np.ndarray, active: dict[str, np.ndarray]) -> dict:
         """Per foot, at frames ``sel``: the held sole point in the foot frame (the body origin
@@ -83,7 +84,7 @@ class LegReplanter:
         solved = joints.copy()
         goals = self._goals(targets, sel, {foot: w > 0 for foot, w in weight.items()})
         for _ in range(self.params.iterations):
-            pos, quat = self.fk(root_pos, root_quat, solved)
+            pos, quat = self.fk(root_pos, root_quat, solved, self._bodies)
             for foot, leg in self.legs.items():
                 local, goal_point, goal_quat, active = goals[foot]
                 foot_quat = quat[:, leg.body]
@@ -125,7 +126,8 @@ class LegReplanter:
         out = np.zeros(len(qpos))
         if sel.size == 0:
             return out
-        pos, quat = self.fk(qpos[sel, :3], qpos[sel, 3:7], qpos[sel][:, self.robot.joint_qpos])
+        pos, quat = self.fk(qpos[sel, :3], qpos[sel, 3:7], qpos[sel][:, self.robot.joint_qpos],
+                            self._bodies)
         for foot, (local, goal_point, _, active) in self._goals(targets, sel, contact).items():
             body = self.legs[foot].body
             height = pos[:, body, 2] + Q.rotate(quat[:, body], local)[:, 2] - goal_point[:, 2]

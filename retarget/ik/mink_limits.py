@@ -44,6 +44,26 @@ class GapLimit(mink.CollisionAvoidanceLimit):
         self.fromto = np.empty(6)  # the last pair's nearest points, from mj_geomDistance
         self._normal = np.empty(3)
         self._jac = (np.empty((3, model.nv)), np.empty((3, model.nv)))
+        self._body = model.geom_bodyid.copy()
+
+    def _normal_row(self, model: mujoco.MjModel, data: mujoco.MjData, g1: int, g2: int
+                    ) -> np.ndarray:
+        """(nv,) d(distance)/dq of the pair along its contact normal, from `fromto`: mink's
+        `compute_contact_normal_jacobian`, without the Jacobian of a geom on the world body (the
+        floor), which is zero."""
+        b1, b2 = self._body[g1], self._body[g2]
+        if b1 and b2:
+            return compute_contact_normal_jacobian(model, data, g1, g2, self.fromto,
+                                                   self._normal, *self._jac)
+        normal = self._normal
+        normal[:] = self.fromto[3:] - self.fromto[:3]
+        mujoco.mju_normalize3(normal)
+        jac = self._jac[0]
+        if b2:
+            mujoco.mj_jac(model, data, jac, None, self.fromto[3:], b2)
+            return normal @ jac
+        mujoco.mj_jac(model, data, jac, None, self.fromto[:3], b1)
+        return -(normal @ jac)
 
     def near_pairs(self, data: mujoco.MjData, distance: float) -> np.ndarray:
         """Indices into `geom_id_pairs` of the pairs that may be closer than `distance` (m): their
@@ -73,8 +93,7 @@ class GapLimit(mink.CollisionAvoidanceLimit):
             dist = mujoco.mj_geomDistance(model, data, g1, g2, reach, self.fromto)
             if dist >= reach - 1e-12:
                 continue
-            row = compute_contact_normal_jacobian(model, data, g1, g2, self.fromto, self._normal,
-                                                  *self._jac)
+            row = self._normal_row(model, data, g1, g2)
             rows.append(-row if dist >= 0 else row)  # -(distance gradient): flips when d < 0
             h.append(self.gain * (dist - self.minimum_distance_from_collisions))
         if not rows:  # only the pairs within reach become rows: a small QP

@@ -86,7 +86,11 @@ class BatchedFK:
 
     @staticmethod
     def _rotate_const(q: np.ndarray, S: np.ndarray) -> np.ndarray:
-        return ((q @ S).reshape(-1, 3, 4) * q[:, None, :]).sum(-1)
+        # the sum over the 4 components written out: the same additions in the same order as
+        # (m * q[:, None]).sum(-1), five times faster than numpy's reduction on a short axis
+        m = (q @ S).reshape(-1, 3, 4)
+        return (m[..., 0] * q[:, None, 0] + m[..., 1] * q[:, None, 1] + m[..., 2] * q[:, None, 2]
+                + m[..., 3] * q[:, None, 3])
 
     def __call__(
         self, root_pos: np.ndarray, root_quat: np.ndarray, joint_pos: np.ndarray,

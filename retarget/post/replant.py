@@ -97,7 +97,7 @@ class LegReplanter:
                     np.broadcast_to(leg.axes, (len(sel), *leg.axes.shape)),
                 )
                 J = np.concatenate(
-                    [np.cross(axes, point[:, None] - pos[:, leg.joint_bodies]), axes], axis=2
+                    [Q.cross(axes, point[:, None] - pos[:, leg.joint_bodies]), axes], axis=2
                 )
                 J = J.transpose(0, 2, 1) * self._w[None, :, None]  # (N, 6 rows, 6 joints)
                 JT = J.transpose(0, 2, 1)

@@ -16,25 +16,23 @@ def _left_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def _rotation_form(v: np.ndarray) -> np.ndarray:
-    """(4, 12) matrix S with R(q) v == ((q @ S).reshape(-1, 3, 4) * q[:, None]).sum(-1).
+    """(..., 4, 12) matrices S with R(q) v == ((q @ S).reshape(-1, 3, 4) * q[:, None]).sum(-1),
+    for vectors v (..., 3).
 
     R(q) v is a quadratic form in q for fixed v; precomputing it turns a batched rotation of a
     constant vector into one matrix product.
     """
-    S = np.zeros((3, 4, 4))
+    # bilinear part of R(q)v evaluated on every pair of basis quaternions (a, b), symmetrised
     basis = np.eye(4)
-    for a in range(4):
-        for b in range(4):
-            # bilinear part of R(q)v evaluated on basis quaternions, symmetrised
-            qa, qb = basis[a], basis[b]
-            S[:, a, b] = 0.5 * (_bilinear_rotate(qa, qb, v) + _bilinear_rotate(qb, qa, v))
-    return S.transpose(1, 0, 2).reshape(4, 12)
+    vq = np.concatenate([np.zeros((*v.shape[:-1], 1)), v], axis=-1)[..., None, None, :]
+    B = _bilinear_rotate(basis[:, None], basis[None, :], vq)  # (..., a, b, 3)
+    S = 0.5 * (B + np.swapaxes(B, -3, -2))
+    return np.moveaxis(S, -1, -2).reshape(*v.shape[:-1], 4, 12)  # [a, k * 4 + b]
 
 
-def _bilinear_rotate(a: np.ndarray, b: np.ndarray, v: np.ndarray) -> np.ndarray:
+def _bilinear_rotate(a: np.ndarray, b: np.ndarray, vq: np.ndarray) -> np.ndarray:
     """Vector part of a (x) (0, v) (x) conj(b): bilinear in (a, b), equals R(q)v when a = b = q."""
-    vq = np.concatenate([[0.0], v])
-    return Q.mul(Q.mul(a, vq), Q.conj(b))[1:]
+    return Q.mul(Q.mul(a, vq), Q.conj(b))[..., 1:]
 
 
 class BatchedFK:
@@ -81,8 +79,8 @@ class BatchedFK:
         self.m_axis = np.stack(
             [_left_matrix(np.concatenate([[0.0], a])) for a in axis]
         )  # (B, 4, 4)
-        self.s_offset = np.stack([_rotation_form(v) for v in offset_pos])  # (B, 4, 12)
-        self.s_axis = np.stack([_rotation_form(a) for a in axis])  # (B, 4, 12)
+        self.s_offset = _rotation_form(offset_pos)  # (B, 4, 12)
+        self.s_axis = _rotation_form(axis)  # (B, 4, 12)
 
     @staticmethod
     def _rotate_const(q: np.ndarray, S: np.ndarray) -> np.ndarray:

@@ -68,9 +68,11 @@ class GapLimit(mink.CollisionAvoidanceLimit):
     def near_pairs(self, data: mujoco.MjData, distance: float) -> np.ndarray:
         """Indices into `geom_id_pairs` of the pairs that may be closer than `distance` (m): their
         bounding spheres are, or one of them has none."""
-        diff = data.geom_xpos[self._g1] - data.geom_xpos[self._g2]
-        bound = self._reach + distance
-        near = self._bounded[np.einsum("ij,ij->i", diff, diff) <= bound * bound]
+        near = self._bounded
+        if near.size:
+            diff = data.geom_xpos[self._g1] - data.geom_xpos[self._g2]
+            bound = self._reach + distance
+            near = near[np.einsum("ij,ij->i", diff, diff) <= bound * bound]
         if not self._unbounded.size:
             return near
         # a geom against a plane: its bounding sphere within `distance` of the plane (normal: z
@@ -79,6 +81,8 @@ class GapLimit(mink.CollisionAvoidanceLimit):
         height = np.einsum("ij,ij->i", normal, data.geom_xpos[self._other] - data.geom_xpos[self._plane])
         r = self.model.geom_rbound[self._other]
         close = (r <= 0.0) | (height - r <= distance)
+        if not near.size:  # the floor limit: planes only
+            return self._unbounded[close]
         return np.sort(np.concatenate([self._unbounded[close], near]))
 
     def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float

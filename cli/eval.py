@@ -15,6 +15,9 @@ _CHECKPOINT = typer.Argument(..., help="Checkpoint written by `stubborn train` (
 _MOTIONS = typer.Option(
     None, "--motions", help="Motion library (.h5); default the one the policy was trained on"
 )
+_NO_VERIFY = typer.Option(
+    False, "--no-verify", help="Skip the library's value checks when opening it (faster)"
+)
 
 
 def _tests(
@@ -56,6 +59,7 @@ def evaluate(
         None, "--clip", help="Evaluate only this clip (repeatable)"
     ),
     num_envs: int = typer.Option(256, "--num-envs", help="Trials simulated in parallel"),
+    no_verify: bool = _NO_VERIFY,
     threads: int | None = typer.Option(
         None, "--threads", help="Physics threads (default the training run's)"
     ),
@@ -148,6 +152,7 @@ def evaluate(
         threads=threads,
         device=device,
         success_height=success_height,
+        verify=not no_verify,
     )
     if json_out is not None:
         _write_atomic(json_out, report.to_json())
@@ -174,20 +179,18 @@ def _rate(r: dict) -> str:
     )
 
 
-def print_report(report) -> None:
-    """Per-clip table, overall line, recovery summaries and speed of an :class:`EvalReport`."""
-    caption = (
-        "MPBPE mm, MPJPE 1e-3 rad, MPJVE 1e-3 rad/s, Δacc rad/s², |Δz| = max root height error m"
-    )
+def tracking_table(title: str, clips) -> Table:
+    """The per-clip tracking table (eval, sim2sim): one row per :class:`ClipResult`."""
     table = Table(
-        title=f"{Path(report.checkpoint).name} on {Path(report.library).name} (nominal)",
+        title=title,
         title_justify="left",
-        caption=caption,
+        caption="MPBPE mm, MPJPE 1e-3 rad, MPJVE 1e-3 rad/s, Δacc rad/s², "
+        "|Δz| = max root height error m",
         caption_justify="left",
     )
     for name in ("clip", "frames", "MPBPE", "MPJPE", "MPJVE", "Δacc", "|Δz|", "success"):
         table.add_column(name, justify="left" if name == "clip" else "right")
-    for c in report.clips:
+    for c in clips:
         table.add_row(
             c.clip,
             str(c.frames),
@@ -200,6 +203,14 @@ def print_report(report) -> None:
             if c.success
             else ("[red]diverged[/]" if c.diverged else "[red]fell[/]"),
         )
+    return table
+
+
+def print_report(report) -> None:
+    """Per-clip table, overall line, recovery summaries and speed of an :class:`EvalReport`."""
+    table = tracking_table(
+        f"{Path(report.checkpoint).name} on {Path(report.library).name} (nominal)", report.clips
+    )
     print_table(table)
     out = lambda text: console.print(text, highlight=False, soft_wrap=True)  # noqa: E731
     o = report.overall()
@@ -327,6 +338,7 @@ def play(
     ),
     width: int = typer.Option(640, "--width"),
     height: int = typer.Option(480, "--height"),
+    no_verify: bool = _NO_VERIFY,
     max_seconds: float | None = typer.Option(
         None, "--max-seconds", help="Render at most this much of the clip"
     ),
@@ -346,7 +358,13 @@ def play(
         raise ValueError(f"{out}: output must end in .mp4 or .gif")
     test = None if push is None else PushTest(push, time_s=push_time, seed=seed)
     report = evaluate_checkpoint(
-        checkpoint, motions, clips=[clip], push=test, num_envs=1, record=True
+        checkpoint,
+        motions,
+        clips=[clip],
+        push=test,
+        num_envs=1,
+        record=True,
+        verify=not no_verify,
     )
     robot_q, ref_q = report.trajectories[clip]
     ghost = ghost_qpos(robot_q, ref_q, ghost_offset)

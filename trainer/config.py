@@ -17,34 +17,11 @@ from dataclasses import dataclass, field
 
 import yaml
 
+from .observations import ObservationsCfg
 from .recovery import RecoveryProbeCfg
 from .rewards import RewardCfg
 from .sampling import AdaptiveSamplingCfg
 from .termination import TerminationCfg
-
-
-@dataclass
-class ObsNoiseCfg:
-    """Additive uniform noise U(-a, a) on the actor's observation terms (BeyondMimic's magnitudes).
-
-    The reference command and the last action are known exactly on the robot (they come from the
-    motion file and the policy itself), so, as in BeyondMimic, they get none by default.
-    """
-
-    enabled: bool = True
-    command: float = 0.0
-    anchor_pos: float = 0.25
-    """m."""
-    anchor_ori: float = 0.05
-    """On the 6D rotation feature."""
-    base_ang_vel: float = 0.2
-    """rad/s."""
-    projected_gravity: float = 0.05
-    joint_pos: float = 0.01
-    """rad."""
-    joint_vel: float = 0.5
-    """rad/s."""
-    actions: float = 0.0
 
 
 @dataclass
@@ -117,6 +94,9 @@ class DomainRandCfg:
 
 @dataclass
 class EnvCfg:
+    verify_library: bool = True
+    """Check the library's values when it is opened (joint limits, unit quaternions, velocities
+    against positions; ``--no-verify`` skips it: about 2 s per 800k frames)."""
     num_envs: int = 4096
     """BeyondMimic's count; CPU runs use a few hundred (``--num-envs``)."""
     episode_length: int = 1000
@@ -136,7 +116,7 @@ class EnvCfg:
     termination: TerminationCfg = field(default_factory=TerminationCfg)
     sampling: AdaptiveSamplingCfg = field(default_factory=AdaptiveSamplingCfg)
     rewards: RewardCfg = field(default_factory=RewardCfg)
-    obs_noise: ObsNoiseCfg = field(default_factory=ObsNoiseCfg)
+    observations: ObservationsCfg = field(default_factory=ObservationsCfg)
     reset: ResetCfg = field(default_factory=ResetCfg)
     push: PushCfg = field(default_factory=PushCfg)
     domain_rand: DomainRandCfg = field(default_factory=DomainRandCfg)
@@ -202,12 +182,21 @@ class TrainCfg:
         if env.num_envs < 1 or env.episode_length < 1:
             raise ValueError("env.num_envs and env.episode_length must be positive")
         if env.sampling.t_max != env.episode_length:
-            raise ValueError(f"env.sampling.t_max ({env.sampling.t_max}) must equal env.episode_length "
-                             f"({env.episode_length}): T_max is the same in paper Eqs. (5)-(6)")
+            raise ValueError(
+                f"env.sampling.t_max ({env.sampling.t_max}) must equal env.episode_length "
+                f"({env.episode_length}): T_max is the same in paper Eqs. (5)-(6)"
+            )
         if self.runner.num_steps_per_env * env.num_envs < self.algorithm.num_mini_batches:
             raise ValueError("fewer samples per iteration than PPO mini-batches")
-        for name in ("friction", "action_delay_s", "kp_kd_scale", "armature_scale", "link_mass_scale",
-                     "base_mass_add", "base_com_add"):
+        for name in (
+            "friction",
+            "action_delay_s",
+            "kp_kd_scale",
+            "armature_scale",
+            "link_mass_scale",
+            "base_mass_add",
+            "base_com_add",
+        ):
             lo, hi = getattr(env.domain_rand, name)
             if not lo <= hi:
                 raise ValueError(f"env.domain_rand.{name}: low {lo} > high {hi}")
@@ -218,8 +207,23 @@ class TrainCfg:
         if env.termination.hard_warmup_iterations < 0:
             raise ValueError("env.termination.hard_warmup_iterations must be >= 0")
         if env.rewards.joint_error not in ("mean", "sum"):
-            raise ValueError(f"env.rewards.joint_error must be 'mean' or 'sum', got {env.rewards.joint_error!r}")
-        if env.termination.p_term < 0 or env.termination.p_term > 1 or not math.isfinite(env.termination.p_term):
+            raise ValueError(
+                f"env.rewards.joint_error must be 'mean' or 'sum', got {env.rewards.joint_error!r}"
+            )
+        if env.termination.orientation_error not in ("tilt", "full"):
+            raise ValueError(
+                "env.termination.orientation_error must be 'tilt' or 'full', "
+                f"got {env.termination.orientation_error!r}"
+            )
+        obs = env.observations
+        terms = [f.name for f in dataclasses.fields(obs) if "func" in f.metadata]
+        if not any(getattr(obs, name).actor for name in terms):
+            raise ValueError("env.observations: no term is in the actor group")
+        if (
+            env.termination.p_term < 0
+            or env.termination.p_term > 1
+            or not math.isfinite(env.termination.p_term)
+        ):
             raise ValueError("env.termination.p_term must lie in [0, 1]")
 
 
@@ -301,3 +305,30 @@ def apply_overrides(cfg: TrainCfg, overrides: list[str]) -> TrainCfg:
 
 def dump_yaml(cfg: TrainCfg) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def rsl_rl_config(cfg: TrainCfg) -> dict:
+    """The ``train_cfg`` dict rsl-rl 5.5.1's ``OnPolicyRunner`` reads."""
+    p = cfg.policy
+    model = {
+        "class_name": "MLPModel",
+        "activation": p.activation,
+        "obs_normalization": p.obs_normalization,
+    }
+    return {
+        "num_steps_per_env": cfg.runner.num_steps_per_env,
+        "save_interval": cfg.runner.save_interval,
+        "obs_groups": {"actor": ["actor"], "critic": ["critic"]},
+        "actor": {
+            **model,
+            "hidden_dims": list(p.actor_hidden_dims),
+            "distribution_cfg": {
+                "class_name": "GaussianDistribution",
+                "init_std": p.init_std,
+                "std_type": "scalar",
+            },
+        },
+        "critic": {**model, "hidden_dims": list(p.critic_hidden_dims)},
+        "algorithm": {"class_name": "PPO", **to_dict(cfg.algorithm)},
+        "check_for_nan": True,
+    }

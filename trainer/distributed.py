@@ -17,6 +17,7 @@ The process group uses NCCL on CUDA and gloo on the CPU (the CPU path is what th
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass
 
@@ -66,7 +67,7 @@ def rank_device(device: str, rank: Rank) -> str:
 
 def init(device: str, rank: Rank | None = None) -> Rank:
     """Join the run's process group (NCCL on CUDA, gloo on the CPU) unless there is only one
-    process; silence the console of every rank but 0. Idempotent."""
+    process; silence the trainer's log (``stubborn.trainer``) on every rank but 0. Idempotent."""
     rank = rank or current_rank()
     if not rank.is_distributed:
         return rank
@@ -75,9 +76,7 @@ def init(device: str, rank: Rank | None = None) -> Rank:
     if not dist.is_initialized():
         backend = "nccl" if torch.device(device).type == "cuda" else "gloo"
         dist.init_process_group(backend=backend, rank=rank.rank, world_size=rank.world_size)
-    from stubborn.cli.common import console
-
-    console.quiet = not rank.is_main
+    logging.getLogger("stubborn.trainer").disabled = not rank.is_main
     return rank
 
 

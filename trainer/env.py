@@ -14,24 +14,10 @@ yaw-aligned root frames Psi (``p~``, ``R~``; root = pelvis); only the root's hei
 gravity-relative orientation stay in the world frame. Every observation and reward below is
 therefore unchanged when the whole world (robot and reference) is rotated about z or shifted.
 
-Observations (rsl-rl groups "actor" and "critic", concatenated in this order; J = 29 joints,
-B = 14 tracked bodies, C = 30 contact bodies; anchor = torso_link):
-
-actor (160), with additive uniform noise (:class:`~stubborn.trainer.config.ObsNoiseCfg`):
-    command            2J  reference joint positions (rad) and velocities (rad/s)
-    anchor_pos         3   reference anchor relative to the robot anchor, robot anchor frame, m:
-                           R~_a^T (p~_a^ref - p~_a + (0, 0, z_root^ref - z_root))
-    anchor_ori         6   relative anchor orientation R~_a^T R~_a^ref, 6D (first two columns)
-    base_ang_vel       3   root angular velocity, root frame, rad/s
-    projected_gravity  3   gravity direction in the root frame
-    joint_pos          J   joint positions minus the default pose, rad
-    joint_vel          J   joint velocities, rad/s
-    actions            J   last action
-critic (160 + 3B + 6B + 3 + C = 319), no noise: the actor terms, then
-    body_pos           3B  robot body positions p~ in the yaw-aligned root frame, m
-    body_ori           6B  robot body orientations R~ in the yaw-aligned root frame, 6D
-    base_lin_vel       3   root linear velocity, root frame, m/s
-    contacts           C   1 where the body's floor contact force exceeds 1 N, else 0
+Observations (rsl-rl groups "actor" and "critic"): the terms of
+:class:`~stubborn.trainer.observations.ObservationsCfg`, each defined once there (function, size,
+noise, groups); by default the actor reads proprioception and the reference only (157 columns),
+the critic everything (319).
 
 Actions: joint position targets = default pose + action_scale * action (BeyondMimic's action
 model, docs/REFERENCES.md),
@@ -55,39 +41,30 @@ U[1, 3] s a root velocity kick U(+-0.5, +-0.5, +-0.2) m/s, U(+-0.52, +-0.52, +-0
 from __future__ import annotations
 
 import hashlib
+import time
 from dataclasses import dataclass
 
 import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from stubborn.motionlib.library import MotionLibrary
-from stubborn.motionlib.robot import RobotConfig, load_robot_config
-from stubborn.motionlib.trajectory import FRAME_FIELDS
-
+from ..motionlib.library import MotionLibrary
+from ..motionlib.robot import RobotConfig, load_robot_config
+from ..motionlib.trajectory import FRAME_FIELDS
 from .backend import PhysicsBackend, PhysicsParams, make_backend
 from .config import EnvCfg
-from .rewards import TrackingState, compute_rewards
+from .observations import (
+    Dims,
+    ObsInputs,
+    compute_groups,
+    noise_scale,
+    obs_layout,
+    observation_terms,
+)
+from .rewards import RewardInputs, TrackingState, compute_rewards
 from .sampling import AdaptiveSampler, EpisodeErrorTracker, keypoint_error, valid_starts
 from .termination import TerminationOut, probabilistic_termination
-from .torch_math import (
-    projected_gravity,
-    quat_conj,
-    quat_mul,
-    quat_rotate_inverse,
-    quat_to_rot6d,
-    to_yaw_frame,
-    yaw_align,
-)
-
-
-def obs_layout(num_joints: int, num_bodies: int, num_contacts: int) -> dict[str, list[tuple[str, int]]]:
-    """Names and sizes of the observation terms of each group, in concatenation order."""
-    J, B = num_joints, num_bodies
-    actor = [("command", 2 * J), ("anchor_pos", 3), ("anchor_ori", 6), ("base_ang_vel", 3),
-             ("projected_gravity", 3), ("joint_pos", J), ("joint_vel", J), ("actions", J)]
-    privileged = [("body_pos", 3 * B), ("body_ori", 6 * B), ("base_lin_vel", 3), ("contacts", num_contacts)]
-    return {"actor": actor, "critic": actor + privileged}
+from .torch_math import quat_mul, quat_rotate_inverse, to_yaw_frame, yaw_align
 
 
 @dataclass
@@ -136,16 +113,29 @@ class TrackingEnv(VecEnv):
         self.step_dt = robot.policy_dt
         self.gen = torch.Generator(device=self.device).manual_seed(seed)
 
-        lib = motions if isinstance(motions, MotionLibrary) else MotionLibrary.open(
-            motions, fields=FRAME_FIELDS, bodies=list(robot.tracked_bodies), device=str(self.device),
-            expected_fingerprint=robot.fingerprint)
+        lib = (
+            motions
+            if isinstance(motions, MotionLibrary)
+            else MotionLibrary.open(
+                motions,
+                fields=FRAME_FIELDS,
+                bodies=list(robot.tracked_bodies),
+                device=str(self.device),
+                expected_fingerprint=robot.fingerprint,
+                verify=cfg.verify_library,
+            )
+        )
         if abs(lib.fps * self.step_dt - 1.0) > 1e-6:
-            raise ValueError(f"{lib.path}: the library is at {lib.fps} Hz; the trainer needs one frame per "
-                             f"policy step ({1 / self.step_dt:g} Hz): rebuild it at that rate")
+            raise ValueError(
+                f"{lib.path}: the library is at {lib.fps} Hz; the trainer needs one frame per "
+                f"policy step ({1 / self.step_dt:g} Hz): rebuild it at that rate"
+            )
         if lib.joint_names != list(robot.joint_names):
             raise ValueError(f"{lib.path}: joint names differ from the robot configuration")
         if lib.body_names != list(robot.tracked_bodies):
-            raise ValueError(f"{lib.path}: open the library with bodies={list(robot.tracked_bodies)}")
+            raise ValueError(
+                f"{lib.path}: open the library with bodies={list(robot.tracked_bodies)}"
+            )
         self.library_path = str(lib.path)
         self.library_fingerprint = lib.fingerprint  # the robot the library was made for
         self.library_id = library_id(lib)
@@ -156,21 +146,32 @@ class TrackingEnv(VecEnv):
         self._build_reference_table(lib)
 
         self.backend = backend or make_backend(
-            cfg.backend, robot, N, robot.tracked_bodies, self.device,
-            base_body=cfg.domain_rand.base_body, max_qvel=cfg.max_qvel, nthread=cfg.nthread,
-            nconmax=cfg.nconmax, njmax=cfg.njmax)
+            cfg.backend,
+            robot,
+            N,
+            robot.tracked_bodies,
+            self.device,
+            base_body=cfg.domain_rand.base_body,
+            max_qvel=cfg.max_qvel,
+            nthread=cfg.nthread,
+            nconmax=cfg.nconmax,
+            njmax=cfg.njmax,
+        )
         self.body_names = self.backend.body_names
         self.anchor = self.body_names.index(robot.anchor_body)
-        undesired = [i for i, b in enumerate(self.backend.contact_body_names) if b not in robot.allowed_contacts]
+        undesired = [
+            i
+            for i, b in enumerate(self.backend.contact_body_names)
+            if b not in robot.allowed_contacts
+        ]
         self.undesired_contacts = torch.tensor(undesired, device=self.device)
-        self.obs_layout = obs_layout(J, len(self.body_names), len(self.backend.contact_body_names))
-        self.num_actor_obs = sum(n for _, n in self.obs_layout["actor"])
-        noise = cfg.obs_noise
-        self._noise_scale = torch.cat([
-            torch.full((n,), getattr(noise, name) if noise.enabled else 0.0) for name, n in self.obs_layout["actor"]
-        ]).to(self.device)
+        dims = Dims(J, len(self.body_names), len(self.backend.contact_body_names))
+        self.obs_terms = observation_terms(cfg.observations, dims)
+        self.obs_layout = obs_layout(cfg.observations, dims)
+        """Group -> [(term, columns)] in concatenation order (what checkpoints and ONNX record)."""
+        self._noise_scale = noise_scale(cfg.observations, dims, self.device)
 
-        f32 = dict(dtype=torch.float32, device=self.device)
+        f32 = {"dtype": torch.float32, "device": self.device}
         self.default_joint_pos = torch.as_tensor(robot.default_joint_pos, **f32)
         self.action_scale = torch.as_tensor(robot.action_scale, **f32)
         self.joint_limits = self.backend.joint_limits.to(self.device)
@@ -178,11 +179,12 @@ class TrackingEnv(VecEnv):
         # paper Algorithm 1: AdpS over all reference frames; a clip's last frame cannot start one,
         # nor (by default) a frame whose source stands above the floor (library flat_ground).
         starts = valid_starts(self.frames_left, lib.flat_ground, cfg.sampling)
-        self.sampler = AdaptiveSampler(self.num_frames, cfg.sampling, self.device,
-                                       valid_start_mask=starts)
+        self.sampler = AdaptiveSampler(
+            self.num_frames, cfg.sampling, self.device, valid_start_mask=starts
+        )
         self.tracker = EpisodeErrorTracker(N, self.device)
 
-        long = dict(dtype=torch.long, device=self.device)
+        long = {"dtype": torch.long, "device": self.device}
         self.frame = torch.zeros(N, **long)
         self.start_frame = torch.zeros(N, **long)
         self.episode_length_buf = torch.zeros(N, **long)
@@ -193,6 +195,8 @@ class TrackingEnv(VecEnv):
         self.push_timer = torch.zeros(N, **long)
         self.e_kp = torch.zeros(N, **f32)
         self.num_diverged = 0
+        self.step_time_s = 0.0
+        """Wall time spent in :meth:`step` so far (the runner reads and resets it per iteration)."""
         self._substep = torch.arange(self.decimation, device=self.device)
 
         self.reset(torch.arange(N, device=self.device))
@@ -211,12 +215,18 @@ class TrackingEnv(VecEnv):
         for start in range(0, lib.num_frames, chunk):
             idx = torch.arange(start, min(start + chunk, lib.num_frames), device=self.device)
             g = lib.gather(idx)
-            p_tilde, q_tilde = yaw_align(g["root_pos"], g["root_quat"], g["body_pos_w"], g["body_quat_w"])
+            p_tilde, q_tilde = yaw_align(
+                g["root_pos"], g["root_quat"], g["body_pos_w"], g["body_quat_w"]
+            )
             cols = {
-                "root_pos": g["root_pos"], "root_quat": g["root_quat"],
-                "root_lin_vel": g["body_lin_vel_w"][:, root], "root_ang_vel": g["body_ang_vel_w"][:, root],
-                "joint_pos": g["joint_pos"], "joint_vel": g["joint_vel"],
-                "body_pos": p_tilde, "body_quat": q_tilde,
+                "root_pos": g["root_pos"],
+                "root_quat": g["root_quat"],
+                "root_lin_vel": g["body_lin_vel_w"][:, root],
+                "root_ang_vel": g["body_ang_vel_w"][:, root],
+                "joint_pos": g["joint_pos"],
+                "joint_vel": g["joint_vel"],
+                "body_pos": p_tilde,
+                "body_quat": q_tilde,
                 "body_lin_vel": to_yaw_frame(g["root_quat"], g["body_lin_vel_w"]),
                 "body_ang_vel": to_yaw_frame(g["root_quat"], g["body_ang_vel_w"]),
             }
@@ -235,17 +245,33 @@ class TrackingEnv(VecEnv):
         rows = self._ref_table.index_select(0, frames)
         n = rows.shape[0]
         f = {k: rows[:, a:b].view(n, *shape) for k, (a, b, shape) in self._ref_fields.items()}
-        tracking = TrackingState(f["joint_pos"], f["joint_vel"], f["body_pos"], f["body_quat"],
-                                 f["body_lin_vel"], f["body_ang_vel"])
-        return _Reference(f["root_pos"], f["root_quat"], f["root_lin_vel"], f["root_ang_vel"], tracking)
+        tracking = TrackingState(
+            f["joint_pos"],
+            f["joint_vel"],
+            f["body_pos"],
+            f["body_quat"],
+            f["body_lin_vel"],
+            f["body_ang_vel"],
+        )
+        return _Reference(
+            f["root_pos"], f["root_quat"], f["root_lin_vel"], f["root_ang_vel"], tracking
+        )
 
     # -------------------------------------------------------------------------------- evaluation
     def robot_tracking_state(self) -> TrackingState:
         """The robot's :class:`TrackingState` at the backend's current state (paper Appendix)."""
         be = self.backend
         q, v = be.qpos, be.qvel
-        return TrackingState.from_world(q[:, :3], q[:, 3:7], be.body_pos_w, be.body_quat_w,
-                                        be.body_lin_vel_w, be.body_ang_vel_w, q[:, 7:], v[:, 6:])
+        return TrackingState.from_world(
+            q[:, :3],
+            q[:, 3:7],
+            be.body_pos_w,
+            be.body_quat_w,
+            be.body_lin_vel_w,
+            be.body_ang_vel_w,
+            q[:, 7:],
+            v[:, 6:],
+        )
 
     def evaluate(self) -> tuple[TrackingState, _Reference, dict[str, torch.Tensor], TerminationOut]:
         """Robot state, reference, weighted reward terms and PT outcome at the current state/frames."""
@@ -254,48 +280,56 @@ class TrackingEnv(VecEnv):
         q = self.backend.qpos
         contacts = self.backend.contact_forces.index_select(1, self.undesired_contacts)
         # paper Table: reward terms.
-        rewards = compute_rewards(self.cfg.rewards, robot, ref.tracking, self.actions, self.prev_actions,
-                                  contacts)
-        # paper Eqs. (1)-(2): PT on the root height and orientation errors, world frame.
-        term = probabilistic_termination(self.termination, ref.root_pos[:, 2], q[:, 2], ref.root_quat,
-                                         q[:, 3:7], generator=self.gen)
+        rewards = compute_rewards(
+            self.cfg.rewards,
+            RewardInputs(robot, ref.tracking, self.actions, self.prev_actions, contacts),
+        )
+        # paper Eqs. (1)-(2): PT on the root height (world) and orientation errors.
+        term = probabilistic_termination(
+            self.termination,
+            ref.root_pos[:, 2],
+            q[:, 2],
+            ref.root_quat,
+            q[:, 3:7],
+            generator=self.gen,
+        )
         return robot, ref, rewards, term
 
-    def compute_observations(self, robot: TrackingState, ref: _Reference) -> TensorDict:
-        """Observation groups of the module docstring for the current state."""
+    def obs_inputs(self, robot: TrackingState, ref: _Reference) -> ObsInputs:
+        """What the observation terms read at the current state."""
         q, v = self.backend.qpos, self.backend.qvel
-        root_quat = q[:, 3:7]
-        a = self.anchor
-        qa, qa_ref = robot.body_quat[:, a], ref.tracking.body_quat[:, a]
-        rel = ref.tracking.body_pos[:, a] - robot.body_pos[:, a]
-        rel[:, 2] += ref.root_pos[:, 2] - q[:, 2]  # the root height stays in the world frame
-        N = self.num_envs
-        critic = torch.cat([
-            ref.tracking.joint_pos, ref.tracking.joint_vel,
-            quat_rotate_inverse(qa, rel),
-            quat_to_rot6d(quat_mul(quat_conj(qa), qa_ref)),
-            v[:, 3:6],
-            projected_gravity(root_quat),
-            q[:, 7:] - self.default_joint_pos,
-            v[:, 6:],
-            self.actions,
-            robot.body_pos.reshape(N, -1),
-            quat_to_rot6d(robot.body_quat).reshape(N, -1),
-            quat_rotate_inverse(root_quat, v[:, :3]),
-            (self.backend.contact_forces.norm(dim=-1) > self.cfg.rewards.contact_force_threshold).float(),
-        ], dim=1)
-        actor = critic[:, : self.num_actor_obs]
-        if self.cfg.obs_noise.enabled:
+        return ObsInputs(
+            robot=robot,
+            ref=ref.tracking,
+            root_pos_w=q[:, :3],
+            root_quat_w=q[:, 3:7],
+            root_lin_vel_w=v[:, :3],
+            root_ang_vel_b=v[:, 3:6],
+            ref_root_pos_w=ref.root_pos,
+            default_joint_pos=self.default_joint_pos,
+            last_action=self.actions,
+            contact_forces=self.backend.contact_forces,
+            contact_threshold=self.cfg.rewards.contact_force_threshold,
+            anchor=self.anchor,
+        )
+
+    def compute_observations(self, robot: TrackingState, ref: _Reference) -> TensorDict:
+        """The observation groups (:mod:`~stubborn.trainer.observations`) at the current state;
+        the actor's copy gets its terms' noise."""
+        groups = compute_groups(self.obs_terms, self.obs_inputs(robot, ref))
+        if self.cfg.observations.noise_enabled:
+            actor = groups["actor"]
             noise = torch.rand(actor.shape, generator=self.gen, device=self.device) * 2.0 - 1.0
-            actor = actor + noise * self._noise_scale
-        return TensorDict({"actor": actor, "critic": critic}, batch_size=[N], device=self.device)
+            groups["actor"] = actor + noise * self._noise_scale
+        return TensorDict(groups, batch_size=[self.num_envs], device=self.device)
 
     def get_observations(self) -> TensorDict:
         return self._obs
 
     # -------------------------------------------------------------------------------------- step
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
-        N, S = self.num_envs, self.decimation
+        t_start = time.perf_counter()
+        N = self.num_envs
         self.prev_actions = self.actions
         # A copy: resets zero rows of the env's action buffers in place, and the caller (rsl-rl's
         # rollout storage) still holds the tensor it passed.
@@ -325,26 +359,37 @@ class TrackingEnv(VecEnv):
         self.e_kp = keypoint_error(robot.body_pos, ref.tracking.body_pos)
 
         log = {f"/reward/{k}": v.mean() for k, v in rewards.items()}
-        log.update({
-            "/tracking/keypoint_error": self.e_kp.mean(),
-            "/tracking/joint_pos_error": (robot.joint_pos - ref.tracking.joint_pos).abs().mean(),
-            "/tracking/root_height_error": term.err_z.abs().mean(),
-            "/tracking/root_ori_error": term.err_quat.mean(),
-            "/tracking/unstable_fraction": term.unstable.float().mean(),
-            "/termination/pt_per_1000_steps": terminated.float().sum() * (1000.0 / N),
-        })
+        log.update(
+            {
+                "/tracking/keypoint_error": self.e_kp.mean(),
+                "/tracking/joint_pos_error": (robot.joint_pos - ref.tracking.joint_pos)
+                .abs()
+                .mean(),
+                "/tracking/root_height_error": term.err_z.abs().mean(),
+                "/tracking/root_ori_error": term.err_quat.mean(),
+                "/tracking/unstable_fraction": term.unstable.float().mean(),
+                "/termination/pt_per_1000_steps": terminated.float().sum() * (1000.0 / N),
+            }
+        )
         env_ids = dones.nonzero().squeeze(-1)
         if len(env_ids) > 0:
             log["/episode/length"] = self.episode_length_buf[env_ids].float().mean()
             n_div = int(diverged.sum())
             self.num_diverged += n_div
-            log.update(self.reset(env_ids, finished=True, reached_tmax=(t_max | clip_end)[env_ids],
-                                  diverged=diverged[env_ids]))
+            log.update(
+                self.reset(
+                    env_ids,
+                    finished=True,
+                    reached_tmax=(t_max | clip_end)[env_ids],
+                    diverged=diverged[env_ids],
+                )
+            )
             robot, ref = self.robot_tracking_state(), self.reference(self.frame)
             self.e_kp = keypoint_error(robot.body_pos, ref.tracking.body_pos)
         log["/physics/diverged_resets_total"] = float(self.num_diverged)
         self.sampler.synchronize()  # multi-process runs: all ranks' AdpS increments (else no-op)
         self._obs = self.compute_observations(robot, ref)
+        self.step_time_s += time.perf_counter() - t_start
         return self._obs, reward, dones, {"time_outs": time_outs, "log": log}
 
     def _push(self) -> None:
@@ -367,7 +412,9 @@ class TrackingEnv(VecEnv):
     def _uniform(self, n: int, half_widths) -> torch.Tensor:
         """(n, len(half_widths)) samples of U(-a, a) per column."""
         a = torch.as_tensor(half_widths, dtype=torch.float32, device=self.device)
-        return (torch.rand(n, len(half_widths), generator=self.gen, device=self.device) * 2.0 - 1.0) * a
+        return (
+            torch.rand(n, len(half_widths), generator=self.gen, device=self.device) * 2.0 - 1.0
+        ) * a
 
     def _range(self, shape, bounds: tuple[float, float]) -> torch.Tensor:
         lo, hi = bounds
@@ -393,11 +440,21 @@ class TrackingEnv(VecEnv):
         e_bar = self.tracker.finish(env_ids)
         if finished:
             ok = ~diverged
-            self.sampler.update(self.start_frame[env_ids][ok], self.episode_length_buf[env_ids][ok],
-                                e_bar[ok], reached_tmax[ok])
-            log["/episode/mean_keypoint_error"] = e_bar[ok].mean() if bool(ok.any()) else torch.tensor(0.0)
+            self.sampler.update(
+                self.start_frame[env_ids][ok],
+                self.episode_length_buf[env_ids][ok],
+                e_bar[ok],
+                reached_tmax[ok],
+            )
+            log["/episode/mean_keypoint_error"] = (
+                e_bar[ok].mean() if bool(ok.any()) else torch.tensor(0.0)
+            )
         E = len(env_ids)
-        t0 = self.sampler.sample(E, generator=self.gen) if start_frames is None else start_frames.to(self.device)
+        t0 = (
+            self.sampler.sample(E, generator=self.gen)
+            if start_frames is None
+            else start_frames.to(self.device)
+        )
         self.frame[env_ids] = t0
         self.start_frame[env_ids] = t0
         self.episode_length_buf[env_ids] = 0
@@ -412,7 +469,9 @@ class TrackingEnv(VecEnv):
         if dr.enabled:
             self.backend.set_params(env_ids, self._sample_params(E))
             # Uniform delay in seconds, quantized to whole substeps (what the simulator can apply).
-            self.delay[env_ids] = torch.round(self._range(E, dr.action_delay_s) / self.backend.sim_dt).long()
+            self.delay[env_ids] = torch.round(
+                self._range(E, dr.action_delay_s) / self.backend.sim_dt
+            ).long()
         if not finished:
             robot = self.robot_tracking_state()
             ref = self.reference(self.frame)
@@ -428,7 +487,9 @@ class TrackingEnv(VecEnv):
         rpy = self._uniform(E, (c.roll_pitch, c.roll_pitch, c.yaw))
         quat = quat_mul(_quat_from_rpy(rpy), ref.root_quat)  # world-frame perturbation
         lin = ref.root_lin_vel + self._uniform(E, (c.lin_vel_xy, c.lin_vel_xy, c.lin_vel_z))
-        ang = ref.root_ang_vel + self._uniform(E, (c.ang_vel_roll_pitch, c.ang_vel_roll_pitch, c.ang_vel_yaw))
+        ang = ref.root_ang_vel + self._uniform(
+            E, (c.ang_vel_roll_pitch, c.ang_vel_roll_pitch, c.ang_vel_yaw)
+        )
         joints = ref.tracking.joint_pos + self._uniform(E, (c.joint_pos,) * self.num_actions)
         joints = joints.clamp(self.joint_limits[:, 0], self.joint_limits[:, 1])
         qpos = torch.cat([pos, quat, joints], dim=1)
@@ -474,9 +535,12 @@ def _quat_from_rpy(rpy: torch.Tensor) -> torch.Tensor:
     """Rz(yaw) Ry(pitch) Rx(roll) as quaternions (E, 4) wxyz, rpy (E, 3) rad (closed form)."""
     c, s = torch.cos(0.5 * rpy).unbind(-1), torch.sin(0.5 * rpy).unbind(-1)
     (cr, cp, cy), (sr, sp, sy) = c, s
-    return torch.stack((
-        cy * cp * cr + sy * sp * sr,
-        cy * cp * sr - sy * sp * cr,
-        cy * sp * cr + sy * cp * sr,
-        sy * cp * cr - cy * sp * sr,
-    ), dim=-1)
+    return torch.stack(
+        (
+            cy * cp * cr + sy * sp * sr,
+            cy * cp * sr - sy * sp * cr,
+            cy * sp * cr + sy * cp * sr,
+            sy * cp * cr - cy * sp * sr,
+        ),
+        dim=-1,
+    )

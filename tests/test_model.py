@@ -90,6 +90,26 @@ def test_batched_fk_matches_mujoco_positions_and_velocities(model):
             np.testing.assert_allclose(lin[t, b - 1], v[3:], atol=1e-9)
 
 
+def test_batched_fk_of_a_body_subset_is_the_full_fk_on_its_chain(model):
+    fk = BatchedFK(model)
+    q = random_qpos(model, 6, seed=3)
+    full_pos, full_quat = fk(q[:, :3], q[:, 3:7], q[:, 7:])
+    foot = model.body("left_ankle_roll_link").id - 1
+    chain = fk.chain([foot])
+    assert chain[-1] == foot and all(fk.parent[b] in (0, *chain) for b in chain)
+    pos, quat = fk(q[:, :3], q[:, 3:7], q[:, 7:], bodies=[foot])
+    np.testing.assert_array_equal(pos[:, chain], full_pos[:, chain])
+    np.testing.assert_array_equal(quat[:, chain], full_quat[:, chain])
+    others = np.setdiff1d(np.arange(1, len(fk.body_names)), chain)
+    assert others.size and np.isnan(pos[:, others]).all()
+
+
+def test_cross_is_numpys():
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(size=(5, 2, 3)), rng.normal(size=(2, 3))
+    np.testing.assert_array_equal(Q.cross(a, b), np.cross(a, b))
+
+
 def test_every_link_can_touch_the_floor_and_self_pairs_are_explicit(model):
     floor = model.geom("floor").id
     robot_geoms = [

@@ -16,25 +16,23 @@ def _left_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def _rotation_form(v: np.ndarray) -> np.ndarray:
-    """(4, 12) matrix S with R(q) v == ((q @ S).reshape(-1, 3, 4) * q[:, None]).sum(-1).
+    """(..., 4, 12) matrices S with R(q) v == ((q @ S).reshape(-1, 3, 4) * q[:, None]).sum(-1),
+    for vectors v (..., 3).
 
     R(q) v is a quadratic form in q for fixed v; precomputing it turns a batched rotation of a
     constant vector into one matrix product.
     """
-    S = np.zeros((3, 4, 4))
+    # bilinear part of R(q)v evaluated on every pair of basis quaternions (a, b), symmetrised
     basis = np.eye(4)
-    for a in range(4):
-        for b in range(4):
-            # bilinear part of R(q)v evaluated on basis quaternions, symmetrised
-            qa, qb = basis[a], basis[b]
-            S[:, a, b] = 0.5 * (_bilinear_rotate(qa, qb, v) + _bilinear_rotate(qb, qa, v))
-    return S.transpose(1, 0, 2).reshape(4, 12)
+    vq = np.concatenate([np.zeros((*v.shape[:-1], 1)), v], axis=-1)[..., None, None, :]
+    B = _bilinear_rotate(basis[:, None], basis[None, :], vq)  # (..., a, b, 3)
+    S = 0.5 * (B + np.swapaxes(B, -3, -2))
+    return np.moveaxis(S, -1, -2).reshape(*v.shape[:-1], 4, 12)  # [a, k * 4 + b]
 
 
-def _bilinear_rotate(a: np.ndarray, b: np.ndarray, v: np.ndarray) -> np.ndarray:
+def _bilinear_rotate(a: np.ndarray, b: np.ndarray, vq: np.ndarray) -> np.ndarray:
     """Vector part of a (x) (0, v) (x) conj(b): bilinear in (a, b), equals R(q)v when a = b = q."""
-    vq = np.concatenate([[0.0], v])
-    return Q.mul(Q.mul(a, vq), Q.conj(b))[1:]
+    return Q.mul(Q.mul(a, vq), Q.conj(b))[..., 1:]
 
 
 class BatchedFK:
@@ -81,20 +79,38 @@ class BatchedFK:
         self.m_axis = np.stack(
             [_left_matrix(np.concatenate([[0.0], a])) for a in axis]
         )  # (B, 4, 4)
-        self.s_offset = np.stack([_rotation_form(v) for v in offset_pos])  # (B, 4, 12)
-        self.s_axis = np.stack([_rotation_form(a) for a in axis])  # (B, 4, 12)
+        self.s_offset = _rotation_form(offset_pos)  # (B, 4, 12)
+        self.s_axis = _rotation_form(axis)  # (B, 4, 12)
 
     @staticmethod
     def _rotate_const(q: np.ndarray, S: np.ndarray) -> np.ndarray:
-        return ((q @ S).reshape(-1, 3, 4) * q[:, None, :]).sum(-1)
+        # the sum over the 4 components written out: the same additions in the same order as
+        # (m * q[:, None]).sum(-1), five times faster than numpy's reduction on a short axis
+        m = (q @ S).reshape(-1, 3, 4)
+        return (m[..., 0] * q[:, None, 0] + m[..., 1] * q[:, None, 1] + m[..., 2] * q[:, None, 2]
+                + m[..., 3] * q[:, None, 3])
 
     def __call__(
-        self, root_pos: np.ndarray, root_quat: np.ndarray, joint_pos: np.ndarray
+        self, root_pos: np.ndarray, root_quat: np.ndarray, joint_pos: np.ndarray,
+        bodies: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """root_pos (T, 3) m, root_quat (T, 4) wxyz, joint_pos (T, J) rad ->
-        body_pos_w (T, B, 3) m and body_quat_w (T, B, 4) wxyz, world frame."""
-        pos, quat, _, _ = self._run(root_pos, root_quat, joint_pos)
+        body_pos_w (T, B, 3) m and body_quat_w (T, B, 4) wxyz, world frame.
+
+        bodies: indices (this class's, world excluded) of the bodies needed; only they and their
+        ancestors are computed (the others are NaN): the legs alone cost a third of the tree."""
+        order = None if bodies is None else self.chain(bodies)
+        pos, quat, _, _ = self._run(root_pos, root_quat, joint_pos, order=order)
         return pos, quat
+
+    def chain(self, bodies) -> np.ndarray:
+        """Sorted indices of `bodies` and all their ancestors, the root excluded."""
+        keep = set()
+        for b in np.atleast_1d(bodies).tolist():
+            while b > 0 and b not in keep:
+                keep.add(b)
+                b = int(self.parent[b])
+        return np.array(sorted(keep), dtype=int)
 
     def with_velocities(
         self,
@@ -111,13 +127,19 @@ class BatchedFK:
         return self._run(root_pos, root_quat, joint_pos, root_lin_vel, root_ang_vel, joint_vel)
 
     def _run(
-        self, root_pos, root_quat, joint_pos, root_lin_vel=None, root_ang_vel=None, joint_vel=None
+        self, root_pos, root_quat, joint_pos, root_lin_vel=None, root_ang_vel=None, joint_vel=None,
+        order=None,
     ):
         T = root_pos.shape[0]
         B = len(self.body_names)
         vel = root_lin_vel is not None
-        pos = np.empty((T, B, 3))
-        quat = np.empty((T, B, 4))
+        if order is None:
+            order = range(1, B)
+            pos = np.empty((T, B, 3))
+            quat = np.empty((T, B, 4))
+        else:
+            pos = np.full((T, B, 3), np.nan)
+            quat = np.full((T, B, 4), np.nan)
         pos[:, 0] = root_pos
         quat[:, 0] = Q.normalize(root_quat)
         if vel:
@@ -127,7 +149,7 @@ class BatchedFK:
             ang[:, 0] = root_ang_vel
         half = 0.5 * joint_pos
         cos_h, sin_h = np.cos(half), np.sin(half)
-        for b in range(1, B):
+        for b in order:
             p = self.parent[b]
             qp = quat[:, p]
             pos[:, b] = pos[:, p] + self._rotate_const(qp, self.s_offset[b])

@@ -87,11 +87,18 @@ class BatchedFK:
         # the sum over the 4 components written out: the same additions in the same order as
         # (m * q[:, None]).sum(-1), five times faster than numpy's reduction on a short axis
         m = (q @ S).reshape(-1, 3, 4)
-        return (m[..., 0] * q[:, None, 0] + m[..., 1] * q[:, None, 1] + m[..., 2] * q[:, None, 2]
-                + m[..., 3] * q[:, None, 3])
+        return (
+            m[..., 0] * q[:, None, 0]
+            + m[..., 1] * q[:, None, 1]
+            + m[..., 2] * q[:, None, 2]
+            + m[..., 3] * q[:, None, 3]
+        )
 
     def __call__(
-        self, root_pos: np.ndarray, root_quat: np.ndarray, joint_pos: np.ndarray,
+        self,
+        root_pos: np.ndarray,
+        root_quat: np.ndarray,
+        joint_pos: np.ndarray,
         bodies: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """root_pos (T, 3) m, root_quat (T, 4) wxyz, joint_pos (T, J) rad ->
@@ -127,7 +134,13 @@ class BatchedFK:
         return self._run(root_pos, root_quat, joint_pos, root_lin_vel, root_ang_vel, joint_vel)
 
     def _run(
-        self, root_pos, root_quat, joint_pos, root_lin_vel=None, root_ang_vel=None, joint_vel=None,
+        self,
+        root_pos,
+        root_quat,
+        joint_pos,
+        root_lin_vel=None,
+        root_ang_vel=None,
+        joint_vel=None,
         order=None,
     ):
         T = root_pos.shape[0]

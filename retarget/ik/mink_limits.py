@@ -57,15 +57,17 @@ class GapLimit(mink.CollisionAvoidanceLimit):
         self._jac = (np.empty((3, model.nv)), np.empty((3, model.nv)))
         self._body = model.geom_bodyid.copy()
 
-    def _normal_row(self, model: mujoco.MjModel, data: mujoco.MjData, g1: int, g2: int
-                    ) -> np.ndarray:
+    def _normal_row(
+        self, model: mujoco.MjModel, data: mujoco.MjData, g1: int, g2: int
+    ) -> np.ndarray:
         """(nv,) d(distance)/dq of the pair along its contact normal, from `fromto`: mink's
         `compute_contact_normal_jacobian`, without the Jacobian of a geom on the world body (the
         floor), which is zero."""
         b1, b2 = self._body[g1], self._body[g2]
         if b1 and b2:
-            return compute_contact_normal_jacobian(model, data, g1, g2, self.fromto,
-                                                   self._normal, *self._jac)
+            return compute_contact_normal_jacobian(
+                model, data, g1, g2, self.fromto, self._normal, *self._jac
+            )
         normal = self._normal
         normal[:] = self.fromto[3:] - self.fromto[:3]
         mujoco.mju_normalize3(normal)

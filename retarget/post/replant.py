@@ -126,8 +126,9 @@ class LegReplanter:
         out = np.zeros(len(qpos))
         if sel.size == 0:
             return out
-        pos, quat = self.fk(qpos[sel, :3], qpos[sel, 3:7], qpos[sel][:, self.robot.joint_qpos],
-                            self._bodies)
+        pos, quat = self.fk(
+            qpos[sel, :3], qpos[sel, 3:7], qpos[sel][:, self.robot.joint_qpos], self._bodies
+        )
         for foot, (local, goal_point, _, active) in self._goals(targets, sel, contact).items():
             body = self.legs[foot].body
             height = pos[:, body, 2] + Q.rotate(quat[:, body], local)[:, 2] - goal_point[:, 2]

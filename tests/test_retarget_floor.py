@@ -23,11 +23,26 @@ def test_resting_segment_is_held_where_it_came_to_rest():
     rest = np.zeros(T, bool)
     rest[20:40] = True
     quat = np.tile([1.0, 0.0, 0.0, 0.0], (T, 1))
-    out = P.hold_resting(pos, quat, rest, fps, ContactParams())
+    out = P.hold_resting(pos, quat, rest, fps, ContactParams())[0]
     np.testing.assert_allclose(out[20:40, 0], pos[20, 0])  # held
     np.testing.assert_allclose(out[:10], pos[:10])  # untouched far from the segment
     # blended in and out: the body catches up with the source over the blend frames, no jump
     assert np.abs(np.diff(out[:, 0])).max() < 0.01
+
+
+def test_foot_on_its_toes_holds_its_whole_pose():
+    # a foot pivoting on its toes (yaw turning, origin swinging about the toe) is held still
+    fps, T = 30.0, 60
+    yaw = np.linspace(0.0, 0.6, T)
+    quat = Q.from_yaw(yaw)
+    pos = Q.rotate(quat, np.broadcast_to([-0.12, 0.0, 0.1], (T, 3)))
+    rest = np.zeros(T, bool)
+    rest[20:40] = True
+    out_p, out_q = P.hold_resting(pos, quat, rest, fps, ContactParams(), whole_pose=True)
+    np.testing.assert_allclose(out_p[20:40], np.broadcast_to(pos[20], (20, 3)))
+    np.testing.assert_allclose(np.abs(out_q[20:40] @ quat[20]), 1.0, atol=1e-9)
+    np.testing.assert_allclose(out_q[:10], quat[:10])  # untouched far from the segment
+    assert np.abs(np.diff(out_p, axis=0)).max() < 0.01  # blended, no jump
 
 
 def test_resting_detection_uses_its_own_thresholds():

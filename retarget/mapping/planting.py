@@ -109,19 +109,29 @@ def _blend(pos, quat, new_p, new_q, contact, frames) -> tuple[np.ndarray, np.nda
 
 
 def hold_resting(
-    pos: np.ndarray, quat: np.ndarray, rest: np.ndarray, fps: float, params: ContactParams
-) -> np.ndarray:
-    """pos (T, 3) m of a body target held still (horizontally) over each resting segment
-    rest (T,) bool, at where the segment starts; blended out around it like a planted foot."""
-    out = pos.copy()
+    pos: np.ndarray,
+    quat: np.ndarray,
+    rest: np.ndarray,
+    fps: float,
+    params: ContactParams,
+    whole_pose: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """pos (T, 3) m and quat (T, 4) wxyz of a body target held still over each resting segment
+    rest (T,) bool, at where the segment starts; blended out around it like a planted foot.
+    Only the horizontal position is held, unless whole_pose: then position and orientation
+    (a foot resting on its toes or instep, which would otherwise pivot and slide on the floor)."""
+    out_p, out_q = pos.copy(), quat.copy()
     start = None
     for t in range(len(pos)):
         if rest[t]:
             start = t if start is None else start
-            out[t, :2] = pos[start, :2]
+            if whole_pose:
+                out_p[t], out_q[t] = pos[start], quat[start]
+            else:
+                out_p[t, :2] = pos[start, :2]
         else:
             start = None
-    return _blend(pos, quat, out, quat.copy(), rest, blend_frames(params, fps))[0]
+    return _blend(pos, quat, out_p, out_q, rest, blend_frames(params, fps))
 
 
 def sole_down(quat: np.ndarray, params: ContactParams) -> np.ndarray:

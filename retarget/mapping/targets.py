@@ -141,6 +141,17 @@ def build_targets(
         pos[:, k], quat[:, k] = P.plant_foot(
             pos[:, k], quat[:, k], anchor_state[foot], sole, fps, params, g
         )
+        # On its toes with the ankle slow too (crouching, kneeling), the human foot pivots about
+        # the toe: a target whose pitch and yaw follow it swings the robot foot about its held
+        # point, so the whole planted pose is held where it came to rest instead.
+        ankle = track[f"{foot}_heel"]
+        on_toes = (anchor_state[foot] == C.TOE) & (
+            C.horizontal_speed(ankle, fps) < params.toe_hold_speed
+        )
+        if on_toes.any():
+            pos[:, k], quat[:, k] = P.hold_resting(
+                pos[:, k], quat[:, k], on_toes, fps, params, whole_pose=True
+            )
         # what the scaled human foot clears: the smaller rise of its two joints
         lift = (
             params.swing_clearance * s_root * np.maximum(np.minimum(rise["heel"], rise["toe"]), 0.0)
@@ -153,7 +164,7 @@ def build_targets(
         resting[k] &= ~P.fade_weights(contact[foot], P.blend_frames(params, fps))[1].astype(bool)
     for k, rest in resting.items():
         if rest.any():
-            pos[:, k] = P.hold_resting(pos[:, k], quat[:, k], rest, fps, params)
+            pos[:, k] = P.hold_resting(pos[:, k], quat[:, k], rest, fps, params)[0]
 
     toes = np.stack([scaled_track[f"{f}_toe"] for f in FEET], axis=1)  # (T, 2, 3) m, for renders
     return IKTargets(

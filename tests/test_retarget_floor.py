@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -127,3 +128,43 @@ def test_kneeling_on_real_mocap_meets_the_targets():
     assert q["keypoint_err_mean_mm"] <= 65.0 and q["keypoint_err_p95_mm"] <= 130.0
     assert q["floor_penetration_max_mm"] <= 5.0
     assert q["self_collision_pct"] <= 2.0
+
+
+def _pivoting_on_toes(seconds: float = 4.0, fps: float = 30.0):
+    """The synthetic walk frozen after 1 s, the left foot then on its toes (ankle 18 cm above the
+    toe joint) turning slowly about the still toe joint, as a crouching actor's foot does."""
+    human = to_human_motion(make_lafan1_walk(seconds, fps, seed=1), name="toes")
+    pos, quat = human.joint_pos_w.copy(), human.joint_quat_w.copy()
+    t0 = int(fps)
+    pos[t0:], quat[t0:] = pos[t0], quat[t0]
+    toe_j, ankle_j = human.index("LeftToe"), human.index("LeftFoot")
+    n = len(pos) - t0
+    turn = Q.from_yaw(np.linspace(0.0, 0.5, n))  # 0.17 rad/s: the ankle moves ~3 cm/s
+    toe = pos[t0, toe_j].copy()
+    toe[2] = pos[:, toe_j, 2].min()
+    pos[t0:, toe_j] = toe
+    flat = Q.from_yaw(Q.yaw(quat[t0, toe_j]))  # the toe segment flat on the floor (x forward)
+    back = Q.rotate(flat, np.array([-0.14, 0.0, 0.0])) + np.array([0.0, 0.0, 0.18])
+    pos[t0:, ankle_j] = toe + Q.rotate(turn, np.broadcast_to(back, (n, 3)))
+    quat[t0:, toe_j] = Q.mul(turn, np.broadcast_to(flat, (n, 4)))
+    return dataclasses.replace(human, joint_pos_w=pos, joint_quat_w=quat), t0
+
+
+def test_foot_on_its_toes_target_stays_still_while_the_human_toe_is_still():
+    human, t0 = _pivoting_on_toes()
+    bmap, robot = load_body_map("lafan1"), robot_geometry()
+    k = [b.foot for b in bmap.bodies].index("left")
+    on_toes = build_targets(human, bmap, robot).anchor_state["left"] == C.TOE
+    held = np.flatnonzero(on_toes[t0:]) + t0
+    assert len(held) > 80  # planted on its toes for the pivoting seconds
+    held = held[held > t0 + 2]  # after the jump from the walk into the pivot (ankle speed)
+
+    def drift(params):  # how far the foot target moves (m) and turns (1 - |cos|) while held
+        targets = build_targets(human, bmap, robot, params)
+        moved = np.linalg.norm(targets.pos[held, k] - targets.pos[held[0], k], axis=-1).max()
+        return moved, 1.0 - np.abs(targets.quat[held, k] @ targets.quat[held[0], k]).min()
+
+    moved, turned = drift(ContactParams())
+    assert moved < 1e-9 and turned < 1e-9
+    # off, the target pivots about the held toe point with the human foot: the robot foot slides
+    assert drift(ContactParams(toe_hold_speed=0.0))[0] > 0.01

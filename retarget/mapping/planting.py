@@ -8,7 +8,9 @@ orientation the map uses for the foot, staying flat) the whole robot foot must t
 computing the tilt from the ankle height makes "flat" and "heel rising" one continuous motion.
 On the heel only (heel strike, toes up) the foot keeps the human orientation and pivots about its
 back spheres. The change is blended out over a few frames either side of each contact so the
-target stays continuous.
+target stays continuous. On the toes with the ankle slow as well (crouching, kneeling) the human
+foot pivots about the toe; there the whole planted pose is held (`hold_resting`, whole_pose), or
+the robot foot, turning about its held point, slides on the floor.
 """
 
 from __future__ import annotations
@@ -119,7 +121,7 @@ def hold_resting(
     """pos (T, 3) m and quat (T, 4) wxyz of a body target held still over each resting segment
     rest (T,) bool, at where the segment starts; blended out around it like a planted foot.
     Only the horizontal position is held, unless whole_pose: then position and orientation
-    (a foot resting on its toes or instep, which would otherwise pivot and slide on the floor)."""
+    (a foot planted on its toes, which would otherwise pivot about them and slide)."""
     out_p, out_q = pos.copy(), quat.copy()
     start = None
     for t in range(len(pos)):

@@ -15,6 +15,21 @@ import numpy as np
 from ...motionlib.robot import RobotGeometry
 
 
+def deepest_contacts(d: mujoco.MjData, floor_id: int) -> tuple[float, float, int]:
+    """After `mj_collision`: the deepest floor penetration (m, >= 0), the deepest overlap of a
+    robot-robot contact (m, >= 0) and that contact's index (-1 if none)."""
+    n = d.ncon
+    if n == 0:
+        return 0.0, 0.0, -1
+    dist = d.contact.dist[:n]
+    on_floor = (d.contact.geom[:n] == floor_id).any(axis=1)
+    floor = max(0.0, -float(dist[on_floor].min())) if on_floor.any() else 0.0
+    if on_floor.all():
+        return floor, 0.0, -1
+    i = int(np.argmin(np.where(on_floor, np.inf, dist)))
+    return floor, max(0.0, -float(dist[i])), i
+
+
 @dataclass
 class CollisionScan:
     """floor_depth (T,) m: deepest floor penetration of any robot geom (0 if none);
@@ -41,14 +56,5 @@ class CollisionScanner:
             d.qpos[:] = qpos[t]
             mujoco.mj_kinematics(m, d)
             mujoco.mj_collision(m, d)
-            n = d.ncon
-            if n == 0:
-                continue
-            dist = d.contact.dist[:n]
-            geoms = d.contact.geom[:n]
-            on_floor = (geoms == self.floor_id).any(axis=1)
-            if on_floor.any():
-                floor[t] = max(0.0, -dist[on_floor].min())
-            if (~on_floor).any():
-                self_[t] = max(0.0, -dist[~on_floor].min())
+            floor[t], self_[t], _ = deepest_contacts(d, self.floor_id)
         return CollisionScan(floor, self_)

@@ -45,6 +45,7 @@ import numpy as np
 from ...motionlib.robot import RobotConfig, load_robot_config, urdf_collision_model
 from ...motionlib.trajectory import RobotTrajectory, resample
 from ..io import HumanMotion
+from .collisions import deepest_contacts
 
 
 @dataclass(frozen=True)
@@ -199,18 +200,9 @@ class GeometryScanner:
                 xyz = d.geom_xpos[geoms]
                 low[s][t] = float(np.min(xyz[:, 2] - radius))
                 centre[s][t] = xyz.mean(axis=0)
-            n = d.ncon
-            if n == 0:
-                continue
-            dist = d.contact.dist[:n]
-            geom = d.contact.geom[:n]
-            on_floor = (geom == self.floor).any(axis=1)
-            if on_floor.any():
-                floor_depth[t] = max(0.0, -float(dist[on_floor].min()))
-            if (~on_floor).any():
-                i = int(np.argmin(np.where(on_floor, np.inf, dist)))
-                self_depth[t] = max(0.0, -float(dist[i]))
-                self_pair[t] = m.geom_bodyid[geom[i]]
+            floor_depth[t], self_depth[t], i = deepest_contacts(d, self.floor)
+            if i >= 0:
+                self_pair[t] = m.geom_bodyid[d.contact.geom[i]]
         return GeometryScan(self_depth, self_pair, floor_depth, body_pos, low, centre)
 
 

@@ -120,3 +120,11 @@ def print_table(table: Table, out: Console | None = None) -> None:
 def _plain(text) -> str:
     """A title or caption (markup string or rich Text) without its styles."""
     return text.plain if isinstance(text, Text) else Text.from_markup(str(text)).plain
+
+
+NO_VERIFY = typer.Option(
+    False,
+    "--no-verify",
+    help="Skip the library's value checks on open (joint limits, unit quaternions, velocities; "
+    "faster); checksums are always verified",
+)

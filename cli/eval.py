@@ -9,14 +9,11 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from .common import console, print_table, require_library, user_errors
+from .common import NO_VERIFY, console, print_table, require_library, user_errors
 
 _CHECKPOINT = typer.Argument(..., help="Checkpoint written by `stubborn train` (model_N.pt)")
 _MOTIONS = typer.Option(
     None, "--motions", help="Motion library (.h5); default the one the policy was trained on"
-)
-_NO_VERIFY = typer.Option(
-    False, "--no-verify", help="Skip the library's value checks when opening it (faster)"
 )
 
 
@@ -59,7 +56,7 @@ def evaluate(
         None, "--clip", help="Evaluate only this clip (repeatable)"
     ),
     num_envs: int = typer.Option(256, "--num-envs", help="Trials simulated in parallel"),
-    no_verify: bool = _NO_VERIFY,
+    no_verify: bool = NO_VERIFY,
     threads: int | None = typer.Option(
         None, "--threads", help="Physics threads (default the training run's)"
     ),
@@ -212,7 +209,10 @@ def print_report(report) -> None:
         f"{Path(report.checkpoint).name} on {Path(report.library).name} (nominal)", report.clips
     )
     print_table(table)
-    out = lambda text: console.print(text, highlight=False, soft_wrap=True)  # noqa: E731
+
+    def out(text: str) -> None:
+        console.print(text, highlight=False, soft_wrap=True)
+
     o = report.overall()
     out(
         f"overall ({o['clips']} clips, mean ± std over clips): "
@@ -338,7 +338,7 @@ def play(
     ),
     width: int = typer.Option(640, "--width"),
     height: int = typer.Option(480, "--height"),
-    no_verify: bool = _NO_VERIFY,
+    no_verify: bool = NO_VERIFY,
     max_seconds: float | None = typer.Option(
         None, "--max-seconds", help="Render at most this much of the clip"
     ),

@@ -12,6 +12,7 @@ from ..motionlib.library import LibraryWriter, MotionLibrary
 from ..motionlib.stats import clip_summary
 from .common import (
     JSON_HELP,
+    NO_VERIFY,
     console,
     err_console,
     fail,
@@ -47,12 +48,7 @@ def inspect_motion(
         help="Read every chunk of every dataset and report OK "
         "or what is damaged (exit code 2 if anything is)",
     ),
-    no_verify: bool = typer.Option(
-        False,
-        "--no-verify",
-        help="Skip the value checks on open (joint limits, "
-        "unit quaternions, velocities); checksums are always verified",
-    ),
+    no_verify: bool = NO_VERIFY,
 ) -> None:
     """Summarise a motion library: clips, frames, robot, per-clip statistics and quality metrics."""
     if verify:
@@ -277,7 +273,7 @@ def export_motion(
         None, "--fps", help="Output rate (default: the format's, 50 Hz)"
     ),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
-    no_verify: bool = typer.Option(False, "--no-verify", help="Skip the value checks on open"),
+    no_verify: bool = NO_VERIFY,
 ) -> None:
     """Export one clip as a motion npz that mjlab's or BeyondMimic's tracking task reads.
 

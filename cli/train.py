@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from .common import console, require_library, user_errors
+from .common import NO_VERIFY, console, require_library, user_errors
 
 
 @user_errors
@@ -84,9 +84,7 @@ def train(
     save_interval: int | None = typer.Option(
         None, "--save-interval", help="Iterations between checkpoints (default 500)"
     ),
-    no_verify: bool = typer.Option(
-        False, "--no-verify", help="Skip the library's value checks when opening it (faster)"
-    ),
+    no_verify: bool = NO_VERIFY,
     actor_anchor_pos: bool = typer.Option(
         False,
         "--actor-anchor-pos",

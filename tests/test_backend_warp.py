@@ -17,11 +17,12 @@ from typer.testing import CliRunner
 pytest.importorskip("mujoco_warp", reason="MuJoCo Warp is the optional gpu extra")
 
 from test_env import write_library
+from test_train import tiny_train_args
 
 from stubborn.cli.main import app
 from stubborn.motionlib.robot import load_robot_config
 from stubborn.trainer.backend import MujocoCpuBackend, PhysicsParams
-from stubborn.trainer.backend_warp import MujocoWarpBackend
+from stubborn.trainer.backend_warp import _BATCHED_FIELDS, MujocoWarpBackend
 
 ROBOT = load_robot_config()
 DEVICE = os.environ.get("STUBBORN_WARP_DEVICE", "cpu")
@@ -145,19 +146,7 @@ def test_randomized_params_match_mj_setconst_and_divergence_rolls_back(backends)
             params = draw(len(env_ids))
             cpu.set_params(env_ids, params)
             warp.set_params(env_ids, params)
-            for name in (
-                "geom_friction",
-                "actuator_gainprm",
-                "actuator_biasprm",
-                "dof_armature",
-                "body_mass",
-                "body_inertia",
-                "body_ipos",
-                "body_subtreemass",
-                "body_invweight0",
-                "dof_invweight0",
-                "actuator_acc0",
-            ):
+            for name in _BATCHED_FIELDS:
                 expected = torch.stack(
                     [torch.as_tensor(getattr(m, name), dtype=torch.float32) for m in cpu.models]
                 )
@@ -199,27 +188,7 @@ def test_push_adds_world_frame_velocity(backends):
 def test_cli_trains_two_iterations_with_the_warp_backend(tmp_path):
     lib = write_library(tmp_path / "tiny.h5", [("walk", 30, 0.4), ("sway", 20, 0.0)])
     run = tmp_path / "run"
-    args = [
-        "train",
-        "--motions",
-        lib,
-        "--backend",
-        "warp",
-        "--device",
-        DEVICE,
-        "--num-envs",
-        "4",
-        "--max-iterations",
-        "2",
-        "--run-dir",
-        str(run),
-        "--set",
-        "runner.num_steps_per_env=12",
-        "--set",
-        "policy.actor_hidden_dims=[32, 32]",
-        "--set",
-        "policy.critic_hidden_dims=[32, 32]",
-    ]
+    args = [*tiny_train_args(lib, run), "--backend", "warp", "--device", DEVICE]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "(warp physics)" in result.output and "it 2/2" in result.output

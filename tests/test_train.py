@@ -33,10 +33,9 @@ def tiny_cfg(lib: str, run_dir, **runner) -> TrainCfg:
     return cfg
 
 
-def test_cli_trains_two_iterations_then_resumes(lib, tmp_path):
-    run = tmp_path / "run"
-    cli = CliRunner()
-    args = [
+def tiny_train_args(lib, run) -> list[str]:
+    """`stubborn train` for 2 iterations of 4 envs x 12 steps with small networks."""
+    return [
         "train",
         "--motions",
         lib,
@@ -52,8 +51,13 @@ def test_cli_trains_two_iterations_then_resumes(lib, tmp_path):
         "policy.actor_hidden_dims=[32, 32]",
         "--set",
         "policy.critic_hidden_dims=[32, 32]",
-        "--no-pt",
     ]
+
+
+def test_cli_trains_two_iterations_then_resumes(lib, tmp_path):
+    run = tmp_path / "run"
+    cli = CliRunner()
+    args = [*tiny_train_args(lib, run), "--no-pt"]
     result = cli.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "it 2/2" in result.output

@@ -60,8 +60,11 @@ def evaluate(
     threads: int | None = typer.Option(
         None, "--threads", help="Physics threads (default the training run's)"
     ),
-    device: str = typer.Option(
-        "cpu", "--device", help="cpu or cuda (policy and env tensors; physics runs on the CPU)"
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda (policy and env tensors)"),
+    backend: str = typer.Option(
+        "auto",
+        "--backend",
+        help="Physics: auto (MuJoCo Warp with --device cuda, else MuJoCo on the CPU), cpu or warp",
     ),
     success_height: float = typer.Option(
         0.25,
@@ -128,6 +131,8 @@ def evaluate(
     if num_envs < 1:
         raise ValueError("--num-envs must be at least 1")
     _check_device(device)
+    if backend not in ("auto", "cpu", "warp"):
+        raise ValueError(f"--backend must be auto, cpu or warp, got {backend!r}")
     push_test, fallen_test = _tests(
         push,
         push_time,
@@ -148,6 +153,7 @@ def evaluate(
         num_envs=num_envs,
         threads=threads,
         device=device,
+        backend=backend,
         success_height=success_height,
         verify=not no_verify,
     )

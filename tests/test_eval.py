@@ -564,3 +564,28 @@ def test_cli_refuses_bad_input(ckpt, lib, tmp_path):
     refused(
         ["eval", str(ckpt), "--motions", lib, "--device", "tpu"], "--device must be cpu or cuda"
     )
+
+
+def test_a_gpu_trained_policy_is_judged_with_the_physics_of_the_eval_device(
+    ckpt, lib, tmp_path, monkeypatch
+):
+    """The checkpoint's config says MuJoCo Warp (trained on a GPU); evaluated on the CPU it gets CPU
+    MuJoCo (backend auto), not Warp's slow CPU device."""
+    from stubborn.trainer.evaluate import evaluate_checkpoint
+
+    state = load_checkpoint(ckpt)
+    state["config"]["env"]["backend"] = "warp"
+    gpu_trained = tmp_path / "gpu_trained.pt"
+    torch.save(state, gpu_trained)
+    seen = []
+    original = TrackingEnv.__init__
+
+    def spy(self, *args, **kwargs):
+        original(self, *args, **kwargs)
+        seen.append(type(self.backend))
+
+    monkeypatch.setattr(TrackingEnv, "__init__", spy)
+    report = evaluate_checkpoint(gpu_trained, lib, clips=["short"], num_envs=1)
+    assert seen == [MujocoCpuBackend] and [c.clip for c in report.clips] == ["short"]
+    result = CliRunner().invoke(app, ["eval", str(ckpt), "--motions", lib, "--backend", "gpu"])
+    assert result.exit_code == 2 and "--backend must be auto, cpu or warp" in result.output

@@ -771,13 +771,17 @@ def evaluate_checkpoint(
     num_envs: int = 256,
     threads: int | None = None,
     device: str = "cpu",
+    backend: str = "auto",
     success_height: float = SUCCESS_HEIGHT,
     record: bool = False,
     verify: bool = True,
 ) -> EvalReport:
     """Evaluate a checkpoint's deterministic policy on a library (default the one it was trained
     on), all clips or the named ones: the nominal rollouts and, if asked, the push and fallen-start
-    tests; see the module docstring for what is measured."""
+    tests; see the module docstring for what is measured. ``backend`` is the physics (``auto``:
+    MuJoCo Warp on a CUDA ``device``, MuJoCo on the CPU otherwise), whatever the policy was trained
+    with: a policy trained on the GPU is judged on a CPU-only machine with CPU MuJoCo, not with
+    Warp's slow CPU device."""
     robot = load_robot_config()
     state = read_checkpoint(checkpoint, robot)
     if motions is None:
@@ -800,6 +804,7 @@ def evaluate_checkpoint(
     n_trials = n_clips * max(1, push.trials if push else 1, fallen.trials if fallen else 1)
     cfg = from_dict(TrainCfg, state["config"])
     cfg.env.verify_library = verify
+    cfg.env.backend = backend
     evaluator = Evaluator(
         cfg.env,
         str(motions),

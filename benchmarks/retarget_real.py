@@ -10,8 +10,12 @@ the pairs that collide most, and the speed in source frames/s.
 The default folder is `shared/lafan1` next to the repository (or next to a folder above it, as
 for a git worktree); LAFAN1 is CC BY-NC-ND: nothing this script prints may be committed.
 
+`--reversed` also runs every clip played backwards (`<clip>_rev`: its BVH frames in reverse
+order, written to a temporary folder): motion the retargeter was not tuned on (walking backwards,
+getting down where the actor got up), a check that the figures hold beyond the dev clips.
+
 Usage: OMP_NUM_THREADS=1 nice -n 10 python benchmarks/retarget_real.py [--data DIR] [--jobs 2]
-       [--clips walk4_subject1 ...] [--solver mink|placo]
+       [--clips walk4_subject1 ...] [--solver mink|placo] [--reversed]
 """
 
 from __future__ import annotations
@@ -67,6 +71,16 @@ def default_data() -> Path:
     return here.parent / "shared" / "lafan1"
 
 
+def write_reversed(path: Path, folder: Path) -> Path:
+    """`path`'s BVH with its motion frames in reverse order, as `folder/<stem>_rev.bvh`."""
+    lines = path.read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("Frame Time")) + 1
+    frames = [line for line in lines[start:] if line.strip()]
+    out = folder / f"{path.stem}_rev.bvh"
+    out.write_text("\n".join(lines[:start] + frames[::-1]) + "\n")
+    return out
+
+
 def table(rows: list[tuple[str, dict]], columns) -> str:
     head = f"{'clip':24s}" + "".join(f"{label:>13s}" for _, label, *_ in columns)
     lines = [head]
@@ -87,24 +101,33 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="worker processes")
     parser.add_argument("--clips", nargs="*", help="clip names (default: all)")
     parser.add_argument("--solver", default="mink")
+    parser.add_argument(
+        "--reversed", action="store_true", help="also every clip played backwards (<clip>_rev)"
+    )
     args = parser.parse_args()
     files = sorted(args.data.glob("*.bvh"))
     if args.clips:
         files = [f for f in files if f.stem in args.clips]
     if not files:
         raise SystemExit(f"{args.data}: no .bvh files (pass --data DIR)")
-    jobs = [ClipJob(f, f.stem) for f in files]
-    config = RetargetConfig(solver=args.solver)
-    results = []
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        with LibraryWriter(Path(tmp) / "lib.h5", fps=50.0, overwrite=True) as writer:
-            for res in retarget_jobs(jobs, config, 50.0, args.jobs):
-                if res.status != "ok":
-                    raise SystemExit(f"{res.job.name}: {res.error}")
-                writer.add_frames(res.traj, res.frames)
-                results.append(res)
-        wall = time.perf_counter() - t0
+        if args.reversed:
+            files += [write_reversed(f, Path(tmp)) for f in files]
+        run(args, files, Path(tmp))
+
+
+def run(args: argparse.Namespace, files: list[Path], tmp: Path) -> None:
+    config = RetargetConfig(solver=args.solver)
+    jobs = [ClipJob(f, f.stem) for f in files]
+    results = []
+    t0 = time.perf_counter()
+    with LibraryWriter(tmp / "lib.h5", fps=50.0, overwrite=True) as writer:
+        for res in retarget_jobs(jobs, config, 50.0, args.jobs):
+            if res.status != "ok":
+                raise SystemExit(f"{res.job.name}: {res.error}")
+            writer.add_frames(res.traj, res.frames)
+            results.append(res)
+    wall = time.perf_counter() - t0
     frames = sum(r.source_frames for r in results)
     print(
         f"{len(results)} clips, {frames:,} source frames from {args.data}, solver {args.solver}, "

@@ -122,6 +122,18 @@ def _plain(text) -> str:
     return text.plain if isinstance(text, Text) else Text.from_markup(str(text)).plain
 
 
+BACKEND_HELP = (
+    "Physics: cpu (MuJoCo), warp (MuJoCo Warp, needs the gpu extra) or auto (warp on a CUDA "
+    "device, cpu otherwise)"
+)
+
+
+def check_backend(backend: str | None) -> None:
+    """Refuse a --backend value other than auto, cpu, warp (None: not given)."""
+    if backend not in (None, "auto", "cpu", "warp"):
+        raise ValueError(f"--backend must be auto, cpu or warp, got {backend!r}")
+
+
 NO_VERIFY = typer.Option(
     False,
     "--no-verify",

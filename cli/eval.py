@@ -9,7 +9,15 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from .common import NO_VERIFY, console, print_table, require_library, user_errors
+from .common import (
+    BACKEND_HELP,
+    NO_VERIFY,
+    check_backend,
+    console,
+    print_table,
+    require_library,
+    user_errors,
+)
 
 _CHECKPOINT = typer.Argument(..., help="Checkpoint written by `stubborn train` (model_N.pt)")
 _MOTIONS = typer.Option(
@@ -61,11 +69,7 @@ def evaluate(
         None, "--threads", help="Physics threads (default the training run's)"
     ),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda (policy and env tensors)"),
-    backend: str = typer.Option(
-        "auto",
-        "--backend",
-        help="Physics: auto (MuJoCo Warp with --device cuda, else MuJoCo on the CPU), cpu or warp",
-    ),
+    backend: str = typer.Option("auto", "--backend", help=BACKEND_HELP),
     success_height: float = typer.Option(
         0.25,
         "--success-height",
@@ -131,8 +135,7 @@ def evaluate(
     if num_envs < 1:
         raise ValueError("--num-envs must be at least 1")
     _check_device(device)
-    if backend not in ("auto", "cpu", "warp"):
-        raise ValueError(f"--backend must be auto, cpu or warp, got {backend!r}")
+    check_backend(backend)
     push_test, fallen_test = _tests(
         push,
         push_time,

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from .common import NO_VERIFY, console, require_library, user_errors
+from .common import BACKEND_HELP, NO_VERIFY, check_backend, console, require_library, user_errors
 
 
 @user_errors
@@ -65,11 +65,7 @@ def train(
         "(default cpu)",
     ),
     backend: str | None = typer.Option(
-        None,
-        "--backend",
-        help="Physics: cpu (MuJoCo), "
-        "warp (MuJoCo Warp, needs the gpu extra) or auto "
-        "(warp on a CUDA device, cpu otherwise) (default auto)",
+        None, "--backend", help=f"{BACKEND_HELP} (default: the run's, else auto)"
     ),
     threads: int | None = typer.Option(
         None,
@@ -111,8 +107,7 @@ def train(
         cfg.run_dir = str(resume.parent)
     if device not in (None, "cpu") and not device.startswith("cuda"):
         raise ValueError(f"--device must be cpu or cuda, got {device!r}")
-    if backend not in (None, "auto", "cpu", "warp"):
-        raise ValueError(f"--backend must be auto, cpu or warp, got {backend!r}")
+    check_backend(backend)
     if device is not None and device.startswith("cuda"):
         import torch
 

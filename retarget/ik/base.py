@@ -68,7 +68,14 @@ class IKParams:
     first_dt: float = 0.01  # s of joint-speed budget per first-frame step
     tol: float = 1e-3  # stop a frame's iterations when the step's largest entry is below (rad or m)
     first_tol: float = 1e-6
-    posture_weight: float = 0.05  # PostureTask cost per joint
+    posture_weight: float = 0.05  # PostureTask cost per joint, toward the default pose
+    # PostureTask cost per joint toward the previous frame's solution (rad^-1): keeps a joint that
+    # the bodies' targets leave free (a shoulder near its pitch-roll singularity) where it was
+    previous_weight: float = 0.3
+    # the IK's joint-speed budget, as a fraction of the robot's velocity limits: where the targets
+    # demand more (a shoulder crossing between its pitch branches) the step saturates below the
+    # limit, so a reference never asks a tracking policy for the motors' full speed
+    speed_fraction: float = 0.85
     damping: float = 1e-3  # Levenberg-Marquardt damping of the QP
     collision: bool = True
     collision_margin: float = 0.005  # m, minimum distance kept between paired geoms

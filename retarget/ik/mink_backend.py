@@ -2,9 +2,22 @@
 
 Tasks: the poses of all mapped bodies (one BodyPosesTask, `mink_tasks.py`: what one
 FrameTask per body would do, about four times cheaper; position/orientation costs from the
-targets, per frame) and a PostureTask toward the default pose. Limits: joint ranges
-(ConfigurationLimit), joint speeds (VelocityLimit with the robot's limits, split over the
-iterations of a frame so a frame-to-frame step never exceeds them), and collision avoidance
+targets, per frame), a PostureTask toward the default pose, and, from the second frame on, a
+PostureTask toward the previous frame's solution, re-targeted every frame:
+
+    cost  w^2 |q_j - q_j(t-1)|^2   (joints only; w = `IKParams.previous_weight`, rad^-1)
+
+It keeps the IK on one branch where the bodies' targets leave joints free: with an arm raised
+sideways to the horizontal, the G1's shoulder pitch and yaw axes both lie along the upper arm, so
+a pitch turn undone by yaw costs the targets nothing, and without it the QP spends the whole
+speed budget on that turn the moment a target leans toward the other branch (shoulder pitch
+near -pi, which the arm needs above the 129 deg that shoulder roll reaches). Why not mink's
+DampingTask: with one QP step per frame from the previous solution the two are the same cost,
+but the posture task keeps penalising the frame's whole motion when `max_iters` > 1, where a
+damping task would penalise each iteration's step only. Limits: joint ranges
+(ConfigurationLimit), joint speeds (VelocityLimit with `speed_fraction` of the robot's limits,
+split over the iterations of a frame so a frame-to-frame step never exceeds them; a branch
+change that needs more speed than that is spread over more frames), and collision avoidance
 (`GapLimit`, a corrected mink CollisionAvoidanceLimit, `mink_limits.py`) on the URDF's own
 collision geometry (meshes, spheres, cylinders: `urdf_collision_model`, what an independent mesh
 check measures): the body pairs of `IKParams.collision_bodies` (all pairs that may collide when
@@ -55,10 +68,12 @@ class MinkIK:
         self.bodies = BodyPosesTask(model, body_names)
         self.posture = mink.PostureTask(model, cost=params.posture_weight)
         self.posture.set_target(robot.default_qpos)
+        self.previous = mink.PostureTask(model, cost=params.previous_weight)
         self.tasks = [self.bodies, self.posture]
         self.joint_limits = mink.ConfigurationLimit(model)
+        speed = params.speed_fraction * robot.cfg.velocity_limit
         self.velocity_limit = mink.VelocityLimit(
-            model, dict(zip(robot.cfg.joint_names, robot.cfg.velocity_limit.tolist()))
+            model, dict(zip(robot.cfg.joint_names, speed.tolist()))
         )
         self.limits = [self.joint_limits, self.velocity_limit]
         # Every pair that may collide, except foot against foot: that is left to the planted-foot
@@ -176,16 +191,21 @@ class MinkIK:
             # Each of a frame's iterations may use 1/max_iters of the frame's speed budget.
             dt = 1.0 / fps / p.max_iters
             iterations = 0
+            if p.previous_weight > 0.0:
+                self.tasks.append(self.previous)
             for t in range(1, T):
                 guess = out[t - 1].copy()
                 if t >= 2:
                     guess[:7] = _extrapolate_root(out[t - 1, :7], out[t - 2, :7])
                 self.configuration.update(guess)
+                self.previous.set_target(out[t - 1])
                 self._set_targets(targets, t)
                 iterations += self._iterate(dt, p.max_iters, p.tol, self.limits)
                 out[t] = self.configuration.q
         except Exception as exc:  # a QP failure names the frame it happened on
             raise IKFailed(t, exc) from exc
+        finally:
+            self.tasks = [self.bodies, self.posture]
         return IKSolution(out, first_frame_iters, iterations)
 
 

@@ -2,11 +2,13 @@
 
 Same tasks as `mink_backend.py` as far as placo allows: a soft frame task per mapped body
 (position and orientation weights from the targets, per frame), a soft joints task toward the
-default pose, joint limits and joint velocity limits (the robot's, as in mink). Not available the
-same way: self-collision avoidance (placo's needs the URDF collision meshes through hpp-fcl and a
-pair file; left to the cleanup's checks here) and the floor constraint on the soles (the cleanup
-lifts the robot where needed). First frame iterated to convergence, later frames warm-started from
-the previous solution with the root pose extrapolated, `max_iters` QP steps each.
+default pose and one toward the previous frame's solution (`IKParams.previous_weight`, off on the
+first frame), joint limits and joint velocity limits (the robot's times `speed_fraction`, as in
+mink). Not available the same way: self-collision avoidance (placo's needs the URDF collision
+meshes through hpp-fcl and a pair file; left to the cleanup's checks here) and the floor
+constraint on the soles (the cleanup lifts the robot where needed). First frame iterated to
+convergence, later frames warm-started from the previous solution with the root pose
+extrapolated, `max_iters` QP steps each.
 
 placo resolves the URDF's package:// mesh paths through ROS_PACKAGE_PATH, which is set to
 example-robot-data's share folder before placo is imported.
@@ -49,7 +51,7 @@ class PlacoIK:
         if names != list(cfg.joint_names):
             raise ValueError(f"placo's joint order {names} differs from data/g1.toml's")
         for name, limit in zip(cfg.joint_names, cfg.velocity_limit):
-            self.wrapper.set_velocity_limit(name, float(limit))
+            self.wrapper.set_velocity_limit(name, float(params.speed_fraction * limit))
         self.solver = placo.KinematicsSolver(self.wrapper)
         self.solver.enable_joint_limits(True)
         self.solver.enable_velocity_limits(True)
@@ -61,6 +63,8 @@ class PlacoIK:
         self.posture = self.solver.add_joints_task()
         self.posture.set_joints(dict(zip(cfg.joint_names, cfg.default_joint_pos.tolist())))
         self.posture.configure("posture", "soft", params.posture_weight)
+        self.previous = self.solver.add_joints_task()
+        self.previous.configure("previous", "soft", 0.0)
 
     def _set_targets(self, targets: IKTargets, t: int) -> None:
         R = Q.to_matrix(targets.quat[t])
@@ -110,6 +114,8 @@ class PlacoIK:
             out[0] = self._get_q()
             self.solver.dt = 1.0 / fps / p.max_iters
             iterations = 0
+            self.previous.configure("previous", "soft", p.previous_weight)
+            names = self.robot.cfg.joint_names
             for t in range(1, T):
                 guess = out[t - 1].copy()
                 if t >= 2:
@@ -118,9 +124,14 @@ class PlacoIK:
                         Q.mul(Q.mul(out[t - 1, 3:7], Q.conj(out[t - 2, 3:7])), out[t - 1, 3:7])
                     )
                 self._set_q(guess)
+                self.previous.set_joints(
+                    dict(zip(names, out[t - 1, self.robot.joint_qpos].tolist()))
+                )
                 self._set_targets(targets, t)
                 iterations += self._iterate(p.max_iters, p.tol)
                 out[t] = self._get_q()
         except Exception as exc:  # a QP failure names the frame it happened on
             raise IKFailed(t, exc) from exc
+        finally:
+            self.previous.configure("previous", "soft", 0.0)
         return IKSolution(out, first_frame_iters, iterations)

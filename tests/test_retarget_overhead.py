@@ -1,0 +1,58 @@
+"""Arms overhead on AMASS input: the G1 shoulder crosses between its pitch branches smoothly.
+
+Jumping jacks and arm raises (`fixtures/amass_overhead.py`, 120 Hz SMPL+H files) through the
+whole pipeline, scored by the independent checker's definitions (`post/fidelity.py`: 30 fps after
+the library's 50 Hz): no joint above 0.9 x its velocity limit, no run at the limit, bounded jerk,
+no self-collision, no floor penetration, and the keypoints still followed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from stubborn.retarget.io.amass import read_amass
+from stubborn.retarget.pipeline import RetargetConfig, Retargeter
+from tests.fixtures.amass_overhead import make_amass_arm_raises, make_amass_jumping_jacks
+from tests.fixtures.amass_synthetic import write_smplh_npz
+
+CLIPS = {
+    # clip: (poses, mean jerk bound rad/s^3; the jacks' own arm motion is about 1,500)
+    "jumping_jacks": (lambda: make_amass_jumping_jacks(3.0), 2_200.0),
+    "arm_raises": (lambda: make_amass_arm_raises(6.0), 400.0),
+}
+
+
+@pytest.fixture(scope="module")
+def retargeter():
+    return Retargeter()
+
+
+def _retarget(retargeter, tmp_path, name):
+    path = write_smplh_npz(tmp_path / f"{name}.npz", *CLIPS[name][0](), fps=120.0)
+    traj, _ = retargeter.retarget(read_amass(path))
+    return traj
+
+
+@pytest.mark.parametrize("name", list(CLIPS))
+def test_arms_overhead_stay_below_the_speed_limits(retargeter, tmp_path, name):
+    traj = _retarget(retargeter, tmp_path, name)
+    q = traj.quality
+    assert q["joint_speed_over_pct"] == 0.0, q  # no frame above 0.9 x the limit
+    assert q["joint_speed_ratio_max"] < 0.9
+    assert q["jerk_mean"] < CLIPS[name][1]
+    assert q["self_collision_pct"] <= 1.0
+    assert q["floor_penetration_max_mm"] <= 5.0
+    assert q["keypoint_err_mean_mm"] <= 65.0  # the figures are not bought by arms left behind
+
+
+def test_without_the_previous_frame_cost_the_shoulders_hit_their_limits(tmp_path):
+    """The same jumping jacks with the previous-frame cost off and the full speed budget: the
+    shoulder's branch change runs at the velocity limit (what the fix removes)."""
+    config = RetargetConfig()
+    config = replace(config, ik=replace(config.ik, previous_weight=0.0, speed_fraction=1.0))
+    traj = _retarget(Retargeter(config), tmp_path, "jumping_jacks")
+    assert traj.quality["joint_speed_ratio_max"] > 0.9
+    assert np.isfinite(traj.joint_pos).all()

@@ -20,8 +20,10 @@ from tests.fixtures.amass_synthetic import write_smplh_npz
 
 CLIPS = {
     # clip: (poses, mean jerk bound rad/s^3; the jacks' own arm motion is about 1,500)
-    "jumping_jacks": (lambda: make_amass_jumping_jacks(3.0), 2_200.0),
-    "arm_raises": (lambda: make_amass_arm_raises(6.0), 400.0),
+    "jumping_jacks": (lambda: make_amass_jumping_jacks(3.0), 2_000.0),
+    # upper arms turning inwards on the way up: the path into the shoulder pitch's second branch
+    "jumping_jacks_palms_back": (lambda: make_amass_jumping_jacks(3.0, twist=-1.5), 2_500.0),
+    "arm_raises": (lambda: make_amass_arm_raises(6.0), 200.0),
 }
 
 
@@ -48,11 +50,16 @@ def test_arms_overhead_stay_below_the_speed_limits(retargeter, tmp_path, name):
     assert q["keypoint_err_mean_mm"] <= 65.0  # the figures are not bought by arms left behind
 
 
-def test_without_the_previous_frame_cost_the_shoulders_hit_their_limits(tmp_path):
-    """The same jumping jacks with the previous-frame cost off and the full speed budget: the
-    shoulder's branch change runs at the velocity limit (what the fix removes)."""
+def test_without_the_fix_the_shoulders_hit_their_limits_and_get_trapped(tmp_path):
+    """The jumping jacks with the upper arms turning inwards, with the previous-frame cost off,
+    the full speed budget and the URDF's shoulder pitch range: the shoulders change branch at
+    the velocity limit and end up in the backward pitch branch, far from the keypoints."""
     config = RetargetConfig()
-    config = replace(config, ik=replace(config.ik, previous_weight=0.0, speed_fraction=1.0))
-    traj = _retarget(Retargeter(config), tmp_path, "jumping_jacks")
-    assert traj.quality["joint_speed_ratio_max"] > 0.9
-    assert np.isfinite(traj.joint_pos).all()
+    old = {"previous_weight": 0.0, "speed_fraction": 1.0, "shoulder_pitch_max": np.pi}
+    traj = _retarget(
+        Retargeter(replace(config, ik=replace(config.ik, **old))),
+        tmp_path,
+        "jumping_jacks_palms_back",
+    )
+    assert traj.quality["joint_speed_over_pct"] > 0.0
+    assert traj.quality["keypoint_err_mean_mm"] > 65.0

@@ -76,6 +76,13 @@ class IKParams:
     # demand more (a shoulder crossing between its pitch branches) the step saturates below the
     # limit, so a reference never asks a tracking policy for the motors' full speed
     speed_fraction: float = 0.85
+    # rad, the IK's upper range of both shoulder pitches (the URDF allows 2.67). Positive pitch
+    # swings the arm back; a human extends the shoulder about 60 deg (1.05 rad). Beyond, pitch only
+    # opens a second branch of the pitch-roll-yaw chain: near +2.67 with roll at its range the arm
+    # points sideways-down or sideways-up with a twisted upper arm, and an arm that enters it on
+    # the way through the horizontal stays trapped there with both joints at their ranges
+    # (LAFAN1 dance1: 5% of frames; keypoint error 63.4 -> 60.5 mm with the cap)
+    shoulder_pitch_max: float = 1.2
     damping: float = 1e-3  # Levenberg-Marquardt damping of the QP
     collision: bool = True
     collision_margin: float = 0.005  # m, minimum distance kept between paired geoms
@@ -89,6 +96,10 @@ class IKParams:
     backtracks: int = 4  # step halvings allowed where a step sinks a self-collision pair
     # body pairs kept apart (on the URDF's collision geometry); empty: every pair that may collide
     collision_bodies: tuple[tuple[str, str], ...] = _avoided_pairs()
+
+    def upper_ranges(self) -> dict[str, float]:
+        """Joint -> the IK's upper range (rad), where it is narrower than the URDF's."""
+        return {f"{s}_shoulder_pitch_joint": self.shoulder_pitch_max for s in ("left", "right")}
 
 
 @dataclass(frozen=True)

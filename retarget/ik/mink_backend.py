@@ -15,9 +15,10 @@ near -pi, which the arm needs above the 129 deg that shoulder roll reaches). Why
 DampingTask: with one QP step per frame from the previous solution the two are the same cost,
 but the posture task keeps penalising the frame's whole motion when `max_iters` > 1, where a
 damping task would penalise each iteration's step only. Limits: joint ranges
-(ConfigurationLimit), joint speeds (VelocityLimit with `speed_fraction` of the robot's limits,
-split over the iterations of a frame so a frame-to-frame step never exceeds them; a branch
-change that needs more speed than that is spread over more frames), and collision avoidance
+(ConfigurationLimit; the shoulder pitches' narrowed by `IKParams.upper_ranges`), joint speeds
+(VelocityLimit with `speed_fraction` of the robot's limits, split over the iterations of a frame
+so a frame-to-frame step never exceeds them; a branch change that needs more speed than that is
+spread over more frames), and collision avoidance
 (`GapLimit`, a corrected mink CollisionAvoidanceLimit, `mink_limits.py`) on the URDF's own
 collision geometry (meshes, spheres, cylinders: `urdf_collision_model`, what an independent mesh
 check measures): the body pairs of `IKParams.collision_bodies` (all pairs that may collide when
@@ -64,6 +65,9 @@ class MinkIK:
         self.params = params = params if params is not None else IKParams()
         # The URDF's own collision geometry: what the IK keeps apart is what a mesh check measures.
         model = copy.deepcopy(urdf_collision_model(robot.cfg))
+        for name, upper in params.upper_ranges().items():
+            j = model.joint(name).id
+            model.jnt_range[j, 1] = min(model.jnt_range[j, 1], upper)
         self.configuration = mink.Configuration(model, robot.default_qpos)
         self.bodies = BodyPosesTask(model, body_names)
         self.posture = mink.PostureTask(model, cost=params.posture_weight)

@@ -3,10 +3,11 @@
 Same tasks as `mink_backend.py` as far as placo allows: a soft frame task per mapped body
 (position and orientation weights from the targets, per frame), a soft joints task toward the
 default pose and one toward the previous frame's solution (`IKParams.previous_weight`, off on the
-first frame), joint limits and joint velocity limits (the robot's times `speed_fraction`, as in
-mink). Not available the same way: self-collision avoidance (placo's needs the URDF collision
-meshes through hpp-fcl and a pair file; left to the cleanup's checks here) and the floor
-constraint on the soles (the cleanup lifts the robot where needed). First frame iterated to
+first frame), joint limits (the URDF's, narrowed by `IKParams.upper_ranges`) and joint velocity
+limits (the robot's times `speed_fraction`, as in mink). Not available the same way:
+self-collision avoidance (placo's needs the URDF collision meshes through hpp-fcl and a pair
+file; left to the cleanup's checks here) and the floor constraint on the soles (the cleanup
+lifts the robot where needed). First frame iterated to
 convergence, later frames warm-started from the previous solution with the root pose
 extrapolated, `max_iters` QP steps each.
 
@@ -52,6 +53,9 @@ class PlacoIK:
             raise ValueError(f"placo's joint order {names} differs from data/g1.toml's")
         for name, limit in zip(cfg.joint_names, cfg.velocity_limit):
             self.wrapper.set_velocity_limit(name, float(params.speed_fraction * limit))
+        for name, upper in params.upper_ranges().items():
+            lower, urdf_upper = self.wrapper.get_joint_limits(name)
+            self.wrapper.set_joint_limits(name, lower, min(urdf_upper, upper))
         self.solver = placo.KinematicsSolver(self.wrapper)
         self.solver.enable_joint_limits(True)
         self.solver.enable_velocity_limits(True)

@@ -118,7 +118,8 @@ class PlacoIK:
             out[0] = self._get_q()
             self.solver.dt = 1.0 / fps / p.max_iters
             iterations = 0
-            self.previous.configure("previous", "soft", p.previous_weight)
+            # placo weighs the squared error, mink's cost the error itself
+            self.previous.configure("previous", "soft", p.previous_weight**2)
             names = self.robot.cfg.joint_names
             for t in range(1, T):
                 guess = out[t - 1].copy()

@@ -12,8 +12,11 @@ from stubborn.motionlib.robot import robot_geometry
 from stubborn.retarget.ik import IKParams, IKSolution, MinkIK, PlacoIK
 from stubborn.retarget.ik.mink_limits import GapLimit
 from stubborn.retarget.io import MotionFileError, to_human_motion
+from stubborn.retarget.io.amass import read_amass
 from stubborn.retarget.mapping import build_targets, load_body_map
-from stubborn.retarget.pipeline import Retargeter
+from stubborn.retarget.pipeline import Retargeter, decimate
+from tests.fixtures.amass_overhead import make_amass_jumping_jacks
+from tests.fixtures.amass_synthetic import write_smplh_npz
 from tests.fixtures.synthetic_variants import make_varied_clip
 
 GAIN, MARGIN, DETECT = 0.5, 0.005, 0.15
@@ -100,6 +103,27 @@ def test_backends_return_an_ik_solution(backend):
         and np.isfinite(solution.qpos).all()
     )
     assert solution.first_frame_iters >= 1 and solution.iterations >= human.num_frames - 1
+
+
+@pytest.mark.parametrize("backend", [MinkIK, PlacoIK])
+def test_ik_keeps_the_speed_budget_and_the_narrowed_shoulder_range(backend, tmp_path):
+    """Jumping jacks ask the shoulders for more than their speed (a pitch branch change) and
+    lead them into the backward pitch branch: the IK stays within speed_fraction x the limits
+    and below shoulder_pitch_max."""
+    robot = robot_geometry()
+    bmap = load_body_map("smpl")
+    path = write_smplh_npz(
+        tmp_path / "jacks.npz", *make_amass_jumping_jacks(1.5, twist=-1.5), fps=120.0
+    )
+    human = decimate(read_amass(path), 60.0)
+    params = IKParams()
+    ik = backend(robot, tuple(b.robot for b in bmap.bodies), params)
+    qpos = ik.solve(build_targets(human, bmap, robot), human.fps).qpos
+    joints = qpos[:, robot.joint_qpos]  # (T, 29) rad
+    speed = np.abs(np.diff(joints, axis=0)) * human.fps  # (T-1, 29) rad/s
+    assert (speed <= params.speed_fraction * robot.cfg.velocity_limit * (1 + 1e-6)).all()
+    for name, upper in params.upper_ranges().items():
+        assert joints[:, robot.cfg.joint_names.index(name)].max() <= upper + 1e-6
 
 
 def test_an_ik_failure_names_its_frame(monkeypatch):

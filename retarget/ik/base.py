@@ -80,8 +80,8 @@ class IKParams:
     # swings the arm back; a human extends the shoulder about 60 deg (1.05 rad). Beyond, pitch only
     # opens a second branch of the pitch-roll-yaw chain: near +2.67 with roll at its range the arm
     # points sideways-down or sideways-up with a twisted upper arm, and an arm that enters it on
-    # the way through the horizontal stays trapped there with both joints at their ranges
-    # (LAFAN1 dance1: 5% of frames; keypoint error 63.4 -> 60.5 mm with the cap)
+    # the way through the horizontal stays trapped there with both joints at their ranges (seen
+    # on real dance capture, far from the keypoints)
     shoulder_pitch_max: float = 1.2
     damping: float = 1e-3  # Levenberg-Marquardt damping of the QP
     collision: bool = True

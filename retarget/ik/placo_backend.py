@@ -7,9 +7,8 @@ first frame), joint limits (the URDF's, narrowed by `IKParams.upper_ranges`) and
 limits (the robot's times `speed_fraction`, as in mink). Not available the same way:
 self-collision avoidance (placo's needs the URDF collision meshes through hpp-fcl and a pair
 file; left to the cleanup's checks here) and the floor constraint on the soles (the cleanup
-lifts the robot where needed). First frame iterated to
-convergence, later frames warm-started from the previous solution with the root pose
-extrapolated, `max_iters` QP steps each.
+lifts the robot where needed). First frame iterated to convergence, later frames warm-started
+from the previous solution with the root pose extrapolated, `max_iters` QP steps each.
 
 placo resolves the URDF's package:// mesh paths through ROS_PACKAGE_PATH, which is set to
 example-robot-data's share folder before placo is imported.

@@ -3,86 +3,138 @@ against the pinned mink's own CollisionAvoidanceLimit."""
 
 from __future__ import annotations
 
+import copy
+
 import mink
 import mujoco
 import numpy as np
 import pytest
 
-from stubborn.motionlib.robot import robot_geometry
+from stubborn.motionlib.robot import (
+    chain_hinges,
+    robot_geometry,
+    self_collision_pairs,
+    urdf_collision_model,
+)
 from stubborn.retarget.ik import IKParams, IKSolution, MinkIK, PlacoIK
-from stubborn.retarget.ik.mink_limits import GapLimit
+from stubborn.retarget.ik.mink_limits import ContactGapLimit
 from stubborn.retarget.io import MotionFileError, to_human_motion
 from stubborn.retarget.mapping import build_targets, load_body_map
 from stubborn.retarget.pipeline import Retargeter
 from tests.fixtures.synthetic_variants import make_varied_clip
 
-GAIN, MARGIN, DETECT = 0.5, 0.005, 0.15
+GAIN, MARGIN, DETECT, FLOOR_DETECT = 0.5, 0.005, 0.1, 0.05
 
 
-@pytest.fixture(scope="module")
-def ik_model():
-    """The mink backend's model (robot geoms given contype 1 for mink's pair filter) and its
-    self-collision pairs."""
+def _limit_and_pairs():
+    """A ContactGapLimit on a copy of the URDF collision model, mink's
+    CollisionAvoidanceLimit over the same self-collision pairs, and one over the floor pairs."""
     robot = robot_geometry()
-    ik = MinkIK(robot, ("pelvis",), IKParams())
-    return ik.self_limit.model, [(list(a), list(b)) for a, b in robot.self_pairs if a and b]
+    model = copy.deepcopy(urdf_collision_model(robot.cfg))
+    floor = model.geom(robot.floor_geom).id
+    robot_geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] > 0]
+    mink_self = mink.CollisionAvoidanceLimit(
+        model,
+        [([a], [b]) for a, b in self_collision_pairs(model)],
+        gain=GAIN,
+        minimum_distance_from_collisions=MARGIN,
+        collision_detection_distance=DETECT,
+    )
+    mink_floor = mink.CollisionAvoidanceLimit(
+        model,
+        [([floor], robot_geoms)],
+        gain=GAIN,
+        minimum_distance_from_collisions=0.0,
+        collision_detection_distance=FLOOR_DETECT,
+    )
+    ours = ContactGapLimit(model, GAIN, MARGIN, DETECT, world_detection_distance=FLOOR_DETECT)
+    return ours, mink_self, mink_floor
 
 
-def _random_poses(model, n: int, seed: int = 0):
-    """n configurations with the joints drawn uniformly in their ranges (arms cross the body)."""
+def _random_poses(n: int, seed: int = 0):
+    """n configurations with the joints drawn uniformly in their ranges (arms cross the body)
+    and the pelvis 0.2-0.8 m high (some bodies below the floor)."""
     rng = np.random.default_rng(seed)
     robot = robot_geometry()
     lo, hi = robot.joint_range[:, 0], robot.joint_range[:, 1]
     for _ in range(n):
         q = robot.default_qpos.copy()
         q[robot.joint_qpos] = rng.uniform(lo, hi)
+        q[2] = rng.uniform(0.2, 0.8)
         yield q
 
 
-def test_gap_limit_is_minks_bound_per_step_and_pushes_out_of_penetration(ik_model):
-    model, pairs = ik_model
-    ours = GapLimit(model, pairs, GAIN, MARGIN, DETECT)
-    theirs = mink.CollisionAvoidanceLimit(
-        model,
-        pairs,
-        gain=GAIN,
-        minimum_distance_from_collisions=MARGIN,
-        collision_detection_distance=DETECT,
-    )
-    assert ours.geom_id_pairs == theirs.geom_id_pairs
+def test_contact_gap_limit_is_minks_bound_per_step_on_every_pair_within_reach():
+    """MuJoCo's contacts with the margins set find exactly the pairs mink's pair loop finds
+    within reach, with mink's rows (from mj_geomDistance and mj_jac); the bound is mink's times
+    dt outside d_min, and inside it pushes out (mink's only forbids approaching)."""
+    ours, mink_self, mink_floor = _limit_and_pairs()
     dt = 1.0 / 30.0
-    outside = inside = 0
-    for q in _random_poses(model, 40):
-        conf = mink.Configuration(model, q)
-        a, b = ours.compute_qp_inequalities(conf, dt), theirs.compute_qp_inequalities(conf, dt)
-        active = np.isfinite(b.h)  # ours returns only the pairs within reach, in mink's order
-        if not active.any():
-            assert a.G is None
-            continue
-        np.testing.assert_allclose(a.G, b.G[active], atol=1e-12)  # the same distance rows
-        bh = b.h[active]
-        far = bh > 0  # outside the margin mink bounds the velocity: ours = mink's * dt
-        np.testing.assert_allclose(a.h[far], bh[far] * dt, rtol=1e-12, atol=1e-15)
-        near = bh == 0  # inside the margin mink only forbids approaching; ours opens it
-        assert np.all(a.h[near] <= 0.0)
-        outside += int(far.sum())
-        inside += int((a.h[near] < 0).sum())
-    assert outside > 0 and inside > 0  # both regimes were exercised
+    outside = inside = floor_rows = 0
+    for q in _random_poses(40):
+        conf = mink.Configuration(ours.model, q)
+        a = ours.compute_qp_inequalities(conf, dt)
+        con = conf.data.contact
+        pairs = [tuple(sorted(g)) for g in con.geom[: conf.data.ncon].tolist()]
+        for theirs in (mink_self, mink_floor):
+            b = theirs.compute_qp_inequalities(conf, dt)
+            found = {p: i for i, p in enumerate(theirs.geom_id_pairs) if np.isfinite(b.h[i])}
+            assert {p for p in pairs if p in set(theirs.geom_id_pairs)} == set(found)
+            for pair, i in found.items():
+                # the deepest of the pair's contacts (a plane and a mesh give several)
+                rows = [k for k, p in enumerate(pairs) if p == pair]
+                k = rows[int(np.argmin(con.dist[rows]))]
+                if con.dist[k] >= 0.0:  # a gap: the same nearest points, the same row
+                    np.testing.assert_allclose(a.G[k], b.G[i], atol=1e-9)
+                elif con.dist[k] > -0.01:  # MuJoCo's penetration solver, reached two ways,
+                    # agrees on the direction of a shallow penetration (a deeper one, such as
+                    # a random pose's arm through the torso, may have two about equally good)
+                    cos = a.G[k] @ b.G[i] / np.linalg.norm(a.G[k]) / np.linalg.norm(b.G[i])
+                    assert cos > 0.98
+                if b.h[i] > 0:  # outside d_min mink bounds the velocity: ours = mink's * dt
+                    np.testing.assert_allclose(a.h[k], b.h[i] * dt, rtol=1e-6, atol=1e-9)
+                    outside += 1
+                else:  # inside d_min mink only forbids approaching; ours opens the gap
+                    assert a.h[k] <= 0.0
+                    inside += a.h[k] < 0
+                floor_rows += theirs is mink_floor
+    assert outside > 0 and inside > 0 and floor_rows > 0  # every regime was exercised
 
 
-def test_near_pairs_keep_every_pair_within_the_distance(ik_model):
-    model, pairs = ik_model
-    limit = GapLimit(model, pairs, GAIN, MARGIN, DETECT)
-    data = mujoco.MjData(model)
+def test_contact_gap_limit_needs_a_world_detection_distance_it_can_split():
+    model = copy.deepcopy(urdf_collision_model())
+    with pytest.raises(ValueError, match="world_detection_distance"):
+        ContactGapLimit(model, GAIN, MARGIN, 0.1, world_detection_distance=0.04)
+
+
+def test_sinking_dofs_are_the_hinges_moving_every_penetrating_pair():
+    robot = robot_geometry()
+    ik = MinkIK(robot, ("pelvis",), IKParams())
+    model, data = ik.configuration.model, ik.configuration.data
     fromto = np.empty(6)
-    for q in _random_poses(model, 20, seed=1):
-        data.qpos[:] = q
-        mujoco.mj_kinematics(model, data)
-        for distance in (0.0, DETECT):
-            kept = set(limit.near_pairs(data, distance).tolist())
-            for idx, (g1, g2) in enumerate(limit.geom_id_pairs):
-                if mujoco.mj_geomDistance(model, data, g1, g2, distance, fromto) < distance:
-                    assert idx in kept
+    checked = 0
+    for q in _random_poses(10, seed=1):
+        ik.configuration.update(q)
+        want = np.zeros(model.nv, dtype=bool)
+        for g1, g2 in self_collision_pairs(model):
+            if mujoco.mj_geomDistance(model, data, g1, g2, 0.0, fromto) < 0.0:
+                for g in (g1, g2):
+                    want[model.jnt_dofadr[chain_hinges(model, model.geom_bodyid[g])]] = True
+        got = ik._sinking_dofs()
+        assert (got is None and not want.any()) or np.array_equal(got, want)
+        checked += want.any()
+    assert checked > 0
+
+
+def test_without_self_collision_only_the_floor_bounds_the_step():
+    ik = MinkIK(robot_geometry(), ("pelvis",), IKParams(collision=False))
+    limit, model, data = ik.collision_limit, ik.configuration.model, ik.configuration.data
+    rows = 0
+    for q in _random_poses(5, seed=2):
+        ik.configuration.update(q)
+        rows += int(limit.compute_qp_inequalities(ik.configuration, 1.0 / 30.0).G is not None)
+        assert (model.geom_bodyid[data.contact.geom[: data.ncon]] == 0).any(axis=1).all()
+    assert rows > 0
 
 
 @pytest.mark.parametrize("backend", [MinkIK, PlacoIK])

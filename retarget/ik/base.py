@@ -15,50 +15,6 @@ import numpy as np
 from ..mapping import IKTargets
 
 
-def _avoided_pairs() -> tuple[tuple[str, str], ...]:
-    """The body pairs real motion capture brings into contact (measured on LAFAN1 with the URDF's
-    collision meshes): hands and forearms against the pelvis, hips, thighs, torso, head and the
-    other hand; the upper arms against the torso and, crouching, the thigh; leg against leg; thigh,
-    knee and foot against the pelvis and the hip. Every pair that may collide costs about 3x the
-    IK time (mostly pairs that never meet)."""
-    pairs = []
-    for s, o in (("left", "right"), ("right", "left")):
-        hand = (
-            f"{s}_elbow_link",
-            f"{s}_wrist_roll_link",
-            f"{s}_wrist_pitch_link",
-            f"{s}_wrist_yaw_link",
-        )
-        near = (
-            "pelvis_contour_link",
-            f"{s}_hip_pitch_link",
-            f"{s}_hip_roll_link",
-            f"{s}_hip_yaw_link",
-            f"{s}_knee_link",
-            "torso_link",
-        )
-        pairs += [(h, t) for h in hand for t in near]
-        pairs += [
-            (f"{s}_shoulder_yaw_link", t)
-            for t in (f"{s}_hip_yaw_link", f"{s}_hip_roll_link", f"{s}_knee_link")
-        ]
-        pairs += [(h, f"{o}_wrist_yaw_link") for h in hand[1:3]] + [
-            (f"{s}_wrist_yaw_link", f"{o}_wrist_yaw_link")
-        ]
-        pairs += [
-            (f"{s}_wrist_yaw_link", "head_link"),
-            (f"{s}_shoulder_yaw_link", "torso_link"),
-            (f"{s}_ankle_pitch_link", f"{o}_knee_link"),
-            (f"{s}_ankle_roll_link", f"{o}_knee_link"),
-            (f"{s}_hip_roll_link", "pelvis_contour_link"),
-            (f"{s}_knee_link", "pelvis_contour_link"),
-            (f"{s}_ankle_roll_link", f"{s}_hip_roll_link"),
-            (f"{s}_ankle_pitch_link", f"{s}_hip_roll_link"),
-        ]
-    pairs += [("left_knee_link", "right_knee_link"), ("left_hip_yaw_link", "right_hip_yaw_link")]
-    return tuple(pairs)
-
-
 @dataclass(frozen=True)
 class IKParams:
     """Solver settings shared by the IK backends."""
@@ -70,18 +26,21 @@ class IKParams:
     first_tol: float = 1e-6
     posture_weight: float = 0.05  # PostureTask cost per joint
     damping: float = 1e-3  # Levenberg-Marquardt damping of the QP
+    # keep every body pair that may collide apart (all but a body and its nearest ancestor with
+    # collision geometry, on the URDF's own geometry); False: the floor constraint only
     collision: bool = True
-    collision_margin: float = 0.005  # m, minimum distance kept between paired geoms
+    # m, minimum distance kept between two robot geoms: a little slack for the cleanup's changes,
+    # not more (on LAFAN1 dance1, 4-5 mm hold an arm back from the path a swing takes past the
+    # torso, and the arm stays on its flipped branch for 30 s)
+    collision_margin: float = 0.003
     collision_gain: float = 0.5  # fraction of the gap to a collision one step may close
-    floor_detect: float = 0.05  # m, sole height below which a foot sphere is kept off the floor
+    floor_detect: float = 0.05  # m, height below which a robot geom is kept off the floor
     # m, distance below which a pair becomes a constraint: more than a hand moves relative to the
     # body in one step, so that no step crosses a geom between two linearisations (the backtracking
     # of a sinking step catches the rest); on LAFAN1, 0.06 keeps the same mesh self-collision
     # figures as 0.15 for less than half the IK time
     collision_detect: float = 0.06
     backtracks: int = 4  # step halvings allowed where a step sinks a self-collision pair
-    # body pairs kept apart (on the URDF's collision geometry); empty: every pair that may collide
-    collision_bodies: tuple[tuple[str, str], ...] = _avoided_pairs()
 
 
 @dataclass(frozen=True)

@@ -5,11 +5,12 @@ FrameTask per body would do, about four times cheaper; position/orientation cost
 targets, per frame) and a PostureTask toward the default pose. Limits: joint ranges
 (ConfigurationLimit), joint speeds (VelocityLimit with the robot's limits, split over the
 iterations of a frame so a frame-to-frame step never exceeds them), and collision avoidance
-(`GapLimit`, a corrected mink CollisionAvoidanceLimit, `mink_limits.py`) on the URDF's own
-collision geometry (meshes, spheres, cylinders: `urdf_collision_model`, what an independent mesh
-check measures): the body pairs of `IKParams.collision_bodies` (all pairs that may collide when
-empty), and the floor against every robot geom, so no knee, hand or pelvis is solved into the
-ground.
+(`ContactGapLimit`, mink's CollisionAvoidanceLimit bound on the contacts of one MuJoCo collision
+call per step, `mink_limits.py`) on the URDF's own collision geometry (meshes, spheres,
+cylinders: `urdf_collision_model`, what an independent mesh check measures): every body pair
+that may collide (all but a body and its nearest ancestor with collision geometry: wrists
+against hips, foot against foot included), and the floor against every robot geom, so no knee,
+hand or pelvis is solved into the ground.
 
 The first frame starts from the default pose placed on the pelvis target and is iterated to
 convergence in small speed-limited steps; every later frame starts from the previous solution,
@@ -29,15 +30,10 @@ import mink
 import mujoco
 import numpy as np
 
-from ...motionlib.robot import (
-    RobotGeometry,
-    chain_hinges,
-    self_collision_pairs,
-    urdf_collision_model,
-)
+from ...motionlib.robot import RobotGeometry, chain_hinges, urdf_collision_model
 from ..mapping import IKTargets
 from .base import IKFailed, IKParams, IKSolution
-from .mink_limits import GapLimit
+from .mink_limits import ContactGapLimit
 from .mink_tasks import BodyPosesTask
 
 
@@ -61,49 +57,23 @@ class MinkIK:
             model, dict(zip(robot.cfg.joint_names, robot.cfg.velocity_limit.tolist()))
         )
         self.limits = [self.joint_limits, self.velocity_limit]
-        # Every pair that may collide, except foot against foot: that is left to the planted-foot
-        # targets (its 16 sphere pairs would cost more than many others together).
-        feet = {model.body(sole.body).id for sole in robot.soles.values()}
-        allowed = None
-        if params.collision_bodies:
-            allowed = {
-                tuple(sorted((model.body(a).id, model.body(b).id)))
-                for a, b in params.collision_bodies
-            }
-        pairs = []
-        for a, b in self_collision_pairs(model) if params.collision else []:
-            bodies = tuple(sorted((int(model.geom_bodyid[a]), int(model.geom_bodyid[b]))))
-            if not set(bodies) <= feet and (allowed is None or bodies in allowed):
-                pairs.append(([a], [b]))
-        self.self_limit = None
-        if pairs:
-            self.self_limit = GapLimit(
-                model,
-                pairs,
-                gain=params.collision_gain,
-                minimum_distance_from_collisions=params.collision_margin,
-                collision_detection_distance=params.collision_detect,
-            )
-            self.limits.append(self.self_limit)
-            self._pair_dofs = [
-                _chain_dofs(model, model.geom_bodyid[g1])
-                | _chain_dofs(model, model.geom_bodyid[g2])
-                for g1, g2 in self.self_limit.geom_id_pairs
-            ]
-        # The floor against every robot collision geom: knees, hands, pelvis rest on it, not in it.
-        floor = model.geom(robot.floor_geom).id
-        robot_geoms = [
-            g for g in range(model.ngeom) if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0
-        ]
-        self.limits.append(
-            GapLimit(
-                model,
-                [([floor], robot_geoms)],
-                gain=params.collision_gain,
-                minimum_distance_from_collisions=0.0,
-                collision_detection_distance=params.floor_detect,
-            )
+        # One MuJoCo collision call per step on the URDF's geometry: every body pair that may
+        # collide (all but a body and its nearest ancestor with geometry, feet included) and the
+        # floor against every robot geom, so no knee, hand or pelvis is solved into the ground.
+        if not params.collision:  # the floor only: robot geoms then collide with no other
+            model.geom_contype[model.geom_bodyid > 0] = 0
+        self.collision_limit = ContactGapLimit(
+            model,
+            gain=params.collision_gain,
+            minimum_distance=params.collision_margin,
+            detection_distance=params.collision_detect,
+            world_detection_distance=params.floor_detect,
         )
+        self.limits.append(self.collision_limit)
+        # The same geometry with no margins, for `_step`: it reports the penetrations only.
+        self._mesh = urdf_collision_model(robot.cfg)
+        self._mesh_data = mujoco.MjData(self._mesh)
+        self._hinges = np.stack([_chain_dofs(model, b) for b in range(model.nbody)])
 
     def _set_targets(self, targets: IKTargets, t: int) -> None:
         self.bodies.set_targets(targets.pos[t], targets.quat[t])
@@ -137,7 +107,7 @@ class MinkIK:
         constraints are first order: a hand sliding along the curved torso at speed sinks by about
         s^2 / 2r), halve the step of the joints that move that pair, up to `backtracks` times."""
         conf = self.configuration
-        if self.self_limit is None:
+        if not self.params.collision:
             conf.integrate_inplace(v, dt)
             return
         q0 = conf.q.copy()
@@ -152,14 +122,16 @@ class MinkIK:
             conf.integrate_inplace(v, dt)
 
     def _sinking_dofs(self) -> np.ndarray | None:
-        """Boolean mask (nv,) of the joints moving the self-collision pairs now in contact, or None."""
-        lim, data = self.self_limit, self.configuration.data
-        hit = None
-        for idx in lim.near_pairs(data, 0.0):
-            g1, g2 = lim.geom_id_pairs[idx]
-            if mujoco.mj_geomDistance(lim.model, data, g1, g2, 0.0, lim.fromto) < 0.0:
-                hit = self._pair_dofs[idx] if hit is None else hit | self._pair_dofs[idx]
-        return hit
+        """Boolean mask (nv,) of the hinges moving the self-collision pairs now in contact, or None:
+        one MuJoCo collision call on the mesh model with no margins (penetrations only)."""
+        m, d = self._mesh, self._mesh_data
+        d.qpos[:] = self.configuration.q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        bodies = m.geom_bodyid[d.contact.geom[: d.ncon]]  # (K, 2)
+        inside = d.contact.dist[: d.ncon] < 0.0
+        bodies = bodies[inside & ~self.collision_limit.static[bodies].any(axis=1)]
+        return self._hinges[bodies].any(axis=(0, 1)) if len(bodies) else None
 
     def solve(self, targets: IKTargets, fps: float) -> IKSolution:
         T = targets.num_frames

@@ -1,12 +1,26 @@
-"""Collision avoidance as a bound on the QP step: mink's `CollisionAvoidanceLimit`, corrected.
+"""Collision avoidance on MuJoCo's own contacts: one `mj_collision` per QP step.
 
-For every geom pair closer than `collision_detection_distance` (signed distance d, contact-normal
-Jacobian J_n of the pair, both as mink computes them), each step dq of the QP must satisfy
+MuJoCo reports a contact for a geom pair whose signed distance is below the sum of the two geoms'
+margins, with its own broadphase, midphase and pair filters (contype/conaffinity, `<exclude>`,
+the parent filter), in C. With the margin of every moving geom set to d_det / 2 and that of every
+world geom (the floor) to d_world - d_det / 2, one call finds every moving pair closer than
+d_det and every geom closer than d_world to the world. A contact c gives the signed distance
+d_c, the normal n_c (from geom 1 to geom 2) and the midpoint p_c of the nearest points
+p_1,2 = p_c -/+ n_c d_c / 2. To first order a step dq changes the distance by
 
-    -J_n dq <= gain * (d - d_min)
+    dd_c = n_c^T (J_2(p_2) - J_1(p_1)) dq = n_c^T (J_2(p_c) - J_1(p_c)) dq
 
-so a step closes at most `gain` of the gap above the minimum distance d_min, and inside it the step
-must open the gap by `gain` of the shortfall.
+(J_i(p): translational Jacobian of the point p fixed to body i; each point may slide to p_c
+along n_c since n^T J(p + t n) = n^T J(p) - t n^T [n]x J_rot = n^T J(p)), and each step must
+satisfy
+
+    -dd_c <= gain * (d_c - d_min)
+
+so a step closes at most `gain` of the gap above the minimum distance d_min, and inside it the
+step must open the gap by `gain` of the shortfall. The Jacobian is MuJoCo's (`mj_jac`) written
+for all contacts at once: with the com-based axis (w_i, v_i) of dof i (`cdof`) and
+r = p - subtree_com of the root (the moving bodies form one tree),
+n^T J(p) e_i = n . v_i + (r x n) . w_i on the dofs between the root and the body, 0 elsewhere.
 """
 
 from __future__ import annotations
@@ -14,108 +28,91 @@ from __future__ import annotations
 import mink
 import mujoco
 import numpy as np
-from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
 
 
-class GapLimit(mink.CollisionAvoidanceLimit):
-    """mink 1.3's bound with the two corrections our step sizes need.
+class ContactGapLimit(mink.Limit):
+    """mink's `CollisionAvoidanceLimit` bound on the contacts of one `mj_collision` call.
 
-    Why not mink's own bound: it divides the gap by dt though our QP variable is a step (a 1/60 s
-    step may close 60 gaps), and inside d_min it only forbids approaching, so a pair a
-    linearisation error pushed into contact is never pushed out and sinks deeper frame after frame.
-    Pairs (`geom_id_pairs`: adjacent and welded bodies excluded) and rows are mink's.
+    The bound differs from mink 1.3's in two corrections our step sizes need: mink divides the
+    gap by dt though our QP variable is a step (a 1/60 s step may close 60 gaps), and inside
+    d_min it only forbids approaching, so a pair a linearisation error pushed into contact is
+    never pushed out and sinks deeper frame after frame. The pairs are MuJoCo's instead of
+    mink's list: mink calls mj_geomDistance from Python for every listed pair whose bounding
+    spheres are near (about 80 of the G1's 576 on real motion), which costs more than MuJoCo's
+    own detection of all of them. A convex pair gives one contact (MuJoCo's multi-contact is
+    turned off: one row per pair, as mink), a plane against a mesh one per vertex within reach.
+
+    `model` is changed in place, and nothing else reads what changes: the geom margins, the body
+    margins MuJoCo's broadphase reads (the largest margin of the body's geoms, as its compiler
+    sets them) and the multi-contact flag. Geoms on bodies welded to the world are "world"
+    geoms: their contacts use `world_minimum_distance` and `world_detection_distance`.
     """
 
     def __init__(
         self,
         model: mujoco.MjModel,
-        geom_pairs,
         gain: float,
-        minimum_distance_from_collisions: float,
-        collision_detection_distance: float,
+        minimum_distance: float,
+        detection_distance: float,
+        world_minimum_distance: float = 0.0,
+        world_detection_distance: float | None = None,
     ):
-        super().__init__(
-            model,
-            geom_pairs,
-            gain=gain,
-            broadphase=False,
-            minimum_distance_from_collisions=minimum_distance_from_collisions,
-            collision_detection_distance=collision_detection_distance,
-        )
-        pairs = np.array(self.geom_id_pairs, dtype=int).reshape(-1, 2)
-        rbound = model.geom_rbound
-        bounded = (rbound[pairs[:, 0]] > 0.0) & (rbound[pairs[:, 1]] > 0.0)
-        self._bounded = np.flatnonzero(bounded)  # pairs with finite bounding spheres ...
-        self._unbounded = np.flatnonzero(~bounded)  # ... and the others (a plane and a geom)
-        plane = rbound[pairs[self._unbounded, 0]] <= 0.0
-        self._plane = np.where(plane, pairs[self._unbounded, 0], pairs[self._unbounded, 1])
-        self._other = np.where(plane, pairs[self._unbounded, 1], pairs[self._unbounded, 0])
-        self._g1, self._g2 = pairs[bounded, 0], pairs[bounded, 1]
-        self._reach = rbound[self._g1] + rbound[self._g2]  # m, sum of bounding-sphere radii
-        self.fromto = np.empty(6)  # the last pair's nearest points, from mj_geomDistance
-        self._normal = np.empty(3)
-        self._jac = (np.empty((3, model.nv)), np.empty((3, model.nv)))
-        self._body = model.geom_bodyid.copy()
-
-    def _normal_row(
-        self, model: mujoco.MjModel, data: mujoco.MjData, g1: int, g2: int
-    ) -> np.ndarray:
-        """(nv,) d(distance)/dq of the pair along its contact normal, from `fromto`: mink's
-        `compute_contact_normal_jacobian`, without the Jacobian of a geom on the world body (the
-        floor), which is zero."""
-        b1, b2 = self._body[g1], self._body[g2]
-        if b1 and b2:
-            return compute_contact_normal_jacobian(
-                model, data, g1, g2, self.fromto, self._normal, *self._jac
+        if world_detection_distance is None:
+            world_detection_distance = detection_distance
+        if world_detection_distance < detection_distance / 2:
+            raise ValueError(
+                f"world_detection_distance {world_detection_distance} m is below half the "
+                f"detection distance {detection_distance} m: raise it (it is split over margins)"
             )
-        normal = self._normal
-        normal[:] = self.fromto[3:] - self.fromto[:3]
-        mujoco.mju_normalize3(normal)
-        jac = self._jac[0]
-        if b2:
-            mujoco.mj_jac(model, data, jac, None, self.fromto[3:], b2)
-            return normal @ jac
-        mujoco.mj_jac(model, data, jac, None, self.fromto[:3], b1)
-        return -(normal @ jac)
-
-    def near_pairs(self, data: mujoco.MjData, distance: float) -> np.ndarray:
-        """Indices into `geom_id_pairs` of the pairs that may be closer than `distance` (m): their
-        bounding spheres are, or one of them has none."""
-        near = self._bounded
-        if near.size:
-            diff = data.geom_xpos[self._g1] - data.geom_xpos[self._g2]
-            bound = self._reach + distance
-            near = near[np.einsum("ij,ij->i", diff, diff) <= bound * bound]
-        if not self._unbounded.size:
-            return near
-        # a geom against a plane: its bounding sphere within `distance` of the plane (normal: z
-        # axis of the plane frame), or no bounding sphere at all
-        normal = data.geom_xmat[self._plane].reshape(-1, 3, 3)[:, :, 2]
-        height = np.einsum(
-            "ij,ij->i", normal, data.geom_xpos[self._other] - data.geom_xpos[self._plane]
+        self.model = model
+        self.gain = gain
+        self.minimum_distance = minimum_distance
+        self.detection_distance = detection_distance
+        self.world_minimum_distance = world_minimum_distance
+        self.world_detection_distance = world_detection_distance
+        self.static = model.body_weldid == 0  # (nbody,) bodies that never move
+        roots = np.unique(model.body_rootid[~self.static])
+        if len(roots) != 1:
+            raise ValueError(f"ContactGapLimit: the moving bodies form {len(roots)} trees, not 1")
+        self.root = int(roots[0])
+        world = self.static[model.geom_bodyid]
+        model.geom_margin[:] = np.where(
+            world, world_detection_distance - detection_distance / 2, detection_distance / 2
         )
-        r = self.model.geom_rbound[self._other]
-        close = (r <= 0.0) | (height - r <= distance)
-        if not near.size:  # the floor limit: planes only
-            return self._unbounded[close]
-        return np.sort(np.concatenate([self._unbounded[close], near]))
+        model.body_margin[:] = 0.0
+        np.maximum.at(model.body_margin, model.geom_bodyid, model.geom_margin)
+        model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
+        # (nbody, nv) 1 on the dofs between the root and each body (parents precede children)
+        self.chain = np.zeros((model.nbody, model.nv))
+        for b in range(1, model.nbody):
+            self.chain[b] = self.chain[model.body_parentid[b]]
+            self.chain[b, model.dof_bodyid == b] = 1.0
+
+    def distance_rows(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """After `mj_collision` (and `mj_comPos`): the contacts' distances (K,) m, their body
+        pairs (K, 2) and the rows dd/dq (K, nv) of the module docstring."""
+        n = data.ncon
+        con = data.contact
+        bodies = self.model.geom_bodyid[con.geom[:n]]  # (K, 2)
+        normal = con.frame[:n, :3]  # (K, 3) from geom 1 to geom 2
+        r = con.pos[:n] - data.subtree_com[self.root]  # (K, 3) m
+        axis = np.empty((n, 6))  # (r x n, n): its product with cdof (rotation, translation)
+        axis[:, 0] = r[:, 1] * normal[:, 2] - r[:, 2] * normal[:, 1]
+        axis[:, 1] = r[:, 2] * normal[:, 0] - r[:, 0] * normal[:, 2]
+        axis[:, 2] = r[:, 0] * normal[:, 1] - r[:, 1] * normal[:, 0]
+        axis[:, 3:] = normal
+        rows = self.chain[bodies[:, 1]] - self.chain[bodies[:, 0]]
+        rows *= axis @ data.cdof.T
+        return con.dist[:n].copy(), bodies, rows
 
     def compute_qp_inequalities(
         self, configuration: mink.Configuration, dt: float
     ) -> mink.Constraint:
-        model, data = self.model, configuration.data
-        reach = self.collision_detection_distance
-        rows, h = [], []
-        # As mink: below `broadphase_min_pairs` pairs the prefilter costs more than it saves.
-        few = self.max_num_contacts < self.broadphase_min_pairs
-        for idx in range(self.max_num_contacts) if few else self.near_pairs(data, reach):
-            g1, g2 = self.geom_id_pairs[idx]
-            dist = mujoco.mj_geomDistance(model, data, g1, g2, reach, self.fromto)
-            if dist >= reach - 1e-12:
-                continue
-            row = self._normal_row(model, data, g1, g2)
-            rows.append(-row if dist >= 0 else row)  # -(distance gradient): flips when d < 0
-            h.append(self.gain * (dist - self.minimum_distance_from_collisions))
-        if not rows:  # only the pairs within reach become rows: a small QP
+        data = configuration.data  # kinematics and com frames current (mink's update)
+        mujoco.mj_collision(self.model, data)
+        if not data.ncon:  # only the contacts within reach become rows: a small QP
             return mink.Constraint()
-        return mink.Constraint(G=np.stack(rows), h=np.array(h))
+        dist, bodies, rows = self.distance_rows(data)
+        world = self.static[bodies].any(axis=1)
+        d_min = np.where(world, self.world_minimum_distance, self.minimum_distance)
+        return mink.Constraint(G=-rows, h=self.gain * (dist - d_min))

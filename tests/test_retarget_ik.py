@@ -101,10 +101,23 @@ def test_contact_gap_limit_is_minks_bound_per_step_on_every_pair_within_reach():
     assert outside > 0 and inside > 0 and floor_rows > 0  # every regime was exercised
 
 
-def test_contact_gap_limit_needs_a_world_detection_distance_it_can_split():
+def test_world_contacts_stay_within_their_own_detection_distance():
+    """A world detection distance below half the other (its margin would be negative) still
+    bounds the floor rows: the farther floor contacts are dropped."""
     model = copy.deepcopy(urdf_collision_model())
-    with pytest.raises(ValueError, match="world_detection_distance"):
-        ContactGapLimit(model, GAIN, MARGIN, 0.1, world_detection_distance=0.04)
+    limit = ContactGapLimit(model, GAIN, MARGIN, 0.1, world_detection_distance=0.02)
+    floor_rows = 0
+    for q in _random_poses(10, seed=3):
+        conf = mink.Configuration(model, q)
+        c = limit.compute_qp_inequalities(conf, 1.0 / 30.0)
+        data = conf.data
+        world = (model.geom_bodyid[data.contact.geom[: data.ncon]] == 0).any(axis=1)
+        dist = data.contact.dist[: data.ncon]
+        kept = (dist < 0.02) | ~world
+        assert len(c.h) == kept.sum()
+        np.testing.assert_allclose(c.h[world[kept]], GAIN * dist[kept & world])
+        floor_rows += int((world & kept).sum())
+    assert floor_rows > 0
 
 
 def test_sinking_dofs_are_the_hinges_moving_every_penetrating_pair():

@@ -59,11 +59,6 @@ class ContactGapLimit(mink.Limit):
     ):
         if world_detection_distance is None:
             world_detection_distance = detection_distance
-        if world_detection_distance < detection_distance / 2:
-            raise ValueError(
-                f"world_detection_distance {world_detection_distance} m is below half the "
-                f"detection distance {detection_distance} m: raise it (it is split over margins)"
-            )
         self.model = model
         self.gain = gain
         self.minimum_distance = minimum_distance
@@ -73,12 +68,14 @@ class ContactGapLimit(mink.Limit):
         self.static = model.body_weldid == 0  # (nbody,) bodies that never move
         roots = np.unique(model.body_rootid[~self.static])
         if len(roots) != 1:
-            raise ValueError(f"ContactGapLimit: the moving bodies form {len(roots)} trees, not 1")
+            raise ValueError(
+                f"ContactGapLimit: the moving bodies form {len(roots)} trees: one limit per robot"
+            )
         self.root = int(roots[0])
         world = self.static[model.geom_bodyid]
-        model.geom_margin[:] = np.where(
-            world, world_detection_distance - detection_distance / 2, detection_distance / 2
-        )
+        # below d_det / 2 a world margin would be negative: 0, and the farther contacts dropped
+        world_margin = max(world_detection_distance - detection_distance / 2, 0.0)
+        model.geom_margin[:] = np.where(world, world_margin, detection_distance / 2)
         model.body_margin[:] = 0.0
         np.maximum.at(model.body_margin, model.geom_bodyid, model.geom_margin)
         model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
@@ -114,5 +111,8 @@ class ContactGapLimit(mink.Limit):
             return mink.Constraint()
         dist, bodies, rows = self.distance_rows(data)
         world = self.static[bodies].any(axis=1)
+        keep = dist < np.where(world, self.world_detection_distance, self.detection_distance)
+        if not keep.all():
+            dist, world, rows = dist[keep], world[keep], rows[keep]
         d_min = np.where(world, self.world_minimum_distance, self.minimum_distance)
         return mink.Constraint(G=-rows, h=self.gain * (dist - d_min))

@@ -29,6 +29,8 @@ class BodyTarget:
     costs (per metre, per radian). offset: (4,) wxyz, R_robot = R_human * offset. point_at: robot
     bodies whose mean default-pose origin is the point matched to the human joint (empty: the
     body origin). foot: "left"/"right" for the feet (contact handling), else None.
+    align_human / align_robot: (from, to) points ("a+b": midpoint) of a bone whose robot direction
+    is turned onto the human's per clip (calibration.py); empty: the offset as given.
     """
 
     robot: str
@@ -39,6 +41,8 @@ class BodyTarget:
     offset: np.ndarray
     point_at: tuple[str, ...] = ()
     foot: str | None = None
+    align_human: tuple[str, ...] = ()
+    align_robot: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,7 @@ class BodyMap:
         names = [self.root, *self.lateral_lower, *self.lateral_upper, *self.contact.values()]
         for b in self.bodies:
             names += [b.joint, b.orientation_joint]
+            names += [j for spec in b.align_human for j in spec.split("+")]
         for c in self.chains:
             names += [j for path in c.human for j in path]
         return list(dict.fromkeys(names))
@@ -139,6 +144,8 @@ def load_body_map(name_or_path: str | Path) -> BodyMap:
         )
     except KeyError as exc:
         raise ValueError(f"{path}: body map misses key {exc}") from None
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
     if sum(c.root for c in chains) != 1:
         raise ValueError(f"{path}: exactly one [[chain]] must have root = true")
     for foot in FEET:
@@ -149,6 +156,11 @@ def load_body_map(name_or_path: str | Path) -> BodyMap:
 
 def _body(b: dict) -> BodyTarget:
     offset = Q.normalize(np.asarray(b.get("offset", [1.0, 0.0, 0.0, 0.0]), dtype=np.float64))
+    align = {side: tuple(b.get(f"align_{side}", ())) for side in ("human", "robot")}
+    if any(len(v) not in (0, 2) for v in align.values()) or (not align["human"]) != (
+        not align["robot"]
+    ):
+        raise ValueError(f"body {b['robot']}: align_human and align_robot must be [from, to] pairs")
     return BodyTarget(
         robot=b["robot"],
         joint=b["joint"],
@@ -158,6 +170,8 @@ def _body(b: dict) -> BodyTarget:
         offset=offset,
         point_at=tuple(b.get("point_at", ())),
         foot=b.get("foot"),
+        align_human=align["human"],
+        align_robot=align["robot"],
     )
 
 

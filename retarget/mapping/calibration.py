@@ -7,6 +7,14 @@ turn the foot upside down. For every mapped body this module measures, over the 
 robot's lateral axis (y, body left) implied by the offset agrees with the body's lateral direction
 seen in the joint positions (left minus right hip or shoulder); where it clearly disagrees, the
 offset is composed with a half turn about the bone axis. Real LAFAN1 and AMASS need no flip.
+
+Bone alignment (`align_human` / `align_robot` in the map): a body whose frame does not lie along
+the human joint's frame the way the offset assumes gets the offset turned, per clip, by the
+smallest rotation that brings its robot bone (default pose, body frame) onto the human bone (mean
+over the clip, in the orientation joint's frame). The G1 torso is one rigid block from the waist
+to the shoulders, while LAFAN1's Spine2 is the upper thoracic segment, which leans forward of the
+trunk in a standing spine (about 7-11 degrees on real clips): following it, the robot leaned
+forward, its waist pitch pinned at the limit, its shoulders 3-4 cm ahead of the human's.
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...motionlib import quat as Q
+from ...motionlib.robot import RobotGeometry
 from ..io import HumanMotion
 from .bodymap import BodyMap
 
@@ -53,6 +62,40 @@ def calibrated_offsets(
             flipped.append(body.robot)
         offsets.append(offset)
     return np.stack(offsets), flipped
+
+
+def aligned_offsets(
+    human: HumanMotion, bmap: BodyMap, robot: RobotGeometry, offsets: np.ndarray
+) -> np.ndarray:
+    """(K, 4) wxyz: `offsets` (K, 4) of bmap.bodies with the bones the map names aligned (module
+    docstring). With R_robot = R_human * offset * C, the robot bone d (body frame) follows the
+    human bone b (joint frame) when C turns d onto offset^-1 b."""
+    out = offsets.copy()
+    for k, body in enumerate(bmap.bodies):
+        if not body.align_human:
+            continue
+        start, end = (_human_point(human, spec) for spec in body.align_human)
+        j = human.index(body.orientation_joint)
+        bone = Q.rotate(Q.conj(human.joint_quat_w[:, j]), end - start).mean(axis=0)
+        a, b = (robot.point(spec) for spec in body.align_robot)
+        robot_bone = robot.body_rot[body.robot].T @ (b - a)
+        human_bone = Q.rotate(Q.conj(offsets[k]), bone)  # in the robot body's frame
+        out[k] = Q.normalize(Q.mul(offsets[k], turn(robot_bone, human_bone)))
+    return out
+
+
+def turn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(4,) wxyz: the smallest rotation taking direction a (3,) onto direction b (3,)."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    q = np.concatenate([[1.0 + float(a @ b)], np.cross(a, b)])
+    if q[0] < 1e-9:  # opposite: a half turn about an axis perpendicular to a
+        q = np.concatenate([[0.0], np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])])
+    return Q.normalize(q)
+
+
+def _human_point(human: HumanMotion, spec: str) -> np.ndarray:
+    """(T, 3) m: a joint's track, or the midpoint of "a+b"."""
+    return np.mean([human.joint_pos_w[:, human.index(n)] for n in spec.split("+")], axis=0)
 
 
 def _bone_axis(human: HumanMotion, j: int) -> np.ndarray:

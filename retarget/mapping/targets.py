@@ -1,7 +1,7 @@
 """IK targets of the mapped G1 bodies for every frame of a human motion.
 
-Pipeline (all frames at once): check the skeleton against the map, calibrate orientation offsets,
-scale the human (`scaling.py`) about the per-clip ground, turn each mapped joint into a
+Pipeline (all frames at once): check the skeleton against the map, calibrate orientation offsets
+(twist flips, bone alignment), scale the human (`scaling.py`) about the per-clip ground, turn each mapped joint into a
 target pose of its robot body, then plant the feet during contacts (`contacts.py`, `planting.py`) and
 keep every foot target above the floor. Where the human stands on something above the floor (a
 box that is not in the data, `support.py`) the feet are planted on that surface instead: the
@@ -20,7 +20,7 @@ from ..io import HumanMotion
 from . import contacts as C
 from . import planting as P
 from .bodymap import FEET, BodyMap
-from .calibration import CalibrationParams, calibrated_offsets
+from .calibration import CalibrationParams, aligned_offsets, calibrated_offsets
 from .scaling import chain_scales, scale_positions
 from .support import Support, SupportParams, estimate_support
 
@@ -81,6 +81,7 @@ def build_targets(
     bmap.check(human)
     fps = human.fps
     offsets, flipped = calibrated_offsets(human, bmap, calibration)
+    offsets = aligned_offsets(human, bmap, robot, offsets)
     scales = chain_scales(bmap, human, robot)
     s_root = scales[bmap.root_chain.name]
 

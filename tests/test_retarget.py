@@ -21,7 +21,12 @@ from stubborn.retarget.io.amass import (
 from stubborn.retarget.io.bvh import format_bvh, to_human_motion, write_clip
 from stubborn.retarget.mapping import contacts as C
 from stubborn.retarget.mapping import load_body_map
-from stubborn.retarget.mapping.calibration import CalibrationParams, calibrated_offsets
+from stubborn.retarget.mapping.calibration import (
+    CalibrationParams,
+    aligned_offsets,
+    calibrated_offsets,
+    turn,
+)
 from stubborn.retarget.mapping.scaling import chain_scales
 from stubborn.retarget.pipeline import RetargetConfig, Retargeter, decimate
 from stubborn.retarget.post import CleanupParams
@@ -161,6 +166,52 @@ def test_twist_flips_are_detected_on_a_leg_convention_mismatch(walk_human):
     k = [b.robot for b in load_body_map("lafan1").bodies].index("left_ankle_roll_link")
     up = Q.rotate(Q.mul(walk_human.joint_quat_w[:, foot], offsets[k]), np.array([0.0, 0.0, 1.0]))
     assert (up[:, 2] > 0.7).all()  # the corrected foot target is upright
+
+
+@pytest.mark.parametrize(
+    "a, b", [((0.0, 0.0, 1.0), (0.3, -0.2, 0.9)), ((1.0, 2.0, -0.5), (-1.0, -2.0, 0.5))]
+)
+def test_turn_is_the_smallest_rotation_between_two_directions(a, b):
+    a, b = np.array(a), np.array(b)
+    q = turn(a, b)
+    assert np.allclose(Q.rotate(q, a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-9)
+    axis = q[1:] / max(np.linalg.norm(q[1:]), 1e-12)
+    assert abs(axis @ a) < 1e-9  # about an axis perpendicular to both: no twist about a
+    angle = np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0))
+    assert np.isclose(np.linalg.norm(Q.log(q)), angle)
+
+
+def test_torso_offset_turns_the_robot_trunk_onto_the_human_trunk(walk_human):
+    """After alignment the G1's waist-to-shoulders line, placed by the torso target, points along
+    the human's Spine1-to-shoulders line (on average over the clip); other bodies keep theirs."""
+    robot = robot_geometry()
+    bmap = load_body_map("lafan1")
+    offsets, _ = calibrated_offsets(walk_human, bmap)
+    aligned = aligned_offsets(walk_human, bmap, robot, offsets)
+    k = [b.robot for b in bmap.bodies].index("torso_link")
+    others = np.arange(len(bmap.bodies)) != k
+    assert np.array_equal(aligned[others], offsets[others])
+    p = walk_human.joint_pos_w
+    mid = 0.5 * (p[:, walk_human.index("LeftArm")] + p[:, walk_human.index("RightArm")])
+    human = mid - p[:, walk_human.index("Spine1")]
+    a = robot.point("torso_link")
+    b = robot.point("left_shoulder_roll_link+right_shoulder_roll_link")
+    local = robot.body_rot["torso_link"].T @ (b - a)  # the robot trunk in its torso frame
+    spine2 = walk_human.joint_quat_w[:, walk_human.index("Spine2")]
+    robot_dir = Q.rotate(Q.mul(spine2, aligned[k]), np.broadcast_to(local, human.shape))
+    mean_human = Q.rotate(Q.conj(spine2), human).mean(axis=0)
+    mean_robot = Q.rotate(Q.conj(spine2), robot_dir).mean(axis=0)
+    cos = mean_human @ mean_robot / np.linalg.norm(mean_human) / np.linalg.norm(mean_robot)
+    assert cos > 1.0 - 1e-9
+
+
+def test_alignment_needs_both_bones(tmp_path):
+    text = load_body_map("lafan1").path.read_text()
+    bad = tmp_path / "map.toml"
+    line = next(x for x in text.splitlines(keepends=True) if x.startswith("align_robot"))
+    bad.write_text(text.replace(line, ""))
+    with pytest.raises(ValueError, match="align_human and align_robot"):
+        load_body_map(bad)
 
 
 # ---------------------------------------------------------------------------------------------

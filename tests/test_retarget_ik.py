@@ -4,6 +4,7 @@ against the pinned mink's own CollisionAvoidanceLimit."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import mink
 import mujoco
@@ -24,6 +25,7 @@ from stubborn.retarget.mapping import build_targets, load_body_map
 from stubborn.retarget.pipeline import Retargeter, decimate
 from tests.fixtures.amass_overhead import make_amass_jumping_jacks
 from tests.fixtures.amass_synthetic import write_smplh_npz
+from tests.fixtures.synthetic import make_lafan1_walk
 from tests.fixtures.synthetic_variants import make_varied_clip
 
 GAIN, MARGIN, DETECT, FLOOR_DETECT = 0.5, 0.005, 0.1, 0.05
@@ -205,3 +207,40 @@ def test_an_ik_failure_names_its_frame(monkeypatch):
     with pytest.raises(MotionFileError) as err:
         Retargeter().retarget(human)
     assert err.value.frame == 3 and "IK failed (RuntimeError: boom)" in str(err.value)
+
+
+def _arm_over_the_head_and_down() -> object:
+    """A 6 s synthetic walk whose left arm rises sideways over the head (past the G1's shoulder
+    roll limit), stays there, and comes back down."""
+    clip = make_lafan1_walk(6.0, 30.0, 0)
+    t = np.arange(clip.num_frames) / 30.0
+    up = np.clip(np.minimum(t - 0.5, 5.0 - t) / 1.5, 0.0, 1.0)
+    motion = clip.motion.copy()
+    motion[:, clip.channel_columns()[clip.joint_names.index("LeftArm")][0]] += 170.0 * up
+    return to_human_motion(dataclasses.replace(clip, motion=motion), name="arm up")
+
+
+def test_an_arm_that_comes_down_leaves_the_shoulder_roll_limit():
+    """Without the shoulder twist cost, the previous-frame cost and the shoulder pitch cap the
+    shoulder slides onto the Euler-equivalent branch over the head (pitch + pi, roll pi - roll,
+    yaw + pi) and is still pinned at its roll limit when the arm hangs again (measured on this
+    clip); with the defaults it ends back near its default pose."""
+    robot = robot_geometry()
+    bmap = load_body_map("lafan1")
+    human = _arm_over_the_head_and_down()
+    targets = build_targets(human, bmap, robot)
+    names = list(robot.cfg.joint_names)
+    roll = robot.joint_qpos[names.index("left_shoulder_roll_joint")]
+    pitch = robot.joint_qpos[names.index("left_shoulder_pitch_joint")]
+    bodies = tuple(b.robot for b in bmap.bodies)
+    loose = dataclasses.replace(
+        IKParams(), posture_joints=(), previous_weight=0.0, shoulder_pitch_max=np.inf
+    )
+    end = {}
+    for key, params in (("loose", loose), ("default", IKParams())):
+        q = MinkIK(robot, bodies, params).solve(targets, human.fps).qpos
+        end[key] = q[-1, [pitch, roll]]
+    assert q[:, pitch].max() <= IKParams().shoulder_pitch_max + 1e-6
+    top = robot.joint_range[names.index("left_shoulder_roll_joint"), 1]
+    assert end["loose"][1] > top - 0.05, end  # stuck at the roll limit
+    assert np.all(np.abs(end["default"]) < 0.5), end  # the arm hangs: shoulder near zero

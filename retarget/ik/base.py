@@ -25,6 +25,15 @@ class IKParams:
     tol: float = 1e-3  # stop a frame's iterations when the step's largest entry is below (rad or m)
     first_tol: float = 1e-6
     posture_weight: float = 0.05  # PostureTask cost per joint, toward the default pose
+    # (joint, cost): PostureTask costs other than posture_weight. The shoulder yaw turns the upper
+    # arm about itself. Near the shoulder's gimbal (roll near +-pi/2) pitch and yaw turn the arm
+    # about one axis, and at the light default cost the IK trades one for the other and drifts onto
+    # the Euler-equivalent branch of the same upper arm (pitch + pi, roll pi - roll, yaw + pi),
+    # whose roll is pinned at its limit once the arm comes down. A twist cost keeps the small yaw.
+    posture_joints: tuple[tuple[str, float], ...] = (
+        ("left_shoulder_yaw_joint", 1.0),
+        ("right_shoulder_yaw_joint", 1.0),
+    )
     # PostureTask cost per joint toward the previous frame's solution (rad^-1): keeps a joint that
     # the bodies' targets leave free (a shoulder near its pitch-roll singularity) where it was
     previous_weight: float = 0.3

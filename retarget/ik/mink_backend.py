@@ -2,7 +2,8 @@
 
 Tasks: the poses of all mapped bodies (one BodyPosesTask, `mink_tasks.py`: what one
 FrameTask per body would do, about four times cheaper; position/orientation costs from the
-targets, per frame), a PostureTask toward the default pose, and, from the second frame on, a
+targets, per frame), a PostureTask toward the default pose (costs per joint where
+`IKParams.posture_joints` says), and, from the second frame on, a
 PostureTask toward the previous frame's solution, re-targeted every frame:
 
     cost  w^2 |q_j - q_j(t-1)|^2   (joints only; w = `IKParams.previous_weight`, rad^-1)
@@ -66,7 +67,10 @@ class MinkIK:
             model.jnt_range[j, 1] = min(model.jnt_range[j, 1], upper)
         self.configuration = mink.Configuration(model, robot.default_qpos)
         self.bodies = BodyPosesTask(model, body_names)
-        self.posture = mink.PostureTask(model, cost=params.posture_weight)
+        posture_cost = np.full(model.nv, params.posture_weight)
+        for name, cost in params.posture_joints:
+            posture_cost[model.jnt_dofadr[model.joint(name).id]] = cost
+        self.posture = mink.PostureTask(model, cost=posture_cost)
         self.posture.set_target(robot.default_qpos)
         self.previous = mink.PostureTask(model, cost=params.previous_weight)
         self.tasks = [self.bodies, self.posture]

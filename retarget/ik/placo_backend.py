@@ -2,7 +2,8 @@
 
 Same tasks as `mink_backend.py` as far as placo allows: a soft frame task per mapped body
 (position and orientation weights from the targets, per frame), a soft joints task toward the
-default pose and one toward the previous frame's solution (`IKParams.previous_weight`, off on the
+default pose (costs per joint where `IKParams.posture_joints` says) and one toward the previous
+frame's solution (`IKParams.previous_weight`, off on the
 first frame), joint limits (the URDF's, narrowed by `IKParams.upper_ranges`) and joint velocity
 limits (the robot's times `speed_fraction`, as in mink). Not available the same way:
 self-collision avoidance (placo's needs the URDF collision meshes through hpp-fcl and a pair
@@ -66,6 +67,13 @@ class PlacoIK:
         self.posture = self.solver.add_joints_task()
         self.posture.set_joints(dict(zip(cfg.joint_names, cfg.default_joint_pos.tolist())))
         self.posture.configure("posture", "soft", params.posture_weight)
+        default = dict(zip(cfg.joint_names, cfg.default_joint_pos.tolist()))
+        self.posture_joints = []  # a placo joints task has one weight: one task per such joint
+        for name, cost in params.posture_joints:
+            task = self.solver.add_joints_task()
+            task.set_joints({name: default[name]})
+            task.configure(f"posture {name}", "soft", cost)
+            self.posture_joints.append(task)
         self.previous = self.solver.add_joints_task()
         self.previous.configure("previous", "soft", 0.0)
 

@@ -13,8 +13,8 @@ the human joint's frame the way the offset assumes gets the offset turned, per c
 smallest rotation that brings its robot bone (default pose, body frame) onto the human bone (mean
 over the clip, in the orientation joint's frame). The G1 torso is one rigid block from the waist
 to the shoulders, while LAFAN1's Spine2 is the upper thoracic segment, which leans forward of the
-trunk in a standing spine (about 7-11 degrees on real clips): following it, the robot leaned
-forward, its waist pitch pinned at the limit, its shoulders 3-4 cm ahead of the human's.
+trunk in a standing spine (5-11 degrees on four real clips): following it, the robot leaned
+forward (waist pitch at its limit half the time) with its shoulders 3 cm ahead of the human's.
 """
 
 from __future__ import annotations

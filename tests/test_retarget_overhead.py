@@ -51,11 +51,16 @@ def test_arms_overhead_stay_below_the_speed_limits(retargeter, tmp_path, name):
 
 
 def test_without_the_fix_the_shoulders_hit_their_limits_and_get_trapped(tmp_path):
-    """The jumping jacks with the upper arms turning inwards, with the previous-frame cost off,
-    the full speed budget and the URDF's shoulder pitch range: the shoulders change branch at
-    the velocity limit and end up in the backward pitch branch, far from the keypoints."""
+    """The jumping jacks with the upper arms turning inwards, with the previous-frame and twist
+    costs off, the full speed budget and the URDF's shoulder pitch range: the shoulders change
+    branch at the velocity limit and end up in the backward pitch branch, far from the keypoints."""
     config = RetargetConfig()
-    old = {"previous_weight": 0.0, "speed_fraction": 1.0, "shoulder_pitch_max": np.pi}
+    old = {
+        "previous_weight": 0.0,
+        "speed_fraction": 1.0,
+        "shoulder_pitch_max": np.pi,
+        "posture_joints": (),
+    }
     traj = _retarget(
         Retargeter(replace(config, ik=replace(config.ik, **old))),
         tmp_path,

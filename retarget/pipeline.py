@@ -94,6 +94,8 @@ class Retargeter:
         self.config = config
         self.robot = robot_geometry()
         self.scanner = CollisionScanner(self.robot, _floor_model(self.robot))
+        # every body pair that may collide, on the same geometry (the cleanup's self check)
+        self.self_scanner = CollisionScanner(self.robot, urdf_collision_model(self.robot.cfg))
         self.replant = LegReplanter(self.robot, config.cleanup.replant)
         self._maps: dict[str, BodyMap] = {}
         self._solvers: dict[str, IKSolver] = {}
@@ -142,6 +144,7 @@ class Retargeter:
             human.fps,
             self.config.cleanup,
             blend,
+            self.self_scanner,
         )
         t3 = time.perf_counter()
         quality = quality_report(qpos, targets, self.robot, human.fps, lift, fk=self.replant.fk)

@@ -7,7 +7,7 @@ foot still hangs above its spot (a heel strike with the knee straight: the scale
 further than the G1's) by more than a tolerance, the root is lowered by the excess, less wherever
 that would put a body below the floor, and the legs re-solved, in up to `reach_passes` passes (a
 stretched leg that is also short horizontally gains less height than the drop, so what remains is
-lowered again); then
+lowered again); where the re-solved legs now cut into another body, they keep the IK's pose; then
 ranges and speeds are enforced, and last the whole robot is lifted wherever a body would be below
 the floor. Lowering and lifting use the same smooth envelope, never below the needed height: a
 running maximum over 2r+1 frames averaged over the same 2r+1 frames.
@@ -39,6 +39,10 @@ class CleanupParams:
         0.0005  # m a planted foot may stay above its spot before the root is lowered
     )
     reach_passes: int = 3  # lower-and-re-solve passes (0: never lower the root)
+    # m: where the re-solved legs overlap another body by more than this and more than the IK's
+    # pose did (the IK holds a leg off a hanging arm; the re-solve only knows the foot target),
+    # the legs keep the IK's pose there, faded in and out over the floor_window envelope
+    self_tolerance: float = 0.002
     replant: ReplantParams = field(default_factory=ReplantParams)  # the planted legs' re-solve
 
 
@@ -143,6 +147,33 @@ def lower_to_reach(
     return out
 
 
+def keep_self_clearance(
+    qpos: np.ndarray,
+    reference: np.ndarray,
+    legs: np.ndarray,
+    self_scanner: CollisionScanner,
+    fps: float,
+    params: CleanupParams,
+) -> np.ndarray:
+    """qpos (T, nq) with the `legs` qpos entries blended back to `reference` (T, nq), the pose
+    before the re-solve, wherever the re-solve sank a body pair deeper than both
+    `params.self_tolerance` and the reference did (the root's height changes no self distance).
+    Only frames whose legs moved are scanned."""
+    moved = np.flatnonzero(np.abs(qpos[:, legs] - reference[:, legs]).max(axis=1) > 1e-4)
+    if moved.size == 0:
+        return qpos
+    before = self_scanner(reference[moved]).self_depth
+    after = self_scanner(qpos[moved]).self_depth
+    sunk = np.zeros(len(qpos))
+    sunk[moved[after > np.maximum(before, params.self_tolerance)]] = 1.0
+    if not sunk.any():
+        return qpos
+    keep = np.minimum(envelope(sunk, fps, params), 1.0)[:, None]
+    out = qpos.copy()
+    out[:, legs] += keep * (reference[:, legs] - qpos[:, legs])
+    return out
+
+
 def cleanup(
     qpos: np.ndarray,
     targets: IKTargets,
@@ -152,10 +183,16 @@ def cleanup(
     fps: float,
     params: CleanupParams,
     blend_frames: int,
+    self_scanner: CollisionScanner | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Filtered, replanted, limited, floor-free qpos (T, nq) and the floor lift applied (T,) m."""
-    out = replant(smooth_qpos(qpos, fps, params), targets, blend_frames)
+    """Filtered, replanted, limited, floor-free qpos (T, nq) and the floor lift applied (T,) m.
+    `self_scanner` (robot-robot contacts on the URDF geometry): keep the re-solved legs out of
+    the other bodies (`keep_self_clearance`); None skips that check."""
+    smoothed = smooth_qpos(qpos, fps, params)
+    out = replant(smoothed, targets, blend_frames)
     out = lower_to_reach(out, targets, replant, scanner, fps, params, blend_frames)
+    if self_scanner is not None:
+        out = keep_self_clearance(out, smoothed, replant.leg_qpos, self_scanner, fps, params)
     adr = robot.joint_qpos
     out[:, adr] = enforce_joint_limits(
         out[:, adr], robot.joint_range[:, 0], robot.joint_range[:, 1], robot.cfg.velocity_limit, fps

@@ -54,6 +54,8 @@ class LegReplanter:
             )
         self._w = np.array([1.0, 1.0, 1.0, *[params.orientation_weight] * 3])
         self._bodies = np.array([leg.body for leg in self.legs.values()])  # FK of the legs only
+        # qpos indices of the joints this pass changes (both legs)
+        self.leg_qpos = robot.joint_qpos[np.concatenate([leg.cols for leg in self.legs.values()])]
 
     def _goals(self, targets: IKTargets, sel: np.ndarray, active: dict[str, np.ndarray]) -> dict:
         """Per foot, at frames ``sel``: the held sole point in the foot frame (the body origin

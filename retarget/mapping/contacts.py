@@ -89,6 +89,17 @@ def detect(
     return out
 
 
-def contact_state(heel: np.ndarray, toe: np.ndarray) -> np.ndarray:
-    """(T,) int NONE/FLAT/TOE/HEEL from the heel and toe contacts (T,) bool."""
-    return np.where(heel & toe, FLAT, np.where(toe, TOE, np.where(heel, HEEL, NONE)))
+def contact_state(
+    heel: np.ndarray, toe: np.ndarray, toe_below_heel: np.ndarray | None = None
+) -> np.ndarray:
+    """(T,) int NONE/FLAT/TOE/HEEL from the heel and toe contacts (T,) bool.
+
+    toe_below_heel (T,) bool: the foot is pitched toes down. A heel-only contact there is a heel
+    joint still held by the hysteresis at a toe-off, or a foot landing toes first (a step up):
+    the foot rests on its toes, so it is a TOE contact. Held on its heel instead, the toes would
+    sink into the ground and the planted foot be lifted off its spot."""
+    heel_only = heel & ~toe
+    if toe_below_heel is not None:
+        toe = toe | (heel_only & toe_below_heel)
+        heel_only &= ~toe_below_heel
+    return np.where(heel & toe, FLAT, np.where(toe, TOE, np.where(heel_only, HEEL, NONE)))

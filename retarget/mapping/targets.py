@@ -135,7 +135,10 @@ def build_targets(
             rise[part] = p[:, 2] - planted[part] - support.ground_human[foot]
             flags[part] = C.detect(rise[part], C.horizontal_speed(p, fps), params) & on_sole
         sole = robot.soles[foot]
-        anchor_state[foot] = C.contact_state(flags["heel"], flags["toe"])
+        heel_to_toe = Q.rotate(
+            quat[:, k], np.broadcast_to(sole.anchors["toe"] - sole.anchors["heel"], (T, 3))
+        )
+        anchor_state[foot] = C.contact_state(flags["heel"], flags["toe"], heel_to_toe[:, 2] < 0.0)
         contact[foot] = anchor_state[foot] != C.NONE
         g = support.ground[foot]
         pos[:, k], quat[:, k] = P.plant_foot(

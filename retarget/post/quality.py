@@ -11,8 +11,8 @@ only the retargeter knows, on the final trajectory at the source rate:
 - held_slide_mean_cm_s / held_slide_p95_cm_s: horizontal speed of the held sole point (front
   spheres while the toe is down, back spheres on the heel only) over consecutive frames holding
   the same point, on the retargeter's own contacts;
-- foot_float_mean_mm / foot_float_max_mm: height of that sole point's sphere bottom above the
-  ground under the foot (the floor, or a support box's top) during contact;
+- foot_float_mean_mm / foot_float_max_mm: height of the lowest of the held spheres' bottoms
+  above the ground under the foot (the floor, or a support box's top) during contact;
 - joint_speed_max_rad_s: largest |frame-to-frame joint step| * fps;
 - contact_pct, floor_lift_max_mm, ground_m, scale_<chain>, twist_flips: how the clip was handled;
 - support_boxes, support_height_max_m (robot world), not_flat_pct, not_flat_segments: the support
@@ -62,16 +62,25 @@ def quality_report(
     for foot in feet:
         state = targets.anchor_state[foot]
         sole = robot.soles[foot]
+        x = sole.centres[:, 0]
+        group = {"toe": x >= x.max() - 1e-6, "heel": x <= x.min() + 1e-6}  # front / back spheres
         anchor = np.zeros((T, 3))
+        low = np.zeros(T)  # m, lowest centre of the held spheres: a foot rolled on its heel
+        # rests on one back sphere, the other (and their mean, the anchor) above the ground
         for s, name in ANCHOR.items():
             sel = state == s
+            fq = foot_quat[foot][sel]
             anchor[sel] = foot_pos[foot][sel] + Q.rotate(
-                foot_quat[foot][sel], np.broadcast_to(sole.anchors[name], (sel.sum(), 3))
+                fq, np.broadcast_to(sole.anchors[name], (sel.sum(), 3))
+            )
+            spheres = sole.centres[group[name]]
+            low[sel] = foot_pos[foot][sel, 2] + np.min(
+                [Q.rotate(fq, np.broadcast_to(c, (sel.sum(), 3)))[:, 2] for c in spheres], axis=0
             )
         held = np.array([ANCHOR.get(int(s), "") for s in state])
         same = (held[1:] == held[:-1]) & (state[1:] != NONE)
         slides.append(np.linalg.norm(np.diff(anchor[:, :2], axis=0), axis=-1)[same] * fps)
-        floats.append((anchor[:, 2] - targets.ground_height(foot))[state != NONE] - sole.radius)
+        floats.append((low - targets.ground_height(foot))[state != NONE] - sole.radius)
     slide = np.concatenate(slides)
     float_ = np.maximum(np.concatenate(floats), 0.0)
     contact = np.logical_or(*targets.contact.values())

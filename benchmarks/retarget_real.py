@@ -39,6 +39,8 @@ COLUMNS = (
     ("keypoint_err_p95_mm", "kp p95", "{:.0f}"),
     ("self_collision_pct", "self %", "{:.1f}"),
     ("floor_penetration_max_mm", "floor mm", "{:.1f}"),
+    ("box_penetration_max_mm", "box mm", "{:.1f}"),
+    ("box_penetration_pct", "box %", "{:.1f}"),
     ("foot_slide_mean_cm_s", "slide cm/s", "{:.2f}"),
     ("swing_drag_pct", "drag %", "{:.1f}"),
     ("jerk_mean", "jerk", "{:.0f}"),

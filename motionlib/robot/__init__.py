@@ -1,6 +1,6 @@
 """The one G1 robot module: configuration, MuJoCo/Pinocchio models, batched FK and geometry."""
 
-from .collision import self_collision_pairs, urdf_collision_model
+from .collision import box_pool, place_boxes, self_collision_pairs, urdf_collision_model
 from .config import RobotConfig, data_path, example_robot_data_share, load_robot_config
 from .geometry import RobotGeometry, Sole, robot_geometry
 from .kinematics import BatchedFK
@@ -23,6 +23,7 @@ __all__ = [
     "RobotGeometry",
     "Sole",
     "body_names",
+    "box_pool",
     "build_mj_model",
     "build_mj_spec",
     "build_pin_model",
@@ -33,6 +34,7 @@ __all__ = [
     "joint_qpos_indices",
     "load_robot_config",
     "mj_qpos_to_pin_q",
+    "place_boxes",
     "robot_geometry",
     "self_collision_pairs",
     "urdf_collision_model",

@@ -19,14 +19,29 @@ from .config import RobotConfig, load_robot_config
 from .model import build_mj_model, build_mj_spec
 
 
-def urdf_collision_model(cfg: RobotConfig | None = None) -> mujoco.MjModel:
-    """The model described in the module docstring (shared: copy it before changing it)."""
-    return _urdf_model(cfg or load_robot_config())
+def urdf_collision_model(cfg: RobotConfig | None = None, boxes: int = 0) -> mujoco.MjModel:
+    """The model described in the module docstring (shared: copy it before changing it).
+
+    boxes: that many world box geoms named `support_box_<i>` after the robot's (a pool for
+    obstacles that are only known per clip, placed by `place_boxes`), parked out of reach."""
+    return _urdf_model(cfg or load_robot_config(), boxes)
 
 
-@functools.lru_cache(maxsize=2)
-def _urdf_model(cfg: RobotConfig) -> mujoco.MjModel:
+BOX_PARK_Z = -100.0  # m, where an unused pool box waits: far from every robot geom
+
+
+@functools.lru_cache(maxsize=4)
+def _urdf_model(cfg: RobotConfig, boxes: int = 0) -> mujoco.MjModel:
     spec = build_mj_spec(dataclasses.replace(cfg, mesh_to="mesh", self_pairs=()))
+    for i in range(boxes):
+        spec.worldbody.add_geom(
+            name=f"support_box_{i}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.01, 0.01, 0.01],
+            pos=[0.0, 0.0, BOX_PARK_Z],
+            contype=1,
+            conaffinity=1,
+        )
     # The exclusions are decided here; MuJoCo's parent filter would also drop a body against a
     # parent that has no geometry of its own.
     spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_FILTERPARENT
@@ -69,6 +84,30 @@ def _excluded_bodies(model: mujoco.MjModel) -> set[tuple[int, int]]:
         if a > 0:
             out |= {(min(x, y), max(x, y)) for x in groups[int(rigid[a])] for y in members}
     return out
+
+
+def box_pool(model: mujoco.MjModel) -> np.ndarray:
+    """Geom ids of the pool boxes of `urdf_collision_model(cfg, boxes)`, in order."""
+    names = [model.geom(g).name for g in range(model.ngeom)]
+    return np.array([g for g, n in enumerate(names) if n.startswith("support_box_")], dtype=int)
+
+
+def place_boxes(model: mujoco.MjModel, pool: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Put axis-aligned boxes lo/hi (n, 3) m (world corners, n <= len(pool)) into the first n
+    pool geoms and park the others. Writes every field MuJoCo's collision reads for a box on the
+    world body: position, half sizes, bounding sphere and local bounding box (mj_kinematics
+    then places it; call it after this)."""
+    n = len(lo)
+    if n > len(pool):
+        raise ValueError(f"{n} boxes for a pool of {len(pool)}")
+    half = np.maximum(0.5 * (np.asarray(hi) - np.asarray(lo)), 1e-4)
+    model.geom_pos[pool[:n]] = 0.5 * (np.asarray(hi) + np.asarray(lo))
+    model.geom_size[pool[:n]] = half
+    model.geom_pos[pool[n:]] = (0.0, 0.0, BOX_PARK_Z)
+    model.geom_size[pool[n:]] = 0.01
+    model.geom_rbound[pool] = np.linalg.norm(model.geom_size[pool], axis=1)
+    model.geom_aabb[pool, :3] = 0.0  # (centre, half sizes) in the geom frame
+    model.geom_aabb[pool, 3:] = model.geom_size[pool]
 
 
 def self_collision_pairs(model: mujoco.MjModel) -> list[tuple[int, int]]:

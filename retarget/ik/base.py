@@ -74,6 +74,9 @@ class IKParams:
     collision_margin: float = 0.005  # m, minimum distance kept between paired geoms
     collision_gain: float = 0.5  # fraction of the gap to a collision one step may close
     floor_detect: float = 0.05  # m, sole height below which a foot sphere is kept off the floor
+    # (and the distance below which a robot geom is kept out of a support box)
+    support_boxes: int = 8  # support boxes (mapping/support.py) one frame can avoid; 0: none
+    support_box_depth: float = 0.2  # m a box reaches below the floor (only its top and sides act)
     # m, distance below which a pair becomes a constraint: more than a hand moves relative to the
     # body in one step, so that no step crosses a geom between two linearisations (the backtracking
     # of a sinking step catches the rest); on LAFAN1, 0.06 keeps the same mesh self-collision

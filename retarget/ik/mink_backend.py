@@ -37,6 +37,7 @@ from ...motionlib.robot import (
 )
 from ..mapping import IKTargets
 from .base import IKFailed, IKParams, IKSolution
+from .mink_boxes import BoxLimit
 from .mink_limits import GapLimit
 from .mink_tasks import BodyPosesTask
 
@@ -50,7 +51,7 @@ class MinkIK:
         self.robot = robot
         self.params = params = params if params is not None else IKParams()
         # The URDF's own collision geometry: what the IK keeps apart is what a mesh check measures.
-        model = copy.deepcopy(urdf_collision_model(robot.cfg))
+        model = copy.deepcopy(urdf_collision_model(robot.cfg, boxes=params.support_boxes))
         self.configuration = mink.Configuration(model, robot.default_qpos)
         self.bodies = BodyPosesTask(model, body_names)
         self.posture = mink.PostureTask(model, cost=params.posture_weight)
@@ -104,6 +105,31 @@ class MinkIK:
                 collision_detection_distance=params.floor_detect,
             )
         )
+
+        # The clip's support boxes against every robot geom, on the frames each box is near.
+        self.box_limit = None
+        if params.support_boxes:
+            self.box_limit = BoxLimit(model, robot_geoms, params.collision_gain, params.floor_detect)
+            self.limits.append(self.box_limit)
+
+    def _place_boxes(self, targets: IKTargets, t: int) -> None:
+        """The support boxes that constrain frame t into the IK model's pool (the nearest to
+        the mapped bodies' targets when there are more than the pool holds)."""
+        sup = targets.support
+        if self.box_limit is None:
+            return
+        active = np.flatnonzero(sup.near[t]) if sup is not None else np.zeros(0, int)
+        if len(active) > len(self.box_limit.pool):
+            centre = targets.pos[t, :, :2].mean(axis=0)
+            gap = [
+                np.linalg.norm(np.clip(centre, sup.boxes[b].lo, sup.boxes[b].hi) - centre)
+                for b in active
+            ]
+            active = active[np.argsort(gap, kind="stable")[: len(self.box_limit.pool)]]
+        boxes = [sup.boxes[b] for b in active]
+        lo = np.array([[*b.lo, -self.params.support_box_depth] for b in boxes]).reshape(-1, 3)
+        hi = np.array([[*b.hi, b.top] for b in boxes]).reshape(-1, 3)
+        self.box_limit.place(lo, hi, key=tuple(active.tolist()))
 
     def _set_targets(self, targets: IKTargets, t: int) -> None:
         self.bodies.set_targets(targets.pos[t], targets.quat[t])
@@ -167,6 +193,9 @@ class MinkIK:
         out = np.empty((T, self.robot.model.nq))
         t = 0
         try:
+            if self.box_limit is not None:
+                self.box_limit.forget()  # a new clip: its boxes are placed afresh
+            self._place_boxes(targets, 0)
             self.configuration.update(self.robot.start_qpos(targets))
             self._set_targets(targets, 0)
             # Small speed-limited steps, so that no step jumps a hand through the torso between two
@@ -180,6 +209,7 @@ class MinkIK:
                 guess = out[t - 1].copy()
                 if t >= 2:
                     guess[:7] = _extrapolate_root(out[t - 1, :7], out[t - 2, :7])
+                self._place_boxes(targets, t)
                 self.configuration.update(guess)
                 self._set_targets(targets, t)
                 iterations += self._iterate(dt, p.max_iters, p.tol, self.limits)

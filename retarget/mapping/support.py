@@ -10,14 +10,20 @@ than `still_speed` horizontally and `still_vertical_speed` vertically, and the l
 is more than `min_height` above its own planted height on the floor (`contacts.planted_height`).
 Every run of such frames lasting `min_still_time` or more is a support contact: its height is
 the median of that lowest point, its footprint the horizontal extent of the foot's points,
-padded by `footprint_margin`. Contacts of either foot at a similar height (`merge_height`) whose
+padded by `footprint_margin`, and cut back where it overlaps a lower box's (`_trim_overlaps`).
+Contacts of either foot at a similar height (`merge_height`) whose
 footprints lie within `merge_gap` of each other are one box: an axis-aligned box standing on
 the floor, top at the weighted mean height. Only the part of a box the feet touched is known,
 which is all that planting needs.
 
 Per frame and foot, the ground under the foot is the highest box top whose footprint holds the
 foot (heel or toe point) and that the foot is not below (by more than `on_box_tolerance`); 0
-(the floor) elsewhere. Heights exist in two units: the human's (above the floor planted height,
+(the floor) elsewhere. A box is an obstacle for the robot's whole body (the IK keeps every
+collision geom out of it) only on the frames within `near_time` of a foot standing on it
+(`Support.near`), and not where the scaled human skeleton itself is inside it (`human_clear`):
+its footprint is only where the feet were, and a box that was never there (a raised foot read as a
+step, a footprint reaching past the box's edge) must not push the robot around. Heights
+exist in two units: the human's (above the floor planted height,
 for contact detection) and the scaled robot world's (for the planted targets).
 """
 
@@ -45,6 +51,7 @@ class SupportParams:
     footprint_margin: float = 0.05  # m (robot) padded around the foot points that touched a box
     on_box_tolerance: float = 0.05  # m: a foot over a box this far below its top is still on it
     flat_margin: float = 0.5  # s: frames this close to standing on a box are not flat ground
+    near_time: float = 1.0  # s: a box is an obstacle to the robot this close to a foot on it
 
 
 @dataclass
@@ -74,18 +81,21 @@ class Support:
     """What the rest of the retarget uses: boxes; per foot the ground height (T,) m in the robot
     world (`ground`, 0 on the floor) and the same in the human's metres above the floor planted
     height (`ground_human`); on_support (T,) bool: a foot stands on a box (within min_height of
-    its top); flat_ground (T,) bool: no foot on a box within flat_margin."""
+    its top); flat_ground (T,) bool: no foot on a box within flat_margin; near (T, B) bool: box b
+    is an obstacle on frame t (within near_time of a foot standing on it)."""
 
     boxes: list[SupportBox]
     ground: dict[str, np.ndarray]
     ground_human: dict[str, np.ndarray]
     on_support: np.ndarray
     flat_ground: np.ndarray
+    near: np.ndarray
 
     @classmethod
     def flat(cls, T: int) -> Support:
         zeros = {foot: np.zeros(T) for foot in FEET}
-        return cls([], zeros, dict(zeros), np.zeros(T, bool), np.ones(T, bool))
+        none = np.zeros((T, 0), bool)
+        return cls([], zeros, dict(zeros), np.zeros(T, bool), np.ones(T, bool), none)
 
     def segments(self) -> list[tuple[int, int]]:
         """(start, stop) frame runs that are not flat ground."""
@@ -175,6 +185,7 @@ def estimate_support(
             boxes.append(SupportBox(lo, hi, top, top_h, [seg]))
             weights.append(n)
 
+    _trim_overlaps(boxes)
     ground = {f: np.zeros(T) for f in FEET}
     ground_h = {f: np.zeros(T) for f in FEET}
     on_support = np.zeros(T, bool)
@@ -193,4 +204,45 @@ def estimate_support(
         if margin > 0 and on_support.any()
         else on_support
     )
-    return Support(boxes, ground, ground_h, on_support, ~raised)
+    return Support(
+        boxes, ground, ground_h, on_support, ~raised, box_near(boxes, T, params.near_time * fps)
+    )
+
+
+def _trim_overlaps(boxes: list[SupportBox]) -> None:
+    """Where a higher box's footprint overlaps a lower one's (the margins of two steps of a
+    stair), cut the higher one back to the lower one's edge, along the axis of least overlap:
+    the lower box's feet stood there, so the higher box's side (its riser) is further on."""
+    for low in sorted(boxes, key=lambda b: b.top):
+        for high in boxes:
+            if high.top <= low.top:
+                continue
+            overlap = np.minimum(low.hi, high.hi) - np.maximum(low.lo, high.lo)
+            if np.any(overlap <= 0.0):
+                continue
+            axis = int(np.argmin(overlap))
+            if high.hi[axis] - low.hi[axis] >= low.lo[axis] - high.lo[axis]:
+                high.lo[axis] = max(high.lo[axis], low.hi[axis])  # high lies on the far side
+            else:
+                high.hi[axis] = min(high.hi[axis], low.lo[axis])
+
+
+def box_near(boxes: list[SupportBox], T: int, frames: float) -> np.ndarray:
+    """(T, B) bool: frames within `frames` of one of box b's foot contacts (its segments)."""
+    near = np.zeros((T, len(boxes)), bool)
+    margin = int(round(frames))
+    for b, box in enumerate(boxes):
+        for a, z in box.segments:
+            near[max(0, a - margin) : min(T, z + margin), b] = True
+    return near
+
+
+def human_clear(boxes: list[SupportBox], points: np.ndarray) -> np.ndarray:
+    """(T, B) bool: no point of the scaled human skeleton points (T, S, 3) m (robot world) is
+    inside box b (footprint x [0, top]) on frame t."""
+    out = np.ones((len(points), len(boxes)), bool)
+    for b, box in enumerate(boxes):
+        xy, z = points[..., :2], points[..., 2]
+        inside = np.all((xy > box.lo) & (xy < box.hi), axis=-1) & (z < box.top)
+        out[:, b] = ~inside.any(axis=1)
+    return out

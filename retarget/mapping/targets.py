@@ -22,7 +22,7 @@ from . import planting as P
 from .bodymap import FEET, BodyMap
 from .calibration import CalibrationParams, calibrated_offsets
 from .scaling import chain_scales, scale_positions
-from .support import Support, SupportParams, estimate_support
+from .support import Support, SupportParams, estimate_support, human_clear
 
 
 @dataclass
@@ -170,6 +170,9 @@ def build_targets(
             pos[:, k] = P.hold_resting(pos[:, k], quat[:, k], rest, fps, params)[0]
 
     toes = np.stack([scaled_track[f"{f}_toe"] for f in FEET], axis=1)  # (T, 2, 3) m, for renders
+    source_keypoints = np.concatenate([keypoints, toes], axis=1)
+    # where the human's own skeleton is inside a box, the box is not there (support.py)
+    support.near &= human_clear(support.boxes, source_keypoints)
     return IKTargets(
         bodies=tuple(b.robot for b in bmap.bodies),
         pos=pos,
@@ -184,6 +187,6 @@ def build_targets(
         scales=scales,
         flipped=flipped,
         support=support,
-        source_keypoints=np.concatenate([keypoints, toes], axis=1),
+        source_keypoints=source_keypoints,
         source_keypoint_names=tuple(b.robot for b in bmap.bodies) + tuple(f"{f}_toe" for f in FEET),
     )

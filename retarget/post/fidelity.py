@@ -30,21 +30,33 @@ linear interpolation. All figures are then computed frame by frame:
 - jerk (rad/s^3): mean |third difference| of the joint angles * fps^3.
 - joint speed: frames (%) where some joint's speed (forward difference) exceeds
   `speed_fraction` x its limit, the longest such run (frames) and the largest speed / limit.
+- support-box penetration (max, mm; frames % deeper than `self_depth`): deepest penetration of
+  any robot collision geom into a support box the clip stores (footprint x [0, top]: boxes the
+  human stood on, which are not in the mocap), on the frames within `box_near_time` of a foot
+  standing on it where the stored scaled source skeleton is not itself inside it.
 - per segment: keypoint error on upright and on low frames, low meaning the human hip midpoint
   is less than `low_fraction` x the rest leg length (hip to ankle) above the floor level.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
-from ...motionlib.robot import RobotConfig, load_robot_config, urdf_collision_model
+from ...motionlib.robot import (
+    RobotConfig,
+    box_pool,
+    load_robot_config,
+    place_boxes,
+    urdf_collision_model,
+)
 from ...motionlib.trajectory import RobotTrajectory, resample
 from ..io import HumanMotion
+from ..mapping.support import SupportBox, box_near, human_clear
 from .collisions import deepest_contacts
 
 
@@ -62,6 +74,7 @@ class FidelityParams:
     planted_percentile: float = 5.0  # of a joint's heights while slow: its planted height
     speed_fraction: float = 0.9  # of the joint velocity limit
     low_fraction: float = 0.75  # hip height / rest leg length below which a frame is "low"
+    box_near_time: float = 1.0  # s: a support box counts this close to a foot standing on it
 
 
 @dataclass(frozen=True)
@@ -164,6 +177,7 @@ class GeometryScanner:
         self.cfg = cfg or load_robot_config()
         self.model = urdf_collision_model(self.cfg)
         self.data = mujoco.MjData(self.model)
+        self._box_model: mujoco.MjModel | None = None  # built on first use (compiles the meshes)
         m = self.model
         self.floor = next(
             g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE
@@ -177,6 +191,43 @@ class GeometryScanner:
             if any(m.geom_type[g] != mujoco.mjtGeom.mjGEOM_SPHERE for g in geoms) or not geoms:
                 raise ValueError(f"foot body {body}: expected sphere collision geoms only")
             self.feet[side] = (np.array(geoms), m.geom_size[geoms, 0].copy())
+
+    def box_depth(self, qpos: np.ndarray, traj: RobotTrajectory, near_time: float) -> np.ndarray:
+        """(T,) m deepest penetration of a robot collision geom into the support boxes of traj
+        (at qpos (T, nq)) on the frames each box counts (module docstring); 0 without boxes."""
+        T = len(qpos)
+        depth = np.zeros(T)
+        if not traj.support_boxes:
+            return depth
+        if self._box_model is None:  # one pool box, moved from box to box
+            self._box_model = copy.deepcopy(urdf_collision_model(self.cfg, boxes=1))
+            self._box_data = mujoco.MjData(self._box_model)
+        m, d = self._box_model, self._box_data
+        pool = box_pool(m)
+        geoms = np.array(
+            [g for g in range(m.ngeom) if m.geom_conaffinity[g] and m.geom_bodyid[g] > 0]
+        )
+        boxes = [
+            SupportBox(np.array(b["lo"]), np.array(b["hi"]), b["top"], b["top"], b["segments"])
+            for b in traj.support_boxes
+        ]
+        near = box_near(boxes, T, near_time * traj.fps)
+        if traj.source_keypoints is not None:
+            near &= human_clear(boxes, traj.source_keypoints[:T])
+        fromto = np.empty(6)
+        for b, box in enumerate(boxes):
+            lo, hi = np.array([*box.lo, -1.0]), np.array([*box.hi, box.top])
+            place_boxes(m, pool, lo[None], hi[None])
+            centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+            for t in np.flatnonzero(near[:, b]):
+                d.qpos[:] = qpos[t]
+                mujoco.mj_kinematics(m, d)
+                gap = np.abs(d.geom_xpos[geoms] - centre) - half
+                reach = np.linalg.norm(np.maximum(gap, 0.0), axis=1) - m.geom_rbound[geoms]
+                for g in geoms[reach <= 0.0]:
+                    dist = mujoco.mj_geomDistance(m, d, int(pool[0]), int(g), 0.0, fromto)
+                    depth[t] = max(depth[t], -dist)
+        return depth
 
     def qpos(self, traj: RobotTrajectory) -> np.ndarray:
         q = np.tile(self.model.qpos0, (traj.num_frames, 1))
@@ -389,6 +440,7 @@ def fidelity_report(
         }
 
     over = scan.self_depth > p.self_depth
+    box = scanner.box_depth(scanner.qpos(robot), robot, p.box_near_time)
     report = {
         "eval_frames": float(T),
         "keypoint_err_mean_mm": 1e3 * float(err.mean()),
@@ -400,6 +452,8 @@ def fidelity_report(
         "self_collision_pct": 100 * float(over.mean()),
         "self_collision_max_mm": 1e3 * float(scan.self_depth.max()),
         "floor_penetration_max_mm": 1e3 * float(scan.floor_depth.max()),
+        "box_penetration_max_mm": 1e3 * float(box.max()),
+        "box_penetration_pct": 100 * float(np.mean(box > p.self_depth)),
         "foot_slide_mean_cm_s": 100 * float(slide.mean()) if slide.size else 0.0,
         "swing_drag_pct": 100 * float(drag.mean()) if drag.size else 0.0,
         "jerk_mean": jerk_mean(robot.joint_pos, p.fps),

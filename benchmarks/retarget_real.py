@@ -3,9 +3,9 @@
 Retargets each BVH file of `--data` into a motion library exactly as `stubborn retarget` does
 (workers, resampling to 50 Hz, HDF5 writes), then scores every clip with the independent
 definitions of `stubborn.retarget.post.fidelity` (keypoint error, self-collision on the URDF's own
-geometry, floor penetration of any body, planted-foot slide, swing drag, jerk, joint speed) and
-prints one row per clip, the keypoint error on upright and low (kneeling, sitting, lying) frames,
-the pairs that collide most, and the speed in source frames/s.
+geometry, floor penetration of any body, penetration into the support boxes, planted-foot slide,
+swing drag, jerk, joint speed) and prints one row per clip, the keypoint error on upright and low
+(kneeling, sitting, lying) frames, the pairs that collide most, and the speed in source frames/s.
 
 The default folder is `shared/lafan1` next to the repository (or next to a folder above it, as
 for a git worktree); LAFAN1 is CC BY-NC-ND: nothing this script prints may be committed.

@@ -195,14 +195,14 @@ def test_walk_quality_meets_the_targets(walk_human, retargeter):
 
 def test_root_lowered_where_a_straight_leg_cannot_reach_its_heel_strike():
     # seed 1 lands a heel with the knee straight at frame 4: without lowering the root that
-    # heel hangs 8.5 mm above the floor
+    # heel hangs 5 mm (its lower back sphere; 8.5 mm their mean) above the floor
     human = to_human_motion(make_varied_clip(5.0, 30.0, seed=1), name="reach")
     unlowered = (
         Retargeter(RetargetConfig(cleanup=CleanupParams(reach_passes=0))).retarget(human)[0].quality
     )
     lowered = Retargeter().retarget(human)[0].quality
-    assert unlowered["foot_float_max_mm"] > 6.0
-    assert lowered["foot_float_max_mm"] < 5.0  # the target
+    assert unlowered["foot_float_max_mm"] > 4.5
+    assert lowered["foot_float_max_mm"] < unlowered["foot_float_max_mm"] - 1.5
     assert lowered["floor_penetration_max_mm"] < 1.0  # URDF meshes; the lift tolerates 0.5 mm
     assert lowered["foot_slide_mean_cm_s"] <= unlowered["foot_slide_mean_cm_s"]
 

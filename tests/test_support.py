@@ -17,7 +17,12 @@ from stubborn.cli.main import app
 from stubborn.motionlib import quat as Q
 from stubborn.motionlib.library import LibraryWriter, MotionLibrary
 from stubborn.retarget.io.bvh import to_human_motion
-from stubborn.retarget.mapping import SupportParams, build_targets
+from stubborn.motionlib.trajectory import RobotTrajectory
+from stubborn.retarget.ik import IKParams, MinkIK
+from stubborn.retarget.mapping import SupportBox, SupportParams, build_targets
+from stubborn.retarget.mapping import contacts as C
+from stubborn.retarget.mapping.support import _trim_overlaps, human_clear
+from stubborn.retarget.post.fidelity import LAFAN1_KEYPOINTS, GeometryScanner
 from stubborn.retarget.pipeline import Retargeter
 from stubborn.trainer.sampling import AdaptiveSampler, AdaptiveSamplingCfg, valid_starts
 from tests.fixtures.box_step import make_box_step
@@ -236,3 +241,78 @@ def test_render_draws_stick_figure_and_boxes(library, tmp_path):
     r = runner.invoke(app, ["inspect-motion", str(library), "--json"])
     clip = next(c for c in json.loads(r.output)["clips"] if c["name"] == "box_step")
     assert len(clip["support_boxes"]) == 1 and 0 < clip["flat_ground_pct"] < 100
+
+
+def test_a_heel_contact_with_the_toes_down_rests_on_the_toes():
+    """At a toe-off (the heel joint still held by the hysteresis) or a foot landing toes first,
+    the heel-only contact of a foot pitched toes down holds the toes too: held on its heel, the
+    toes would sink into the ground and the planted foot float above its spot."""
+    heel = np.array([1, 1, 1, 1, 0], bool)
+    toe = np.array([1, 0, 0, 0, 0], bool)
+    down = np.array([0, 0, 1, 1, 1], bool)
+    assert C.contact_state(heel, toe).tolist() == [C.FLAT, C.HEEL, C.HEEL, C.HEEL, C.NONE]
+    assert C.contact_state(heel, toe, down).tolist() == [C.FLAT, C.HEEL, C.FLAT, C.FLAT, C.NONE]
+
+
+def test_stair_boxes_do_not_overlap_and_a_foot_at_the_edge_keeps_its_ground():
+    """Two steps whose padded footprints overlap: the higher is cut back to the lower's edge, so a
+    foot standing at the lower step's front edge stays on the lower step's ground."""
+    low = SupportBox(np.array([0.0, 0.0]), np.array([0.4, 0.3]), 0.2, 0.25, [(0, 10)])
+    high = SupportBox(np.array([0.0, 0.25]), np.array([0.4, 0.6]), 0.4, 0.5, [(20, 30)])
+    _trim_overlaps([low, high])
+    assert high.lo[1] == pytest.approx(0.3) and low.hi[1] == pytest.approx(0.3)
+    assert high.hi.tolist() == pytest.approx([0.4, 0.6]) and high.lo[0] == 0.0
+
+
+def test_box_step_feet_do_not_float_and_stay_out_of_the_box(retargeter, step):
+    human, targets, traj = step
+    assert traj.quality["foot_float_max_mm"] < 5.0
+    # out of the box but where the human skeleton itself touches it (the box does not act there)
+    assert traj.quality["box_penetration_pct"] < 1.0
+
+
+def test_a_box_only_constrains_frames_near_its_contacts_and_clear_of_the_human(step):
+    human, targets, _ = step
+    sup = targets.support
+    assert sup.near.shape == (human.num_frames, 1)
+    t = np.arange(human.num_frames) / human.fps
+    near_time = SupportParams().near_time
+    assert not sup.near[t < ON - near_time - 0.1].any()
+    assert sup.near[(t > ON + RAMP) & (t < OFF)].all()  # the human stands on it: not inside
+    box = sup.boxes[0]
+    inside = np.zeros((1, 1, 3))
+    inside[0, 0, :2], inside[0, 0, 2] = 0.5 * (box.lo + box.hi), 0.5 * box.top
+    assert not human_clear(sup.boxes, inside)[0, 0]
+
+
+def test_the_ik_keeps_a_shin_out_of_a_box(retargeter):
+    """A box around the left shin of a walk: without the box pool the IK goes through it, with it
+    the shin stays out (penetration on the URDF's collision geometry)."""
+    human = to_human_motion(make_lafan1_walk(1.0), "walk")
+    targets = build_targets(human, retargeter.body_map(human), retargeter.robot)
+    robot = retargeter.robot
+    free = MinkIK(robot, targets.bodies, IKParams(support_boxes=0)).solve(targets, human.fps).qpos
+    pos, _ = retargeter.replant.fk(free[:, :3], free[:, 3:7], free[:, robot.joint_qpos])
+    knee = pos[:, robot.model.body("left_knee_link").id - 1]  # (T, 3) m
+    # a thin post in front of the knee's mean path, up to mid-shin, for the whole clip
+    centre = knee[:, :2].mean(axis=0)
+    box = SupportBox(centre - 0.03, centre + 0.03, float(knee[:, 2].min()) - 0.1, 0.3, [])
+    targets.support = replace(
+        targets.support, boxes=[box], near=np.ones((targets.num_frames, 1), bool)
+    )
+    boxed = MinkIK(robot, targets.bodies, IKParams()).solve(targets, human.fps).qpos
+    scanner = GeometryScanner(LAFAN1_KEYPOINTS)
+    depth = {}
+    for name, q in (("free", free), ("boxed", boxed)):
+        traj = RobotTrajectory(
+            name=name,
+            fps=human.fps,
+            root_pos=q[:, :3],
+            root_quat=q[:, 3:7],
+            joint_pos=q[:, robot.joint_qpos],
+            support_boxes=[{**box.to_dict(), "segments": [[0, len(q)]]}],
+        )
+        depth[name] = scanner.box_depth(q, traj, 1.0, 0.03).max()
+    assert depth["free"] > 0.02, depth
+    # what is left is the first-order bound's linearisation error on the fastest frames
+    assert depth["boxed"] < 0.3 * depth["free"], depth

@@ -96,8 +96,9 @@ def contact_state(
 
     toe_below_heel (T,) bool: the foot is pitched toes down. A heel-only contact there is a heel
     joint still held by the hysteresis at a toe-off, or a foot landing toes first (a step up):
-    the foot rests on its toes, so it is a TOE contact. Held on its heel instead, the toes would
-    sink into the ground and the planted foot be lifted off its spot."""
+    the foot rests on its toes, so they count as down too (FLAT: held at the front spheres, the
+    tilt following the ankle height). Held on its heel instead, the toes would sink into the
+    ground and the planted foot be lifted off its spot."""
     heel_only = heel & ~toe
     if toe_below_heel is not None:
         toe = toe | (heel_only & toe_below_heel)

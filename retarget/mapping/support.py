@@ -20,7 +20,8 @@ Per frame and foot, the ground under the foot is the highest box top whose footp
 foot (heel or toe point) and that the foot is not below (by more than `on_box_tolerance`); 0
 (the floor) elsewhere. A box is an obstacle for the robot's whole body (the IK keeps every
 collision geom out of it) only on the frames within `near_time` of a foot standing on it
-(`Support.near`), and not where the scaled human skeleton itself is inside it (`human_clear`):
+(`Support.near`), and not where the scaled human skeleton itself is inside it (deeper than
+`human_inside`, `human_clear`):
 its footprint is only where the feet were, and a box that was never there (a raised foot read as a
 step, a footprint reaching past the box's edge) must not push the robot around. Heights
 exist in two units: the human's (above the floor planted height,
@@ -52,6 +53,8 @@ class SupportParams:
     on_box_tolerance: float = 0.05  # m: a foot over a box this far below its top is still on it
     flat_margin: float = 0.5  # s: frames this close to standing on a box are not flat ground
     near_time: float = 1.0  # s: a box is an obstacle to the robot this close to a foot on it
+    human_inside: float = 0.03  # m (robot): ... unless a human joint is this deep inside it (a
+    # joint centre lies this far inside the skin: a foot on the box top dips below the median)
 
 
 @dataclass
@@ -237,12 +240,13 @@ def box_near(boxes: list[SupportBox], T: int, frames: float) -> np.ndarray:
     return near
 
 
-def human_clear(boxes: list[SupportBox], points: np.ndarray) -> np.ndarray:
+def human_clear(boxes: list[SupportBox], points: np.ndarray, depth: float = 0.0) -> np.ndarray:
     """(T, B) bool: no point of the scaled human skeleton points (T, S, 3) m (robot world) is
-    inside box b (footprint x [0, top]) on frame t."""
+    more than `depth` m inside box b (footprint x [0, top]) on frame t."""
     out = np.ones((len(points), len(boxes)), bool)
     for b, box in enumerate(boxes):
         xy, z = points[..., :2], points[..., 2]
-        inside = np.all((xy > box.lo) & (xy < box.hi), axis=-1) & (z < box.top)
+        inside = np.all((xy > box.lo + depth) & (xy < box.hi - depth), axis=-1)
+        inside &= z < box.top - depth
         out[:, b] = ~inside.any(axis=1)
     return out

@@ -9,7 +9,8 @@ iterations of a frame so a frame-to-frame step never exceeds them), and collisio
 collision geometry (meshes, spheres, cylinders: `urdf_collision_model`, what an independent mesh
 check measures): the body pairs of `IKParams.collision_bodies` (all pairs that may collide when
 empty), and the floor against every robot geom, so no knee, hand or pelvis is solved into the
-ground.
+ground; the clip's support boxes (boxes the human stands on, `mapping/support.py`) likewise, each
+on the frames it is near (`BoxLimit`, `mink_boxes.py`), so no shin or foot is solved into a box.
 
 The first frame starts from the default pose placed on the pelvis target and is iterated to
 convergence in small speed-limited steps; every later frame starts from the previous solution,
@@ -115,9 +116,9 @@ class MinkIK:
     def _place_boxes(self, targets: IKTargets, t: int) -> None:
         """The support boxes that constrain frame t into the IK model's pool (the nearest to
         the mapped bodies' targets when there are more than the pool holds)."""
-        sup = targets.support
         if self.box_limit is None:
             return
+        sup = targets.support
         active = np.flatnonzero(sup.near[t]) if sup is not None else np.zeros(0, int)
         if len(active) > len(self.box_limit.pool):
             centre = targets.pos[t, :, :2].mean(axis=0)

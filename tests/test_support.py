@@ -243,15 +243,15 @@ def test_render_draws_stick_figure_and_boxes(library, tmp_path):
     assert len(clip["support_boxes"]) == 1 and 0 < clip["flat_ground_pct"] < 100
 
 
-def test_a_heel_contact_with_the_toes_down_rests_on_the_toes():
+def test_a_heel_contact_with_the_toes_down_is_no_contact():
     """At a toe-off (the heel joint still held by the hysteresis) or a foot landing toes first,
-    the heel-only contact of a foot pitched toes down holds the toes too: held on its heel, the
-    toes would sink into the ground and the planted foot float above its spot."""
+    a heel-only contact of a foot pitched toes down is no contact: held on its heel, the toes
+    would sink into the ground and the planted foot float above its spot."""
     heel = np.array([1, 1, 1, 1, 0], bool)
     toe = np.array([1, 0, 0, 0, 0], bool)
     down = np.array([0, 0, 1, 1, 1], bool)
     assert C.contact_state(heel, toe).tolist() == [C.FLAT, C.HEEL, C.HEEL, C.HEEL, C.NONE]
-    assert C.contact_state(heel, toe, down).tolist() == [C.FLAT, C.HEEL, C.FLAT, C.FLAT, C.NONE]
+    assert C.contact_state(heel, toe, down).tolist() == [C.FLAT, C.HEEL, C.NONE, C.NONE, C.NONE]
 
 
 def test_stair_boxes_do_not_overlap_and_a_foot_at_the_edge_keeps_its_ground():
@@ -282,7 +282,7 @@ def test_a_box_only_constrains_frames_near_its_contacts_and_clear_of_the_human(s
     box = sup.boxes[0]
     inside = np.zeros((1, 1, 3))
     inside[0, 0, :2], inside[0, 0, 2] = 0.5 * (box.lo + box.hi), 0.5 * box.top
-    assert not human_clear(sup.boxes, inside)[0, 0]
+    assert not human_clear(sup.boxes, inside, sup.margin)[0, 0]
 
 
 def test_the_ik_keeps_a_shin_out_of_a_box(retargeter):
@@ -312,7 +312,7 @@ def test_the_ik_keeps_a_shin_out_of_a_box(retargeter):
             joint_pos=q[:, robot.joint_qpos],
             support_boxes=[{**box.to_dict(), "segments": [[0, len(q)]]}],
         )
-        depth[name] = scanner.box_depth(q, traj, 1.0, 0.03).max()
+        depth[name] = scanner.box_depth(q, traj, 1.0, 0.0, 0.03).max()
     assert depth["free"] > 0.02, depth
     # what is left is the first-order bound's linearisation error on the fastest frames
     assert depth["boxed"] < 0.3 * depth["free"], depth

@@ -77,6 +77,7 @@ class IKParams:
     # (and the distance below which a robot geom is kept out of a support box)
     support_boxes: int = 8  # support boxes (mapping/support.py) one frame can avoid; 0: none
     support_box_depth: float = 0.2  # m a box reaches below the floor (only its top and sides act)
+    support_box_release: float = 0.01  # m: a geom deeper inside a box is left free (mink_boxes)
     # m, distance below which a pair becomes a constraint: more than a hand moves relative to the
     # body in one step, so that no step crosses a geom between two linearisations (the backtracking
     # of a sinking step catches the rest); on LAFAN1, 0.06 keeps the same mesh self-collision

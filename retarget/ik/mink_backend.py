@@ -110,7 +110,13 @@ class MinkIK:
         # The clip's support boxes against every robot geom, on the frames each box is near.
         self.box_limit = None
         if params.support_boxes:
-            self.box_limit = BoxLimit(model, robot_geoms, params.collision_gain, params.floor_detect)
+            self.box_limit = BoxLimit(
+                model,
+                robot_geoms,
+                params.collision_gain,
+                params.floor_detect,
+                params.support_box_release,
+            )
             self.limits.append(self.box_limit)
 
     def _place_boxes(self, targets: IKTargets, t: int) -> None:
@@ -127,9 +133,9 @@ class MinkIK:
                 for b in active
             ]
             active = active[np.argsort(gap, kind="stable")[: len(self.box_limit.pool)]]
-        boxes = [sup.boxes[b] for b in active]
-        lo = np.array([[*b.lo, -self.params.support_box_depth] for b in boxes]).reshape(-1, 3)
-        hi = np.array([[*b.hi, b.top] for b in boxes]).reshape(-1, 3)
+        solid = [sup.boxes[b].solid(sup.margin, self.params.support_box_depth) for b in active]
+        lo = np.array([c[0] for c in solid]).reshape(-1, 3)
+        hi = np.array([c[1] for c in solid]).reshape(-1, 3)
         self.box_limit.place(lo, hi, key=tuple(active.tolist()))
 
     def _set_targets(self, targets: IKTargets, t: int) -> None:

@@ -6,14 +6,18 @@ frame the boxes that constrain it (`Support.near`) are written into the pool (`p
 the rest parked far below the floor. The bound on the step is `GapLimit`'s: for each box and
 robot geom closer than the detection distance, with signed distance d,
 
-    -J_n dq <= gain * d
+    -J_n dq <= gain * d        (d >= -release)
 
-so no step closes more than `gain` of the gap, and a geom inside a box is pushed out. Only pairs
-whose robot geom's bounding sphere is within reach of the (axis-aligned) box are queried.
+so no step closes more than `gain` of the gap, and a geom just inside a box is pushed out. A geom
+deeper than `release` is left free: a box is only an estimate, and a leg that lags the human onto
+it (a jump onto a high box, joint speeds at their limits) would be thrown out of it through the
+nearest face, a jump of the whole robot; it follows its targets out instead. Only pairs whose
+robot geom's bounding sphere is within reach of the (axis-aligned) box are queried.
 """
 
 from __future__ import annotations
 
+import mink
 import mujoco
 import numpy as np
 
@@ -25,9 +29,15 @@ class BoxLimit(GapLimit):
     """`GapLimit` between the model's pool boxes and `robot_geoms`, boxes placed by `place`."""
 
     def __init__(
-        self, model: mujoco.MjModel, robot_geoms: list[int], gain: float, detect: float
+        self,
+        model: mujoco.MjModel,
+        robot_geoms: list[int],
+        gain: float,
+        detect: float,
+        release: float,
     ):
         self.pool = box_pool(model)
+        self.release = release
         super().__init__(
             model,
             [(self.pool.tolist(), robot_geoms)],
@@ -66,3 +76,14 @@ class BoxLimit(GapLimit):
         gap = np.abs(data.geom_xpos[geom] - data.geom_xpos[box]) - m.geom_size[box]
         dist = np.linalg.norm(np.maximum(gap, 0.0), axis=1) - m.geom_rbound[geom]
         return live[dist <= distance]
+
+    def compute_qp_inequalities(
+        self, configuration: mink.Configuration, dt: float
+    ) -> mink.Constraint:
+        c = super().compute_qp_inequalities(configuration, dt)
+        if c.inactive:
+            return c
+        keep = c.h >= -self.gain * self.release  # h = gain * d (minimum distance 0)
+        if keep.all():
+            return c
+        return mink.Constraint(G=c.G[keep], h=c.h[keep]) if keep.any() else mink.Constraint()

@@ -95,12 +95,11 @@ def contact_state(
     """(T,) int NONE/FLAT/TOE/HEEL from the heel and toe contacts (T,) bool.
 
     toe_below_heel (T,) bool: the foot is pitched toes down. A heel-only contact there is a heel
-    joint still held by the hysteresis at a toe-off, or a foot landing toes first (a step up):
-    the foot rests on its toes, so they count as down too (FLAT: held at the front spheres, the
-    tilt following the ankle height). Held on its heel instead, the toes would sink into the
-    ground and the planted foot be lifted off its spot."""
-    heel_only = heel & ~toe
+    joint still held by the hysteresis at a toe-off, or a foot landing toes first (a step up)
+    before its toes count as down: no contact yet (or any more). Held on its heel, the toes
+    would sink into the ground and the planted foot be lifted off its spot; held on its toes
+    instead, the foot would lose the human's roll and twist the leg."""
+    state = np.where(heel & toe, FLAT, np.where(toe, TOE, np.where(heel, HEEL, NONE)))
     if toe_below_heel is not None:
-        toe = toe | (heel_only & toe_below_heel)
-        heel_only &= ~toe_below_heel
-    return np.where(heel & toe, FLAT, np.where(toe, TOE, np.where(heel_only, HEEL, NONE)))
+        state[(state == HEEL) & toe_below_heel] = NONE
+    return state

@@ -69,6 +69,14 @@ class SupportBox:
     top_human: float
     segments: list[tuple[int, int]]
 
+    def solid(self, margin: float, depth: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """World corners lo, hi (3,) m of the box as an obstacle: the footprint less `margin`
+        (what it was padded by: the solid part is where the feet stood), from `depth` below the
+        floor to the top."""
+        mid = 0.5 * (self.lo + self.hi)
+        lo, hi = np.minimum(self.lo + margin, mid), np.maximum(self.hi - margin, mid)
+        return np.array([*lo, -depth]), np.array([*hi, self.top])
+
     def to_dict(self) -> dict:
         return {
             "lo": [float(v) for v in self.lo],
@@ -85,7 +93,8 @@ class Support:
     world (`ground`, 0 on the floor) and the same in the human's metres above the floor planted
     height (`ground_human`); on_support (T,) bool: a foot stands on a box (within min_height of
     its top); flat_ground (T,) bool: no foot on a box within flat_margin; near (T, B) bool: box b
-    is an obstacle on frame t (within near_time of a foot standing on it)."""
+    is an obstacle on frame t (within near_time of a foot standing on it); margin: m the
+    footprints are padded by (`SupportBox.solid`)."""
 
     boxes: list[SupportBox]
     ground: dict[str, np.ndarray]
@@ -93,6 +102,7 @@ class Support:
     on_support: np.ndarray
     flat_ground: np.ndarray
     near: np.ndarray
+    margin: float = 0.0
 
     @classmethod
     def flat(cls, T: int) -> Support:
@@ -207,9 +217,8 @@ def estimate_support(
         if margin > 0 and on_support.any()
         else on_support
     )
-    return Support(
-        boxes, ground, ground_h, on_support, ~raised, box_near(boxes, T, params.near_time * fps)
-    )
+    near = box_near(boxes, T, params.near_time * fps)
+    return Support(boxes, ground, ground_h, on_support, ~raised, near, params.footprint_margin)
 
 
 def _trim_overlaps(boxes: list[SupportBox]) -> None:
@@ -240,13 +249,14 @@ def box_near(boxes: list[SupportBox], T: int, frames: float) -> np.ndarray:
     return near
 
 
-def human_clear(boxes: list[SupportBox], points: np.ndarray, depth: float = 0.0) -> np.ndarray:
+def human_clear(
+    boxes: list[SupportBox], points: np.ndarray, margin: float, depth: float = 0.0
+) -> np.ndarray:
     """(T, B) bool: no point of the scaled human skeleton points (T, S, 3) m (robot world) is
-    more than `depth` m inside box b (footprint x [0, top]) on frame t."""
+    more than `depth` m inside the solid part of box b (`SupportBox.solid(margin)`) on frame t."""
     out = np.ones((len(points), len(boxes)), bool)
     for b, box in enumerate(boxes):
-        xy, z = points[..., :2], points[..., 2]
-        inside = np.all((xy > box.lo + depth) & (xy < box.hi - depth), axis=-1)
-        inside &= z < box.top - depth
+        lo, hi = box.solid(margin)
+        inside = np.all((points > lo + depth) & (points < hi - depth), axis=-1)
         out[:, b] = ~inside.any(axis=1)
     return out

@@ -172,7 +172,9 @@ def build_targets(
     toes = np.stack([scaled_track[f"{f}_toe"] for f in FEET], axis=1)  # (T, 2, 3) m, for renders
     source_keypoints = np.concatenate([keypoints, toes], axis=1)
     # where the human's own skeleton is inside a box, the box is not there (support.py)
-    support.near &= human_clear(support.boxes, source_keypoints, support_params.human_inside)
+    support.near &= human_clear(
+        support.boxes, source_keypoints, support.margin, support_params.human_inside
+    )
     return IKTargets(
         bodies=tuple(b.robot for b in bmap.bodies),
         pos=pos,

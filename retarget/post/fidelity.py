@@ -31,10 +31,10 @@ linear interpolation. All figures are then computed frame by frame:
 - joint speed: frames (%) where some joint's speed (forward difference) exceeds
   `speed_fraction` x its limit, the longest such run (frames) and the largest speed / limit.
 - support-box penetration (max, mm; frames % deeper than `self_depth`): deepest penetration of
-  any robot collision geom into a support box the clip stores (footprint x [0, top]: boxes the
-  human stood on, which are not in the mocap), on the frames within `box_near_time` of a foot
-  standing on it where no joint of the stored scaled source skeleton is more than
-  `box_human_inside` inside it.
+  any robot collision geom into a support box the clip stores (boxes the human stood on, which
+  are not in the mocap: the footprint less `box_margin`, x [0, top]), on the frames within
+  `box_near_time` of a foot standing on it where no joint of the stored scaled source skeleton
+  is more than `box_human_inside` inside it.
 - per segment: keypoint error on upright and on low frames, low meaning the human hip midpoint
   is less than `low_fraction` x the rest leg length (hip to ankle) above the floor level.
 """
@@ -77,6 +77,8 @@ class FidelityParams:
     low_fraction: float = 0.75  # hip height / rest leg length below which a frame is "low"
     box_near_time: float = 1.0  # s: a support box counts this close to a foot standing on it
     box_human_inside: float = 0.03  # m: ... unless a source joint is this deep inside it
+    box_margin: float = 0.05  # m the stored footprints are padded by around the feet that stood
+    # there (the retargeter's default); the solid box is the footprint less this margin
 
 
 @dataclass(frozen=True)
@@ -195,7 +197,12 @@ class GeometryScanner:
             self.feet[side] = (np.array(geoms), m.geom_size[geoms, 0].copy())
 
     def box_depth(
-        self, qpos: np.ndarray, traj: RobotTrajectory, near_time: float, human_inside: float
+        self,
+        qpos: np.ndarray,
+        traj: RobotTrajectory,
+        near_time: float,
+        margin: float,
+        human_inside: float,
     ) -> np.ndarray:
         """(T,) m deepest penetration of a robot collision geom into the support boxes of traj
         (at qpos (T, nq)) on the frames each box counts (module docstring); 0 without boxes."""
@@ -217,10 +224,10 @@ class GeometryScanner:
         ]
         near = box_near(boxes, T, near_time * traj.fps)
         if traj.source_keypoints is not None:
-            near &= human_clear(boxes, traj.source_keypoints[:T], human_inside)
+            near &= human_clear(boxes, traj.source_keypoints[:T], margin, human_inside)
         fromto = np.empty(6)
         for b, box in enumerate(boxes):
-            lo, hi = np.array([*box.lo, -1.0]), np.array([*box.hi, box.top])
+            lo, hi = box.solid(margin, depth=1.0)
             place_boxes(m, pool, lo[None], hi[None])
             centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
             for t in np.flatnonzero(near[:, b]):
@@ -444,7 +451,9 @@ def fidelity_report(
         }
 
     over = scan.self_depth > p.self_depth
-    box = scanner.box_depth(scanner.qpos(robot), robot, p.box_near_time, p.box_human_inside)
+    box = scanner.box_depth(
+        scanner.qpos(robot), robot, p.box_near_time, p.box_margin, p.box_human_inside
+    )
     report = {
         "eval_frames": float(T),
         "keypoint_err_mean_mm": 1e3 * float(err.mean()),

@@ -8,6 +8,8 @@ from dataclasses import replace
 from pathlib import Path
 
 import h5py
+import mink
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -17,12 +19,12 @@ from stubborn.cli.main import app
 from stubborn.motionlib import quat as Q
 from stubborn.motionlib.library import LibraryWriter, MotionLibrary
 from stubborn.retarget.io.bvh import to_human_motion
-from stubborn.motionlib.trajectory import RobotTrajectory
+from stubborn.motionlib.robot import robot_geometry
 from stubborn.retarget.ik import IKParams, MinkIK
 from stubborn.retarget.mapping import SupportBox, SupportParams, build_targets
 from stubborn.retarget.mapping import contacts as C
 from stubborn.retarget.mapping.support import _trim_overlaps, human_clear
-from stubborn.retarget.post.fidelity import LAFAN1_KEYPOINTS, GeometryScanner
+from stubborn.retarget.post.fidelity import LAFAN1_KEYPOINTS, FidelityParams, GeometryScanner
 from stubborn.retarget.pipeline import Retargeter
 from stubborn.trainer.sampling import AdaptiveSampler, AdaptiveSamplingCfg, valid_starts
 from tests.fixtures.box_step import make_box_step
@@ -265,10 +267,19 @@ def test_stair_boxes_do_not_overlap_and_a_foot_at_the_edge_keeps_its_ground():
 
 
 def test_box_step_feet_do_not_float_and_stay_out_of_the_box(retargeter, step):
+    """On the box the robot stays out of it. (The fixture's way down sinks the body straight
+    through the box while it walks on: there a leg deeper than IKParams.support_box_release is
+    left to follow its targets.)"""
     human, targets, traj = step
     assert traj.quality["foot_float_max_mm"] < 5.0
-    # out of the box but where the human skeleton itself touches it (the box does not act there)
-    assert traj.quality["box_penetration_pct"] < 1.0
+    scanner = GeometryScanner(LAFAN1_KEYPOINTS)
+    p = FidelityParams()
+    depth = scanner.box_depth(
+        scanner.qpos(traj), traj, p.box_near_time, p.box_margin, p.box_human_inside
+    )
+    t = np.arange(traj.num_frames) / traj.fps
+    assert depth[t < OFF].max() < 0.005, depth[t < OFF].max()
+    assert depth[(t > ON + RAMP) & (t < OFF)].size > 60
 
 
 def test_a_box_only_constrains_frames_near_its_contacts_and_clear_of_the_human(step):
@@ -285,34 +296,41 @@ def test_a_box_only_constrains_frames_near_its_contacts_and_clear_of_the_human(s
     assert not human_clear(sup.boxes, inside, sup.margin)[0, 0]
 
 
-def test_the_ik_keeps_a_shin_out_of_a_box(retargeter):
-    """A box around the left shin of a walk: without the box pool the IK goes through it, with it
-    the shin stays out (penetration on the URDF's collision geometry)."""
-    human = to_human_motion(make_lafan1_walk(1.0), "walk")
-    targets = build_targets(human, retargeter.body_map(human), retargeter.robot)
-    robot = retargeter.robot
-    free = MinkIK(robot, targets.bodies, IKParams(support_boxes=0)).solve(targets, human.fps).qpos
-    pos, _ = retargeter.replant.fk(free[:, :3], free[:, 3:7], free[:, robot.joint_qpos])
-    knee = pos[:, robot.model.body("left_knee_link").id - 1]  # (T, 3) m
-    # a thin post in front of the knee's mean path, up to mid-shin, for the whole clip
-    centre = knee[:, :2].mean(axis=0)
-    box = SupportBox(centre - 0.03, centre + 0.03, float(knee[:, 2].min()) - 0.1, 0.3, [])
-    targets.support = replace(
-        targets.support, boxes=[box], near=np.ones((targets.num_frames, 1), bool)
-    )
-    boxed = MinkIK(robot, targets.bodies, IKParams()).solve(targets, human.fps).qpos
-    scanner = GeometryScanner(LAFAN1_KEYPOINTS)
-    depth = {}
-    for name, q in (("free", free), ("boxed", boxed)):
-        traj = RobotTrajectory(
-            name=name,
-            fps=human.fps,
-            root_pos=q[:, :3],
-            root_quat=q[:, 3:7],
-            joint_pos=q[:, robot.joint_qpos],
-            support_boxes=[{**box.to_dict(), "segments": [[0, len(q)]]}],
-        )
-        depth[name] = scanner.box_depth(q, traj, 1.0, 0.0, 0.03).max()
-    assert depth["free"] > 0.02, depth
-    # what is left is the first-order bound's linearisation error on the fastest frames
-    assert depth["boxed"] < 0.3 * depth["free"], depth
+def _knee_into_box(limits: bool):
+    """IK steps pulling the left knee forward 1 cm a frame, 20 cm on, into a box that starts
+    11 cm in front of the knee joint: (deepest penetration of a left-leg geom into the box (m),
+    pairs the box's near_pairs missed)."""
+    robot = robot_geometry()
+    ik = MinkIK(robot, ("pelvis",), IKParams())
+    conf, lim = ik.configuration, ik.box_limit
+    model = conf.model
+    conf.update(robot.default_qpos)
+    knee = conf.data.xpos[model.body("left_knee_link").id].copy()
+    lo, hi = knee + [0.11, -0.1, -0.5], knee + [0.33, 0.1, 0.1]
+    lim.place(lo[None], hi[None])
+    task = mink.FrameTask("left_knee_link", "body", position_cost=1.0, orientation_cost=0.0)
+    fixed = mink.FrameTask("pelvis", "body", position_cost=10.0, orientation_cost=10.0)
+    fixed.set_target(conf.get_transform_frame_to_world("pelvis", "body"))
+    leg = [g for g in range(model.ngeom) if "left" in model.body(model.geom_bodyid[g]).name]
+    missed, deepest, fromto = 0, 0.0, np.empty(6)
+    for i in range(40):
+        task.set_target(mink.SE3.from_translation(knee + [min(0.01 * i, 0.2), 0.0, 0.0]))
+        conf.update()
+        near = set(lim.near_pairs(conf.data, lim.collision_detection_distance).tolist())
+        for idx, (g1, g2) in enumerate(lim.geom_id_pairs):
+            d = mujoco.mj_geomDistance(model, conf.data, g1, g2, 0.1, fromto)
+            missed += d < lim.collision_detection_distance and idx not in near
+            if g1 in leg or g2 in leg:
+                deepest = max(deepest, -d)
+        chosen = [ik.joint_limits, ik.velocity_limit] + ([lim] if limits else [])
+        v = mink.solve_ik(conf, [task, fixed, ik.posture], 1 / 30, "daqp", 1e-3, limits=chosen)
+        conf.integrate_inplace(v, 1 / 30)
+    return deepest, missed
+
+
+def test_the_ik_keeps_a_shin_out_of_a_box():
+    free, _ = _knee_into_box(limits=False)
+    boxed, missed = _knee_into_box(limits=True)
+    assert free > 0.05, free  # the knee target pulls the leg deep into the box ...
+    assert boxed < 0.002, boxed  # ... the box limit keeps every leg geom out of it
+    assert missed == 0  # its near pairs hold every pair within the detection distance

@@ -80,6 +80,8 @@ class BoxLimit(GapLimit):
     def compute_qp_inequalities(
         self, configuration: mink.Configuration, dt: float
     ) -> mink.Constraint:
+        if not self.placed:
+            return mink.Constraint()
         c = super().compute_qp_inequalities(configuration, dt)
         if c.inactive:
             return c

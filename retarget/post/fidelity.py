@@ -225,14 +225,16 @@ class GeometryScanner:
         near = box_near(boxes, T, near_time * traj.fps)
         if traj.source_keypoints is not None:
             near &= human_clear(boxes, traj.source_keypoints[:T], margin, human_inside)
+        solid = [box.solid(margin, depth=1.0) for box in boxes]
         fromto = np.empty(6)
-        for b, box in enumerate(boxes):
-            lo, hi = box.solid(margin, depth=1.0)
-            place_boxes(m, pool, lo[None], hi[None])
-            centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-            for t in np.flatnonzero(near[:, b]):
-                d.qpos[:] = qpos[t]
-                mujoco.mj_kinematics(m, d)
+        for t in np.flatnonzero(near.any(axis=1)):
+            d.qpos[:] = qpos[t]
+            mujoco.mj_kinematics(m, d)
+            for b in np.flatnonzero(near[t]):
+                lo, hi = solid[b]
+                place_boxes(m, pool, lo[None], hi[None])
+                centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+                d.geom_xpos[pool[0]] = centre  # what mj_kinematics would put there
                 gap = np.abs(d.geom_xpos[geoms] - centre) - half
                 reach = np.linalg.norm(np.maximum(gap, 0.0), axis=1) - m.geom_rbound[geoms]
                 for g in geoms[reach <= 0.0]:

@@ -19,21 +19,23 @@ from .config import RobotConfig, load_robot_config
 from .model import build_mj_model, build_mj_spec
 
 
-def urdf_collision_model(cfg: RobotConfig | None = None, boxes: int = 0) -> mujoco.MjModel:
+def urdf_collision_model(cfg: RobotConfig | None = None) -> mujoco.MjModel:
     """The model described in the module docstring (shared: copy it before changing it).
 
-    boxes: that many world box geoms named `support_box_<i>` after the robot's (a pool for
-    obstacles that are only known per clip, placed by `place_boxes`), parked out of reach."""
-    return _urdf_model(cfg or load_robot_config(), boxes)
+    It also holds `BOX_POOL` world box geoms named `support_box_<i>` (for obstacles only known
+    per clip, placed in a copy by `place_boxes`), parked far below the floor, where they touch
+    nothing: in the one model, the meshes are compiled once for every user."""
+    return _urdf_model(cfg or load_robot_config())
 
 
+BOX_POOL = 8  # world boxes in the model
 BOX_PARK_Z = -100.0  # m, where an unused pool box waits: far from every robot geom
 
 
-@functools.lru_cache(maxsize=4)
-def _urdf_model(cfg: RobotConfig, boxes: int = 0) -> mujoco.MjModel:
+@functools.lru_cache(maxsize=2)
+def _urdf_model(cfg: RobotConfig) -> mujoco.MjModel:
     spec = build_mj_spec(dataclasses.replace(cfg, mesh_to="mesh", self_pairs=()))
-    for i in range(boxes):
+    for i in range(BOX_POOL):
         spec.worldbody.add_geom(
             name=f"support_box_{i}",
             type=mujoco.mjtGeom.mjGEOM_BOX,
@@ -87,7 +89,7 @@ def _excluded_bodies(model: mujoco.MjModel) -> set[tuple[int, int]]:
 
 
 def box_pool(model: mujoco.MjModel) -> np.ndarray:
-    """Geom ids of the pool boxes of `urdf_collision_model(cfg, boxes)`, in order."""
+    """Geom ids (BOX_POOL,) of the pool boxes of `urdf_collision_model()`, in order."""
     names = [model.geom(g).name for g in range(model.ngeom)]
     return np.array([g for g, n in enumerate(names) if n.startswith("support_box_")], dtype=int)
 

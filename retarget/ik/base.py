@@ -75,7 +75,8 @@ class IKParams:
     collision_gain: float = 0.5  # fraction of the gap to a collision one step may close
     floor_detect: float = 0.05  # m, sole height below which a foot sphere is kept off the floor
     # (and the distance below which a robot geom is kept out of a support box)
-    support_boxes: int = 8  # support boxes (mapping/support.py) one frame can avoid; 0: none
+    support_boxes: int = 8  # support boxes (mapping/support.py) one frame avoids, 0: none (the
+    # model holds motionlib.robot.BOX_POOL = 8 of them)
     support_box_depth: float = 0.2  # m a box reaches below the floor (only its top and sides act)
     support_box_release: float = 0.01  # m: a geom deeper inside a box is left free (mink_boxes)
     # m, distance below which a pair becomes a constraint: more than a hand moves relative to the

@@ -32,6 +32,7 @@ import numpy as np
 
 from ...motionlib.robot import (
     RobotGeometry,
+    box_pool,
     chain_hinges,
     self_collision_pairs,
     urdf_collision_model,
@@ -52,7 +53,7 @@ class MinkIK:
         self.robot = robot
         self.params = params = params if params is not None else IKParams()
         # The URDF's own collision geometry: what the IK keeps apart is what a mesh check measures.
-        model = copy.deepcopy(urdf_collision_model(robot.cfg, boxes=params.support_boxes))
+        model = copy.deepcopy(urdf_collision_model(robot.cfg))
         self.configuration = mink.Configuration(model, robot.default_qpos)
         self.bodies = BodyPosesTask(model, body_names)
         self.posture = mink.PostureTask(model, cost=params.posture_weight)
@@ -112,6 +113,7 @@ class MinkIK:
         if params.support_boxes:
             self.box_limit = BoxLimit(
                 model,
+                box_pool(model)[: params.support_boxes],
                 robot_geoms,
                 params.collision_gain,
                 params.floor_detect,

@@ -1,7 +1,7 @@
 """Support boxes as obstacles of the IK: every robot collision geom is kept out of them.
 
 The boxes a clip's human stands on (`mapping/support.py`) are only known per clip, so the IK's
-model carries a fixed pool of world box geoms (`urdf_collision_model(cfg, boxes=n)`); before each
+model carries a fixed pool of world box geoms (`motionlib.robot.box_pool`); before each
 frame the boxes that constrain it (`Support.near`) are written into the pool (`place_boxes`) and
 the rest parked far below the floor. The bound on the step is `GapLimit`'s: for each box and
 robot geom closer than the detection distance, with signed distance d,
@@ -21,22 +21,23 @@ import mink
 import mujoco
 import numpy as np
 
-from ...motionlib.robot import box_pool, place_boxes
+from ...motionlib.robot import place_boxes
 from .mink_limits import GapLimit
 
 
 class BoxLimit(GapLimit):
-    """`GapLimit` between the model's pool boxes and `robot_geoms`, boxes placed by `place`."""
+    """`GapLimit` between the pool box geoms `pool` and `robot_geoms`, boxes placed by `place`."""
 
     def __init__(
         self,
         model: mujoco.MjModel,
+        pool: np.ndarray,
         robot_geoms: list[int],
         gain: float,
         detect: float,
         release: float,
     ):
-        self.pool = box_pool(model)
+        self.pool = np.asarray(pool, dtype=int)
         self.release = release
         super().__init__(
             model,

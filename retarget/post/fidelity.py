@@ -181,7 +181,7 @@ class GeometryScanner:
         self.cfg = cfg or load_robot_config()
         self.model = urdf_collision_model(self.cfg)
         self.data = mujoco.MjData(self.model)
-        self._box_model: mujoco.MjModel | None = None  # built on first use (compiles the meshes)
+        self._box_model: mujoco.MjModel | None = None  # a copy whose pool boxes are placed
         m = self.model
         self.floor = next(
             g for g in range(m.ngeom) if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE
@@ -210,11 +210,11 @@ class GeometryScanner:
         depth = np.zeros(T)
         if not traj.support_boxes:
             return depth
-        if self._box_model is None:  # one pool box, moved from box to box
-            self._box_model = copy.deepcopy(urdf_collision_model(self.cfg, boxes=1))
+        if self._box_model is None:
+            self._box_model = copy.deepcopy(self.model)
             self._box_data = mujoco.MjData(self._box_model)
         m, d = self._box_model, self._box_data
-        pool = box_pool(m)
+        pool = box_pool(m)[:1]  # one pool box, moved from box to box
         geoms = np.array(
             [g for g in range(m.ngeom) if m.geom_conaffinity[g] and m.geom_bodyid[g] > 0]
         )

@@ -18,14 +18,14 @@ from typer.testing import CliRunner
 from stubborn.cli.main import app
 from stubborn.motionlib import quat as Q
 from stubborn.motionlib.library import LibraryWriter, MotionLibrary
-from stubborn.retarget.io.bvh import to_human_motion
 from stubborn.motionlib.robot import robot_geometry
 from stubborn.retarget.ik import IKParams, MinkIK
+from stubborn.retarget.io.bvh import to_human_motion
 from stubborn.retarget.mapping import SupportBox, SupportParams, build_targets
 from stubborn.retarget.mapping import contacts as C
 from stubborn.retarget.mapping.support import _trim_overlaps, human_clear
-from stubborn.retarget.post.fidelity import LAFAN1_KEYPOINTS, FidelityParams, GeometryScanner
 from stubborn.retarget.pipeline import Retargeter
+from stubborn.retarget.post.fidelity import LAFAN1_KEYPOINTS, FidelityParams, GeometryScanner
 from stubborn.trainer.sampling import AdaptiveSampler, AdaptiveSamplingCfg, valid_starts
 from tests.fixtures.box_step import make_box_step
 from tests.fixtures.synthetic import make_lafan1_walk

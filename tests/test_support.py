@@ -8,6 +8,8 @@ from dataclasses import replace
 from pathlib import Path
 
 import h5py
+import mink
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -16,9 +18,14 @@ from typer.testing import CliRunner
 from stubborn.cli.main import app
 from stubborn.motionlib import quat as Q
 from stubborn.motionlib.library import LibraryWriter, MotionLibrary
+from stubborn.motionlib.robot import robot_geometry
+from stubborn.retarget.ik import IKParams, MinkIK
 from stubborn.retarget.io.bvh import to_human_motion
-from stubborn.retarget.mapping import SupportParams, build_targets
+from stubborn.retarget.mapping import SupportBox, SupportParams, build_targets
+from stubborn.retarget.mapping import contacts as C
+from stubborn.retarget.mapping.support import _trim_overlaps, human_clear
 from stubborn.retarget.pipeline import Retargeter
+from stubborn.retarget.post.fidelity import LAFAN1_KEYPOINTS, FidelityParams, GeometryScanner
 from stubborn.trainer.sampling import AdaptiveSampler, AdaptiveSamplingCfg, valid_starts
 from tests.fixtures.box_step import make_box_step
 from tests.fixtures.synthetic import make_lafan1_walk
@@ -236,3 +243,94 @@ def test_render_draws_stick_figure_and_boxes(library, tmp_path):
     r = runner.invoke(app, ["inspect-motion", str(library), "--json"])
     clip = next(c for c in json.loads(r.output)["clips"] if c["name"] == "box_step")
     assert len(clip["support_boxes"]) == 1 and 0 < clip["flat_ground_pct"] < 100
+
+
+def test_a_heel_contact_with_the_toes_down_is_no_contact():
+    """At a toe-off (the heel joint still held by the hysteresis) or a foot landing toes first,
+    a heel-only contact of a foot pitched toes down is no contact: held on its heel, the toes
+    would sink into the ground and the planted foot float above its spot."""
+    heel = np.array([1, 1, 1, 1, 0], bool)
+    toe = np.array([1, 0, 0, 0, 0], bool)
+    down = np.array([0, 0, 1, 1, 1], bool)
+    assert C.contact_state(heel, toe).tolist() == [C.FLAT, C.HEEL, C.HEEL, C.HEEL, C.NONE]
+    assert C.contact_state(heel, toe, down).tolist() == [C.FLAT, C.HEEL, C.NONE, C.NONE, C.NONE]
+
+
+def test_stair_boxes_do_not_overlap_and_a_foot_at_the_edge_keeps_its_ground():
+    """Two steps whose padded footprints overlap: the higher is cut back to the lower's edge, so a
+    foot standing at the lower step's front edge stays on the lower step's ground."""
+    low = SupportBox(np.array([0.0, 0.0]), np.array([0.4, 0.3]), 0.2, 0.25, [(0, 10)])
+    high = SupportBox(np.array([0.0, 0.25]), np.array([0.4, 0.6]), 0.4, 0.5, [(20, 30)])
+    _trim_overlaps([low, high])
+    assert high.lo[1] == pytest.approx(0.3) and low.hi[1] == pytest.approx(0.3)
+    assert high.hi.tolist() == pytest.approx([0.4, 0.6]) and high.lo[0] == 0.0
+
+
+def test_box_step_feet_do_not_float_and_stay_out_of_the_box(retargeter, step):
+    """On the box the robot stays out of it. (The fixture's way down sinks the body straight
+    through the box while it walks on: there a leg deeper than IKParams.support_box_release is
+    left to follow its targets.)"""
+    human, targets, traj = step
+    assert traj.quality["foot_float_max_mm"] < 5.0
+    scanner = GeometryScanner(LAFAN1_KEYPOINTS)
+    p = FidelityParams()
+    depth = scanner.box_depth(
+        scanner.qpos(traj), traj, p.box_near_time, p.box_margin, p.box_human_inside
+    )
+    t = np.arange(traj.num_frames) / traj.fps
+    assert depth[t < OFF].max() < 0.005, depth[t < OFF].max()
+    assert depth[(t > ON + RAMP) & (t < OFF)].size > 60
+
+
+def test_a_box_only_constrains_frames_near_its_contacts_and_clear_of_the_human(step):
+    human, targets, _ = step
+    sup = targets.support
+    assert sup.near.shape == (human.num_frames, 1)
+    t = np.arange(human.num_frames) / human.fps
+    near_time = SupportParams().near_time
+    assert not sup.near[t < ON - near_time - 0.1].any()
+    assert sup.near[(t > ON + RAMP) & (t < OFF)].all()  # the human stands on it: not inside
+    box = sup.boxes[0]
+    inside = np.zeros((1, 1, 3))
+    inside[0, 0, :2], inside[0, 0, 2] = 0.5 * (box.lo + box.hi), 0.5 * box.top
+    assert not human_clear(sup.boxes, inside, sup.margin)[0, 0]
+
+
+def _knee_into_box(limits: bool):
+    """IK steps pulling the left knee forward 1 cm a frame, 20 cm on, into a box that starts
+    11 cm in front of the knee joint: (deepest penetration of a left-leg geom into the box (m),
+    pairs the box's near_pairs missed)."""
+    robot = robot_geometry()
+    ik = MinkIK(robot, ("pelvis",), IKParams())
+    conf, lim = ik.configuration, ik.box_limit
+    model = conf.model
+    conf.update(robot.default_qpos)
+    knee = conf.data.xpos[model.body("left_knee_link").id].copy()
+    lo, hi = knee + [0.11, -0.1, -0.5], knee + [0.33, 0.1, 0.1]
+    lim.place(lo[None], hi[None])
+    task = mink.FrameTask("left_knee_link", "body", position_cost=1.0, orientation_cost=0.0)
+    fixed = mink.FrameTask("pelvis", "body", position_cost=10.0, orientation_cost=10.0)
+    fixed.set_target(conf.get_transform_frame_to_world("pelvis", "body"))
+    leg = [g for g in range(model.ngeom) if "left" in model.body(model.geom_bodyid[g]).name]
+    missed, deepest, fromto = 0, 0.0, np.empty(6)
+    for i in range(40):
+        task.set_target(mink.SE3.from_translation(knee + [min(0.01 * i, 0.2), 0.0, 0.0]))
+        conf.update()
+        near = set(lim.near_pairs(conf.data, lim.collision_detection_distance).tolist())
+        for idx, (g1, g2) in enumerate(lim.geom_id_pairs):
+            d = mujoco.mj_geomDistance(model, conf.data, g1, g2, 0.1, fromto)
+            missed += d < lim.collision_detection_distance and idx not in near
+            if g1 in leg or g2 in leg:
+                deepest = max(deepest, -d)
+        chosen = [ik.joint_limits, ik.velocity_limit] + ([lim] if limits else [])
+        v = mink.solve_ik(conf, [task, fixed, ik.posture], 1 / 30, "daqp", 1e-3, limits=chosen)
+        conf.integrate_inplace(v, 1 / 30)
+    return deepest, missed
+
+
+def test_the_ik_keeps_a_shin_out_of_a_box():
+    free, _ = _knee_into_box(limits=False)
+    boxed, missed = _knee_into_box(limits=True)
+    assert free > 0.05, free  # the knee target pulls the leg deep into the box ...
+    assert boxed < 0.002, boxed  # ... the box limit keeps every leg geom out of it
+    assert missed == 0  # its near pairs hold every pair within the detection distance

@@ -25,7 +25,9 @@ call per step, `mink_limits.py`) on the URDF's own collision geometry (meshes, s
 cylinders: `urdf_collision_model`, what an independent mesh check measures): every body pair
 that may collide (all but a body and its nearest ancestor with collision geometry: wrists
 against hips, foot against foot included), and the floor against every robot geom, so no knee,
-hand or pelvis is solved into the ground.
+hand or pelvis is solved into the ground; the clip's support boxes (boxes the human stands on,
+`mapping/support.py`) likewise, each on the frames it is near (`BoxLimit`, `mink_boxes.py`), so
+no shin or foot is solved into a box.
 
 The first frame starts from the default pose placed on the pelvis target and is iterated to
 convergence in small speed-limited steps; every later frame starts from the previous solution,
@@ -45,9 +47,10 @@ import mink
 import mujoco
 import numpy as np
 
-from ...motionlib.robot import RobotGeometry, chain_hinges, urdf_collision_model
+from ...motionlib.robot import RobotGeometry, box_pool, chain_hinges, urdf_collision_model
 from ..mapping import IKTargets
 from .base import IKFailed, IKParams, IKSolution
+from .mink_boxes import BoxLimit
 from .mink_limits import ContactGapLimit
 from .mink_tasks import BodyPosesTask
 
@@ -80,6 +83,25 @@ class MinkIK:
             model, dict(zip(robot.cfg.joint_names, speed.tolist()))
         )
         self.limits = [self.joint_limits, self.velocity_limit]
+        # The clip's support boxes against every robot geom, on the frames each box is near: pairs
+        # of their own (`BoxLimit`), so the pool leaves MuJoCo's collision call below.
+        pool = box_pool(model)
+        self.box_limit = None
+        if params.support_boxes:
+            robot_geoms = [
+                g
+                for g in range(model.ngeom)
+                if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0
+            ]
+            self.box_limit = BoxLimit(
+                model,
+                pool[: params.support_boxes],
+                robot_geoms,
+                params.collision_gain,
+                params.floor_detect,
+                params.support_box_release,
+            )
+        model.geom_contype[pool] = model.geom_conaffinity[pool] = 0
         # One MuJoCo collision call per step on the URDF's geometry: every body pair that may
         # collide (all but a body and its nearest ancestor with geometry, feet included) and the
         # floor against every robot geom, so no knee, hand or pelvis is solved into the ground.
@@ -93,10 +115,31 @@ class MinkIK:
             world_detection_distance=params.floor_detect,
         )
         self.limits.append(self.collision_limit)
+        if self.box_limit is not None:
+            self.limits.append(self.box_limit)
         # The same geometry with no margins, for `_step`: it reports the penetrations only.
         self._mesh = urdf_collision_model(robot.cfg)
         self._mesh_data = mujoco.MjData(self._mesh)
         self._hinges = np.stack([_chain_dofs(model, b) for b in range(model.nbody)])
+
+    def _place_boxes(self, targets: IKTargets, t: int) -> None:
+        """The support boxes that constrain frame t into the IK model's pool (the nearest to
+        the mapped bodies' targets when there are more than the pool holds)."""
+        if self.box_limit is None:
+            return
+        sup = targets.support
+        active = np.flatnonzero(sup.near[t]) if sup is not None else np.zeros(0, int)
+        if len(active) > len(self.box_limit.pool):
+            centre = targets.pos[t, :, :2].mean(axis=0)
+            gap = [
+                np.linalg.norm(np.clip(centre, sup.boxes[b].lo, sup.boxes[b].hi) - centre)
+                for b in active
+            ]
+            active = active[np.argsort(gap, kind="stable")[: len(self.box_limit.pool)]]
+        solid = [sup.boxes[b].solid(sup.margin, self.params.support_box_depth) for b in active]
+        lo = np.array([c[0] for c in solid]).reshape(-1, 3)
+        hi = np.array([c[1] for c in solid]).reshape(-1, 3)
+        self.box_limit.place(lo, hi, key=tuple(active.tolist()))
 
     def _set_targets(self, targets: IKTargets, t: int) -> None:
         self.bodies.set_targets(targets.pos[t], targets.quat[t])
@@ -162,6 +205,9 @@ class MinkIK:
         out = np.empty((T, self.robot.model.nq))
         t = 0
         try:
+            if self.box_limit is not None:
+                self.box_limit.forget()  # a new clip: its boxes are placed afresh
+            self._place_boxes(targets, 0)
             self.configuration.update(self.robot.start_qpos(targets))
             self._set_targets(targets, 0)
             # Small speed-limited steps, so that no step jumps a hand through the torso between two
@@ -177,6 +223,7 @@ class MinkIK:
                 guess = out[t - 1].copy()
                 if t >= 2:
                     guess[:7] = _extrapolate_root(out[t - 1, :7], out[t - 2, :7])
+                self._place_boxes(targets, t)
                 self.configuration.update(guess)
                 self.previous.set_target(out[t - 1])
                 self._set_targets(targets, t)

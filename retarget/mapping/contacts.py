@@ -89,6 +89,17 @@ def detect(
     return out
 
 
-def contact_state(heel: np.ndarray, toe: np.ndarray) -> np.ndarray:
-    """(T,) int NONE/FLAT/TOE/HEEL from the heel and toe contacts (T,) bool."""
-    return np.where(heel & toe, FLAT, np.where(toe, TOE, np.where(heel, HEEL, NONE)))
+def contact_state(
+    heel: np.ndarray, toe: np.ndarray, toe_below_heel: np.ndarray | None = None
+) -> np.ndarray:
+    """(T,) int NONE/FLAT/TOE/HEEL from the heel and toe contacts (T,) bool.
+
+    toe_below_heel (T,) bool: the foot is pitched toes down. A heel-only contact there is a heel
+    joint still held by the hysteresis at a toe-off, or a foot landing toes first (a step up)
+    before its toes count as down: no contact yet (or any more). Held on its heel, the toes
+    would sink into the ground and the planted foot be lifted off its spot; held on its toes
+    instead, the foot would lose the human's roll and twist the leg."""
+    state = np.where(heel & toe, FLAT, np.where(toe, TOE, np.where(heel, HEEL, NONE)))
+    if toe_below_heel is not None:
+        state[(state == HEEL) & toe_below_heel] = NONE
+    return state

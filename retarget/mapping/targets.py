@@ -22,7 +22,7 @@ from . import planting as P
 from .bodymap import FEET, BodyMap
 from .calibration import CalibrationParams, aligned_offsets, calibrated_offsets
 from .scaling import chain_scales, scale_positions
-from .support import Support, SupportParams, estimate_support
+from .support import Support, SupportParams, estimate_support, human_clear
 
 
 @dataclass
@@ -136,7 +136,10 @@ def build_targets(
             rise[part] = p[:, 2] - planted[part] - support.ground_human[foot]
             flags[part] = C.detect(rise[part], C.horizontal_speed(p, fps), params) & on_sole
         sole = robot.soles[foot]
-        anchor_state[foot] = C.contact_state(flags["heel"], flags["toe"])
+        heel_to_toe = Q.rotate(
+            quat[:, k], np.broadcast_to(sole.anchors["toe"] - sole.anchors["heel"], (T, 3))
+        )
+        anchor_state[foot] = C.contact_state(flags["heel"], flags["toe"], heel_to_toe[:, 2] < 0.0)
         contact[foot] = anchor_state[foot] != C.NONE
         g = support.ground[foot]
         pos[:, k], quat[:, k] = P.plant_foot(
@@ -168,6 +171,11 @@ def build_targets(
             pos[:, k] = P.hold_resting(pos[:, k], quat[:, k], rest, fps, params)[0]
 
     toes = np.stack([scaled_track[f"{f}_toe"] for f in FEET], axis=1)  # (T, 2, 3) m, for renders
+    source_keypoints = np.concatenate([keypoints, toes], axis=1)
+    # where the human's own skeleton is inside a box, the box is not there (support.py)
+    support.near &= human_clear(
+        support.boxes, source_keypoints, support.margin, support_params.human_inside
+    )
     return IKTargets(
         bodies=tuple(b.robot for b in bmap.bodies),
         pos=pos,
@@ -182,6 +190,6 @@ def build_targets(
         scales=scales,
         flipped=flipped,
         support=support,
-        source_keypoints=np.concatenate([keypoints, toes], axis=1),
+        source_keypoints=source_keypoints,
         source_keypoint_names=tuple(b.robot for b in bmap.bodies) + tuple(f"{f}_toe" for f in FEET),
     )

@@ -28,7 +28,7 @@ from stubborn.retarget.io.bvh import (
 )
 from tests.fixtures.synthetic import ANKLE_HEIGHT, TOE_HEIGHT, make_lafan1_walk
 
-SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample_walk.bvh"
+SAMPLE = Path(__file__).resolve().parents[3] / "data" / "sample_walk.bvh"
 ALL_CHANNELS = POSITION_CHANNELS + ROTATION_CHANNELS
 
 

@@ -16,7 +16,6 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from test_env import write_library
 from typer.testing import CliRunner
 
 from stubborn.cli.main import app
@@ -31,7 +30,8 @@ from stubborn.motionlib.lock import lock_path_for
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
 from stubborn.trainer.train import StubbornRunner
-from tests.motion_fixtures import walk_trajectory
+from tests.fixtures.libraries import write_library
+from tests.fixtures.trajectories import walk_trajectory
 
 cli = CliRunner()
 
@@ -303,7 +303,7 @@ def test_unreadable_library_gives_one_message_and_exit_2_everywhere(kind, good, 
 HOLDER = textwrap.dedent("""
     import os, sys, time
     from stubborn.motionlib.library import LibraryWriter
-    from tests.motion_fixtures import walk_trajectory
+    from tests.fixtures.trajectories import walk_trajectory
     w = LibraryWriter(sys.argv[1], append=True)
     w.add(walk_trajectory("theirs"))
     worker = os.fork()  # like retarget's worker pool: must not keep the lock if the parent dies
@@ -317,7 +317,7 @@ HOLDER = textwrap.dedent("""
 
 def test_second_writer_refuses_naming_the_first_and_a_killed_ones_lock_is_taken_over(tmp_path):
     path = write_lib(tmp_path / "lib.h5", walk_trajectory("first"))
-    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    repo = str(Path(__file__).resolve().parents[2])
     proc = subprocess.Popen(
         [sys.executable, "-c", HOLDER, str(path)],
         stdout=subprocess.PIPE,

@@ -1,7 +1,7 @@
 """Runs under mjlab's own Python (not Stubborn's): load a motion npz with mjlab's tracking-task
 MotionLoader, indexed by the body indexes its G1 tracking task uses, and save what it read.
 
-usage: python mjlab_side.py MOTION.npz OUT.npz   (see tests/test_mjlab_loader.py)
+usage: python mjlab_side.py MOTION.npz OUT.npz   (see tests/motionlib/test_mjlab_loader.py)
 """
 
 import sys

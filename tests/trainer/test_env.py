@@ -11,37 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from stubborn.motionlib.library import LibraryWriter
-from stubborn.motionlib.robot import load_robot_config
-from stubborn.motionlib.trajectory import RobotTrajectory
 from stubborn.trainer.backend import MujocoCpuBackend, PhysicsParams
 from stubborn.trainer.config import EnvCfg
 from stubborn.trainer.env import TrackingEnv
 from stubborn.trainer.torch_math import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse
-
-ROBOT = load_robot_config()
-FPS = 50.0
-
-
-def write_library(path, clips, height=None, yaw=0.0, shift=(0.0, 0.0, 0.0)):
-    """Clips (name, frames, forward speed m/s) of a swaying, walking-in-place robot; the whole
-    library can be rotated by ``yaw`` about z and shifted."""
-    height = ROBOT.default_root_height if height is None else height
-    c, s = math.cos(yaw), math.sin(yaw)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    with LibraryWriter(path, overwrite=True, fps=FPS) as w:
-        for name, T, speed in clips:
-            t = np.arange(T) / FPS
-            root = np.stack(
-                [speed * t, 0.05 * np.sin(3 * t), np.full(T, height)], 1
-            ) @ rot.T + np.array(shift)
-            psi = yaw + 0.3 * np.sin(t)
-            quat = np.stack([np.cos(psi / 2), 0 * t, 0 * t, np.sin(psi / 2)], 1)
-            joints = ROBOT.default_joint_pos + 0.15 * np.sin(2 * np.pi * t)[:, None] * np.linspace(
-                -1, 1, 29
-            )
-            w.add(RobotTrajectory(name, FPS, root, quat, joints))
-    return str(path)
+from tests.fixtures.libraries import ROBOT, write_library
 
 
 @pytest.fixture(scope="module")

@@ -1,12 +1,12 @@
 """An exported motion file as mjlab's real tracking-task loader reads it.
 
 mjlab pins other mujoco and rsl-rl-lib versions than Stubborn, so it lives in its own virtual
-environment; this test runs `tests/mjlab_side.py` with that environment's Python, named by
+environment; this test runs `tests/motionlib/mjlab_side.py` with that environment's Python, named by
 STUBBORN_MJLAB_PYTHON, and is skipped without it. Set-up (any folder outside the repository):
 
     python3 -m venv mjlab-venv && mjlab-venv/bin/pip install torch==2.13.0 \
         && mjlab-venv/bin/pip install mjlab==1.6.0 -c <(echo torch==2.13.0)
-    STUBBORN_MJLAB_PYTHON=$PWD/mjlab-venv/bin/python python -m pytest tests/test_mjlab_loader.py -s
+    STUBBORN_MJLAB_PYTHON=$PWD/mjlab-venv/bin/python python -m pytest tests/motionlib/test_mjlab_loader.py -s
 
 (The constraint keeps the CPU torch: without it pip resolves one of mjlab's dependencies to a newer
 torch and downloads a CUDA build.) STUBBORN_MJLAB_LIBRARY=LIB.h5 (optional) checks the first clip
@@ -22,7 +22,7 @@ import pytest
 
 from stubborn.motionlib.interop import export_motion, motion_layouts
 from stubborn.motionlib.library import LibraryWriter, MotionLibrary
-from tests.motion_fixtures import walk_trajectory
+from tests.fixtures.trajectories import walk_trajectory
 
 MJLAB_PYTHON = os.environ.get("STUBBORN_MJLAB_PYTHON", "")
 TOL_M = 1e-5

@@ -11,7 +11,6 @@ import sys
 import onnx
 import pytest
 import torch
-from test_env import write_library
 from typer.testing import CliRunner
 
 from stubborn.cli.main import app
@@ -21,6 +20,7 @@ from stubborn.trainer.evaluate import evaluate_checkpoint
 from stubborn.trainer.export import export_onnx
 from stubborn.trainer.sim2sim import Sim2Sim
 from stubborn.trainer.train import StubbornRunner
+from tests.fixtures.libraries import write_library
 
 
 @pytest.fixture(scope="module")

@@ -7,10 +7,10 @@ import socket
 
 import torch
 import torch.multiprocessing as mp
-from test_env import write_library
-from test_train import tiny_cfg
 
 from stubborn.trainer.distributed import Rank, rank_device
+from tests.fixtures.libraries import write_library
+from tests.fixtures.training import tiny_cfg
 
 
 def _free_port() -> int:

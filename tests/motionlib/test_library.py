@@ -18,7 +18,7 @@ from stubborn.motionlib.trajectory import (
     library_frames,
     resample,
 )
-from tests.motion_fixtures import walk_trajectory
+from tests.fixtures.trajectories import walk_trajectory
 
 
 @pytest.fixture(scope="module")

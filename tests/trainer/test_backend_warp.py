@@ -16,13 +16,12 @@ from typer.testing import CliRunner
 
 pytest.importorskip("mujoco_warp", reason="MuJoCo Warp is the optional gpu extra")
 
-from test_env import write_library
-from test_train import tiny_train_args
-
 from stubborn.cli.main import app
 from stubborn.motionlib.robot import load_robot_config
 from stubborn.trainer.backend import MujocoCpuBackend, PhysicsParams
 from stubborn.trainer.backend_warp import _BATCHED_FIELDS, MujocoWarpBackend
+from tests.fixtures.libraries import write_library
+from tests.fixtures.training import tiny_train_args
 
 ROBOT = load_robot_config()
 DEVICE = os.environ.get("STUBBORN_WARP_DEVICE", "cpu")

@@ -17,7 +17,6 @@ import onnxruntime as ort
 import pytest
 import torch
 from tensordict import TensorDict
-from test_env import ROBOT, write_library
 from typer.testing import CliRunner
 
 from stubborn.cli.main import app
@@ -37,6 +36,7 @@ from stubborn.trainer.recovery import (
 )
 from stubborn.trainer.torch_math import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse
 from stubborn.trainer.train import StubbornRunner, train
+from tests.fixtures.libraries import ROBOT, write_library
 
 CLIPS = [("walk", 60, 0.4), ("sway", 40, 0.0), ("short", 12, 0.2)]
 

@@ -12,7 +12,7 @@ from stubborn.motionlib import quat as Q
 from stubborn.motionlib.interop import TrajectoryFileError, motion_layouts, read_trajectory
 from stubborn.motionlib.library import MotionLibrary
 from stubborn.motionlib.robot import load_robot_config
-from tests.motion_fixtures import walk_trajectory
+from tests.fixtures.trajectories import walk_trajectory
 
 runner = CliRunner()
 

@@ -6,52 +6,20 @@ from __future__ import annotations
 import pytest
 import torch
 import yaml
-from test_env import write_library
 from typer.testing import CliRunner
 
 from stubborn.cli.main import app
 from stubborn.trainer.checkpoint import CheckpointMismatch, load_checkpoint
 from stubborn.trainer.config import TrainCfg, apply_overrides, from_dict, to_dict
 from stubborn.trainer.train import StubbornRunner, train
+from tests.fixtures.libraries import write_library
+from tests.fixtures.training import tiny_cfg, tiny_train_args
 
 
 @pytest.fixture(scope="module")
 def lib(tmp_path_factory):
     d = tmp_path_factory.mktemp("trainlib")
     return write_library(d / "tiny.h5", [("walk", 30, 0.4), ("sway", 20, 0.0)])
-
-
-def tiny_cfg(lib: str, run_dir, **runner) -> TrainCfg:
-    cfg = TrainCfg(motions=lib, run_dir=str(run_dir))
-    cfg.env.num_envs = 4
-    cfg.runner.num_steps_per_env = 12
-    cfg.runner.save_interval = 1
-    cfg.policy.actor_hidden_dims = [32, 32]
-    cfg.policy.critic_hidden_dims = [32, 32]
-    for key, value in runner.items():
-        setattr(cfg.runner, key, value)
-    return cfg
-
-
-def tiny_train_args(lib, run) -> list[str]:
-    """`stubborn train` for 2 iterations of 4 envs x 12 steps with small networks."""
-    return [
-        "train",
-        "--motions",
-        lib,
-        "--num-envs",
-        "4",
-        "--max-iterations",
-        "2",
-        "--run-dir",
-        str(run),
-        "--set",
-        "runner.num_steps_per_env=12",
-        "--set",
-        "policy.actor_hidden_dims=[32, 32]",
-        "--set",
-        "policy.critic_hidden_dims=[32, 32]",
-    ]
 
 
 def test_cli_trains_two_iterations_then_resumes(lib, tmp_path):

@@ -45,6 +45,9 @@ class ContactParams:
     rest_height_off: float = 0.16
     rest_speed_on: float = 0.15
     rest_speed_off: float = 0.30
+    # a foot whose toes are down keeps the heading it landed with until it lifts off (planting.py);
+    # False: it turns with the human foot, about its held toe point
+    hold_heading: bool = True
     toe_hold_speed: float = 0.30  # m/s: a foot planted on its toes whose ankle is this slow too
     # (crouching, kneeling: not a toe-off, where the ankle swings forward) holds its whole pose,
     # position and orientation; the speed below which a foot joint enters contact; 0 turns it off

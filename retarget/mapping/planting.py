@@ -2,7 +2,9 @@
 
 While the toe is down (foot flat, or heel rising) the foot pivots about its front contact spheres,
 which stay put on the floor; its pitch is the one that brings the ankle to the human's (scaled)
-ankle height, zero within a small dead zone (a flat foot), and its roll is zero. The G1 foot is
+ankle height, zero within a small dead zone (a flat foot), its roll is zero, and its heading is
+the one it landed with (`ContactParams.hold_heading`): a foot turning on the floor about its toes
+sweeps its heel and sole centre across it, a slide of the whole foot. The G1 foot is
 one rigid sole: where the human heel rises about the toe joint (the toe segment, whose
 orientation the map uses for the foot, staying flat) the whole robot foot must tilt, and
 computing the tilt from the ankle height makes "flat" and "heel rising" one continuous motion.
@@ -48,7 +50,8 @@ def plant_foot(
     toe_down = (state == FLAT) | (state == TOE)
     pivot_q = quat.copy()
     ankle_z = pos[toe_down, 2] - ground[toe_down] - params.flat_dead_zone  # above the ground
-    pivot_q[toe_down] = _toe_pivot(ankle_z, quat[toe_down], anchors[TOE], sole.radius)
+    heading = _run_start(quat, toe_down) if params.hold_heading else quat
+    pivot_q[toe_down] = _toe_pivot(ankle_z, heading[toe_down], anchors[TOE], sole.radius)
     rotated = {st: Q.rotate(pivot_q, np.broadcast_to(a, (T, 3))) for st, a in anchors.items()}
     anchor_w = None
     for t in np.flatnonzero(state != NONE).tolist():
@@ -65,6 +68,13 @@ def plant_foot(
             anchor_w[2] = ground[t] + sole.radius
         out_p[t], out_q[t] = anchor_w - rotated[s][t], pivot_q[t]
     return _blend(pos, quat, out_p, out_q, state != NONE, blend_frames(params, fps))
+
+
+def _run_start(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """x (T, ...) with every frame of each run of `mask` (T,) bool replaced by the run's first."""
+    idx = np.arange(len(mask))
+    start = np.maximum.accumulate(np.where(mask & ~np.r_[False, mask[:-1]], idx, 0))
+    return x[np.where(mask, start, idx)]
 
 
 def _toe_pivot(ankle_z: np.ndarray, quat: np.ndarray, toe: np.ndarray, radius: float) -> np.ndarray:

@@ -39,7 +39,7 @@ class CleanupParams:
         0.0005  # m a planted foot may stay above its spot before the root is lowered
     )
     reach_passes: int = 3  # lower-and-re-solve passes (0: never lower the root)
-    # m: where the re-solved legs overlap another body by more than this and more than the IK's
+    # m: where the re-solved legs overlap another body by more than this deeper than the IK's
     # pose did (the IK holds a leg off a hanging arm; the re-solve only knows the foot target),
     # the legs keep the IK's pose there, faded in and out over the floor_window envelope
     self_tolerance: float = 0.002
@@ -156,8 +156,9 @@ def keep_self_clearance(
     params: CleanupParams,
 ) -> np.ndarray:
     """qpos (T, nq) with the `legs` qpos entries blended back to `reference` (T, nq), the pose
-    before the re-solve, wherever the re-solve sank a body pair deeper than both
-    `params.self_tolerance` and the reference did (the root's height changes no self distance).
+    before the re-solve, wherever the deepest body-pair overlap is more than
+    `params.self_tolerance` deeper than the reference's (the root's height changes no self
+    distance).
     Only frames whose legs moved are scanned."""
     moved = np.flatnonzero(np.abs(qpos[:, legs] - reference[:, legs]).max(axis=1) > 1e-4)
     if moved.size == 0:
@@ -165,7 +166,9 @@ def keep_self_clearance(
     before = self_scanner(reference[moved]).self_depth
     after = self_scanner(qpos[moved]).self_depth
     sunk = np.zeros(len(qpos))
-    sunk[moved[after > np.maximum(before, params.self_tolerance)]] = 1.0
+    # deeper by more than the tolerance: the same overlap elsewhere (an arm in the torso, which
+    # the legs do not move) reads a little differently once the root is lowered
+    sunk[moved[after > before + params.self_tolerance]] = 1.0
     if not sunk.any():
         return qpos
     keep = np.minimum(envelope(sunk, fps, params), 1.0)[:, None]

@@ -167,4 +167,29 @@ def test_foot_on_its_toes_target_stays_still_while_the_human_toe_is_still():
     moved, turned = drift(ContactParams())
     assert moved < 1e-9 and turned < 1e-9
     # off, the target pivots about the held toe point with the human foot: the robot foot slides
-    assert drift(ContactParams(toe_hold_speed=0.0))[0] > 0.01
+    assert drift(ContactParams(toe_hold_speed=0.0, hold_heading=False))[0] > 0.01
+
+
+def test_a_flat_foot_keeps_the_heading_it_landed_with():
+    """A planted flat foot whose human foot turns 0.3 rad about the vertical (a pivot slower than
+    the contact speeds): the target keeps the landing heading and its whole sole stays put; with
+    hold_heading off it turns about the held toe point and the heel sweeps across the floor."""
+    robot = robot_geometry()
+    sole = robot.soles["left"]
+    T = 40
+    yaw = np.linspace(0.0, 0.3, T)
+    quat = Q.from_yaw(yaw)
+    pos = np.zeros((T, 3))
+    pos[:, 2] = sole.radius - sole.anchors["toe"][2]  # flat on the floor
+    state = np.full(T, C.FLAT)
+    params = ContactParams()
+    out_p, out_q = P.plant_foot(pos, quat, state, sole, 30.0, params)
+    heel = out_p + Q.rotate(out_q, np.broadcast_to(sole.anchors["heel"], (T, 3)))
+    np.testing.assert_allclose(Q.yaw(out_q), 0.0, atol=1e-12)
+    assert np.ptp(heel[:, :2], axis=0).max() < 1e-9
+    free_p, free_q = P.plant_foot(
+        pos, quat, state, sole, 30.0, dataclasses.replace(params, hold_heading=False)
+    )
+    np.testing.assert_allclose(Q.yaw(free_q), yaw, atol=1e-9)
+    heel = free_p + Q.rotate(free_q, np.broadcast_to(sole.anchors["heel"], (T, 3)))
+    assert np.linalg.norm(heel[-1, :2] - heel[0, :2]) > 0.03

@@ -1,6 +1,12 @@
 """The one G1 robot module: configuration, MuJoCo/Pinocchio models, batched FK and geometry."""
 
-from .collision import box_pool, place_boxes, self_collision_pairs, urdf_collision_model
+from .collision import (
+    box_pool,
+    place_boxes,
+    robot_geoms,
+    self_collision_pairs,
+    urdf_collision_model,
+)
 from .config import RobotConfig, data_path, example_robot_data_share, load_robot_config
 from .geometry import RobotGeometry, Sole, robot_geometry
 from .kinematics import BatchedFK
@@ -36,6 +42,7 @@ __all__ = [
     "mj_qpos_to_pin_q",
     "place_boxes",
     "robot_geometry",
+    "robot_geoms",
     "self_collision_pairs",
     "urdf_collision_model",
 ]

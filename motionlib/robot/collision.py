@@ -5,6 +5,8 @@ self-collision and floor contact needs the geometry itself: `urdf_collision_mode
 meshes (MuJoCo collides their convex hulls), the foot spheres and the shoulder cylinders, and lets
 every body pair collide except a body and its nearest ancestor that has collision geometry
 (bodies on fixed joints belong to their parent). The floor plane collides with every robot geom.
+A pool of world boxes waits below the floor for obstacles known only per clip (the support boxes
+the human stands on: `box_pool`, `place_boxes`).
 """
 
 from __future__ import annotations
@@ -69,11 +71,7 @@ def _excluded_bodies(model: mujoco.MjModel) -> set[tuple[int, int]]:
     """Body pairs (a < b) that never collide: within one rigid group, and a group against the
     nearest ancestor group with collision geometry."""
     rigid = _rigid_owner(model)
-    has_geom = {
-        int(rigid[model.geom_bodyid[g]])
-        for g in range(model.ngeom)
-        if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0
-    }
+    has_geom = {int(rigid[model.geom_bodyid[g]]) for g in robot_geoms(model)}
     groups: dict[int, list[int]] = {}
     for b in range(1, model.nbody):
         groups.setdefault(int(rigid[b]), []).append(b)
@@ -86,6 +84,11 @@ def _excluded_bodies(model: mujoco.MjModel) -> set[tuple[int, int]]:
         if a > 0:
             out |= {(min(x, y), max(x, y)) for x in groups[int(rigid[a])] for y in members}
     return out
+
+
+def robot_geoms(model: mujoco.MjModel) -> list[int]:
+    """Geom ids of the robot's collision geoms (on a moving body, with contact affinity)."""
+    return [g for g in range(model.ngeom) if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0]
 
 
 def box_pool(model: mujoco.MjModel) -> np.ndarray:
@@ -115,9 +118,7 @@ def place_boxes(model: mujoco.MjModel, pool: np.ndarray, lo: np.ndarray, hi: np.
 def self_collision_pairs(model: mujoco.MjModel) -> list[tuple[int, int]]:
     """Geom id pairs (g1 < g2) of `urdf_collision_model()` that may collide with each other."""
     excluded = {tuple(sorted((int(s >> 16), int(s & 0xFFFF)))) for s in model.exclude_signature}
-    geoms = [
-        g for g in range(model.ngeom) if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0
-    ]
+    geoms = robot_geoms(model)
     pairs = []
     for i, a in enumerate(geoms):
         for b in geoms[i + 1 :]:

@@ -47,7 +47,13 @@ import mink
 import mujoco
 import numpy as np
 
-from ...motionlib.robot import RobotGeometry, box_pool, chain_hinges, urdf_collision_model
+from ...motionlib.robot import (
+    RobotGeometry,
+    box_pool,
+    chain_hinges,
+    robot_geoms,
+    urdf_collision_model,
+)
 from ..mapping import IKTargets
 from .base import IKFailed, IKParams, IKSolution
 from .mink_boxes import BoxLimit
@@ -88,15 +94,10 @@ class MinkIK:
         pool = box_pool(model)
         self.box_limit = None
         if params.support_boxes:
-            robot_geoms = [
-                g
-                for g in range(model.ngeom)
-                if model.geom_conaffinity[g] and model.geom_bodyid[g] > 0
-            ]
             self.box_limit = BoxLimit(
                 model,
                 pool[: params.support_boxes],
-                robot_geoms,
+                robot_geoms(model),
                 params.collision_gain,
                 params.floor_detect,
                 params.support_box_release,

@@ -53,6 +53,7 @@ from ...motionlib.robot import (
     box_pool,
     load_robot_config,
     place_boxes,
+    robot_geoms,
     urdf_collision_model,
 )
 from ...motionlib.trajectory import RobotTrajectory, resample
@@ -215,9 +216,7 @@ class GeometryScanner:
             self._box_data = mujoco.MjData(self._box_model)
         m, d = self._box_model, self._box_data
         pool = box_pool(m)[:1]  # one pool box, moved from box to box
-        geoms = np.array(
-            [g for g in range(m.ngeom) if m.geom_conaffinity[g] and m.geom_bodyid[g] > 0]
-        )
+        geoms = np.array(robot_geoms(m))
         boxes = [
             SupportBox(np.array(b["lo"]), np.array(b["hi"]), b["top"], b["top"], b["segments"])
             for b in traj.support_boxes

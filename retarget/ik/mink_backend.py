@@ -3,8 +3,8 @@
 Tasks: the poses of all mapped bodies (one BodyPosesTask, `mink_tasks.py`: what one
 FrameTask per body would do, about four times cheaper; position/orientation costs from the
 targets, per frame), a PostureTask toward the default pose (costs per joint where
-`IKParams.posture_joints` says), and, from the second frame on, a
-PostureTask toward the previous frame's solution, re-targeted every frame:
+`IKParams.posture_joints` says), and, from the second frame on, a PostureTask toward the
+previous frame's solution, re-targeted every frame:
 
     cost  w^2 |q_j - q_j(t-1)|^2   (joints only; w = `IKParams.previous_weight`, rad^-1)
 
@@ -19,13 +19,13 @@ damping task would penalise each iteration's step only. Limits: joint ranges
 (ConfigurationLimit; the shoulder pitches' narrowed by `IKParams.upper_ranges`), joint speeds
 (VelocityLimit with `speed_fraction` of the robot's limits, split over the iterations of a frame
 so a frame-to-frame step never exceeds them; a branch change that needs more speed than that is
-spread over more frames), and collision avoidance
-(`ContactGapLimit`, mink's CollisionAvoidanceLimit bound on the contacts of one MuJoCo collision
-call per step, `mink_limits.py`) on the URDF's own collision geometry (meshes, spheres,
-cylinders: `urdf_collision_model`, what an independent mesh check measures): every body pair
-that may collide (all but a body and its nearest ancestor with collision geometry: wrists
-against hips, foot against foot included), and the floor against every robot geom, so no knee,
-hand or pelvis is solved into the ground; the clip's support boxes (boxes the human stands on,
+spread over more frames), and collision avoidance (`ContactGapLimit`, mink's
+CollisionAvoidanceLimit bound on the contacts of one MuJoCo collision call per step,
+`mink_limits.py`) on the URDF's own collision geometry (meshes, spheres, cylinders:
+`urdf_collision_model`, what an independent mesh check measures): every body pair that may
+collide (all but a body and its nearest ancestor with collision geometry: wrists against hips,
+foot against foot included), and the floor against every robot geom, so no knee, hand or pelvis
+is solved into the ground; the clip's support boxes (boxes the human stands on,
 `mapping/support.py`) likewise, each on the frames it is near (`BoxLimit`, `mink_boxes.py`), so
 no shin or foot is solved into a box.
 

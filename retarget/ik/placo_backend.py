@@ -3,9 +3,9 @@
 Same tasks as `mink_backend.py` as far as placo allows: a soft frame task per mapped body
 (position and orientation weights from the targets, per frame), a soft joints task toward the
 default pose (costs per joint where `IKParams.posture_joints` says) and one toward the previous
-frame's solution (`IKParams.previous_weight`, off on the
-first frame), joint limits (the URDF's, narrowed by `IKParams.upper_ranges`) and joint velocity
-limits (the robot's times `speed_fraction`, as in mink). Not available the same way:
+frame's solution (`IKParams.previous_weight`, off on the first frame), joint limits (the URDF's,
+narrowed by `IKParams.upper_ranges`) and joint velocity limits (the robot's times
+`speed_fraction`, as in mink). Not available the same way:
 self-collision avoidance (placo's needs the URDF collision meshes through hpp-fcl and a pair
 file; left to the cleanup's checks here) and the floor constraint on the soles (the cleanup
 lifts the robot where needed). First frame iterated to convergence, later frames warm-started

@@ -11,20 +11,19 @@ is more than `min_height` above its own planted height on the floor (`contacts.p
 Every run of such frames lasting `min_still_time` or more is a support contact: its height is
 the median of that lowest point, its footprint the horizontal extent of the foot's points,
 padded by `footprint_margin`, and cut back where it overlaps a lower box's (`_trim_overlaps`).
-Contacts of either foot at a similar height (`merge_height`) whose
-footprints lie within `merge_gap` of each other are one box: an axis-aligned box standing on
-the floor, top at the weighted mean height. Only the part of a box the feet touched is known,
-which is all that planting needs.
+Contacts of either foot at a similar height (`merge_height`) whose footprints lie within
+`merge_gap` of each other are one box: an axis-aligned box standing on the floor, top at the
+weighted mean height. Only the part of a box the feet touched is known, which is all that
+planting needs.
 
 Per frame and foot, the ground under the foot is the highest box top whose footprint holds the
 foot (heel or toe point) and that the foot is not below (by more than `on_box_tolerance`); 0
 (the floor) elsewhere. A box is an obstacle for the robot's whole body (the IK keeps every
 collision geom out of it) only on the frames within `near_time` of a foot standing on it
 (`Support.near`), and not where the scaled human skeleton itself is inside it (deeper than
-`human_inside`, `human_clear`):
-its footprint is only where the feet were, and a box that was never there (a raised foot read as a
-step, a footprint reaching past the box's edge) must not push the robot around. Heights
-exist in two units: the human's (above the floor planted height,
+`human_inside`, `human_clear`): its footprint is only where the feet were, and a box that was
+never there (a raised foot read as a step, a footprint reaching past the box's edge) must not
+push the robot around. Heights exist in two units: the human's (above the floor planted height,
 for contact detection) and the scaled robot world's (for the planted targets).
 """
 
@@ -93,7 +92,8 @@ class Support:
     world (`ground`, 0 on the floor) and the same in the human's metres above the floor planted
     height (`ground_human`); on_support (T,) bool: a foot stands on a box (within min_height of
     its top); flat_ground (T,) bool: no foot on a box within flat_margin; near (T, B) bool: box b
-    is an obstacle on frame t (within near_time of a foot standing on it); margin: m the
+    is an obstacle on frame t (within near_time of a foot standing on it; `build_targets` then
+    clears the frames where the scaled human is inside it, `human_clear`); margin: m the
     footprints are padded by (`SupportBox.solid`)."""
 
     boxes: list[SupportBox]

@@ -1,11 +1,12 @@
 """IK targets of the mapped G1 bodies for every frame of a human motion.
 
 Pipeline (all frames at once): check the skeleton against the map, calibrate orientation offsets
-(twist flips, bone alignment), scale the human (`scaling.py`) about the per-clip ground, turn each mapped joint into a
-target pose of its robot body, then plant the feet during contacts (`contacts.py`, `planting.py`) and
-keep every foot target above the floor. Where the human stands on something above the floor (a
-box that is not in the data, `support.py`) the feet are planted on that surface instead: the
-per-frame, per-foot ground height `IKTargets.support.ground` replaces z = 0 for the feet.
+(twist flips, bone alignment), scale the human (`scaling.py`) about the per-clip ground, turn
+each mapped joint into a target pose of its robot body, then plant the feet during contacts
+(`contacts.py`, `planting.py`) and keep every foot target above the floor. Where the human
+stands on something above the floor (a box that is not in the data, `support.py`) the feet are
+planted on that surface instead: the per-frame, per-foot ground height `IKTargets.support.ground`
+replaces z = 0 for the feet.
 """
 
 from __future__ import annotations

@@ -7,9 +7,9 @@ foot still hangs above its spot (a heel strike with the knee straight: the scale
 further than the G1's) by more than a tolerance, the root is lowered by the excess, less wherever
 that would put a body below the floor, and the legs re-solved, in up to `reach_passes` passes (a
 stretched leg that is also short horizontally gains less height than the drop, so what remains is
-lowered again); where the re-solved legs now cut into another body, they keep the IK's pose; then
-ranges and speeds are enforced, and last the whole robot is lifted wherever a body would be below
-the floor. Lowering and lifting use the same smooth envelope, never below the needed height: a
+lowered again); where the re-solved legs now cut into another body, they keep the filtered IK
+pose; then ranges and speeds are enforced, and last the whole robot is lifted wherever a body
+would be below the floor. Lowering and lifting use the same smooth envelope, never below the needed height: a
 running maximum over 2r+1 frames averaged over the same 2r+1 frames.
 """
 
@@ -158,7 +158,8 @@ def keep_self_clearance(
     """qpos (T, nq) with the `legs` qpos entries blended back to `reference` (T, nq), the pose
     before the re-solve, wherever the re-solve sank a body pair deeper than both
     `params.self_tolerance` and the reference did (the root's height changes no self distance).
-    Only frames whose legs moved are scanned."""
+    Only frames whose legs moved are scanned (by more than 1e-4 rad, which moves a leg geom by
+    less than 0.1 mm)."""
     moved = np.flatnonzero(np.abs(qpos[:, legs] - reference[:, legs]).max(axis=1) > 1e-4)
     if moved.size == 0:
         return qpos
@@ -183,16 +184,15 @@ def cleanup(
     fps: float,
     params: CleanupParams,
     blend_frames: int,
-    self_scanner: CollisionScanner | None = None,
+    self_scanner: CollisionScanner,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Filtered, replanted, limited, floor-free qpos (T, nq) and the floor lift applied (T,) m.
-    `self_scanner` (robot-robot contacts on the URDF geometry): keep the re-solved legs out of
-    the other bodies (`keep_self_clearance`); None skips that check."""
+    `scanner`: floor contacts; `self_scanner`: robot-robot contacts on the URDF geometry, which
+    keep the re-solved legs out of the other bodies (`keep_self_clearance`)."""
     smoothed = smooth_qpos(qpos, fps, params)
     out = replant(smoothed, targets, blend_frames)
     out = lower_to_reach(out, targets, replant, scanner, fps, params, blend_frames)
-    if self_scanner is not None:
-        out = keep_self_clearance(out, smoothed, replant.leg_qpos, self_scanner, fps, params)
+    out = keep_self_clearance(out, smoothed, replant.leg_qpos, self_scanner, fps, params)
     adr = robot.joint_qpos
     out[:, adr] = enforce_joint_limits(
         out[:, adr], robot.joint_range[:, 0], robot.joint_range[:, 1], robot.cfg.velocity_limit, fps

@@ -1,0 +1,38 @@
+"""The post-IK cleanup (`retarget/post/cleanup.py`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stubborn.motionlib.robot import robot_geometry, urdf_collision_model
+from stubborn.retarget.post import CleanupParams
+from stubborn.retarget.post.cleanup import keep_self_clearance
+from stubborn.retarget.post.collisions import CollisionScanner
+
+
+def test_legs_keep_the_ik_pose_where_the_re_solve_sinks_them_into_another_body():
+    """A re-solve that swings the left leg into the right one on frames 40-59 (hip roll -0.5 rad:
+    4 cm of overlap) is undone there and faded in and out over the floor-window envelope (the
+    re-solve turns the hip by -0.2 rad, clear of the other leg, on frames 20-79); a re-solve that
+    moves a leg without contact is kept."""
+    robot = robot_geometry()
+    names = list(robot.cfg.joint_names)
+    roll = robot.joint_qpos[names.index("left_hip_roll_joint")]
+    pitch = robot.joint_qpos[names.index("left_hip_pitch_joint")]
+    legs = robot.joint_qpos[[i for i, n in enumerate(names) if "hip" in n or "knee" in n]]
+    reference = np.tile(robot.default_qpos, (100, 1))
+    resolved = reference.copy()
+    resolved[20:80, roll] = -0.2
+    resolved[40:60, roll] = -0.5  # into the other leg
+    resolved[85:95, pitch] -= 0.2
+    scanner = CollisionScanner(robot, urdf_collision_model(robot.cfg))
+    params = CleanupParams()
+    out = keep_self_clearance(resolved, reference, legs, scanner, 50.0, params)
+    assert scanner(out).self_depth.max() < params.self_tolerance
+    np.testing.assert_allclose(out[40:60], reference[40:60])
+    r = round(params.floor_window * 50.0)
+    kept = out[:, roll] / resolved[:, roll]  # the share of the re-solve kept
+    assert np.all(kept[20 : 40 - 2 * r] == 1.0) and np.all(kept[60 + 2 * r : 80] == 1.0)
+    ramp = kept[40 - 2 * r : 40]
+    assert np.all(np.diff(ramp) <= 1e-12) and ramp.min() > 0.0 and ramp.max() < 1.0
+    np.testing.assert_array_equal(out[85:95], resolved[85:95])  # no contact: the re-solve stays

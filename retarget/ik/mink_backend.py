@@ -92,6 +92,11 @@ class MinkIK:
         # The clip's support boxes against every robot geom, on the frames each box is near: pairs
         # of their own (`BoxLimit`), so the pool leaves MuJoCo's collision call below.
         pool = box_pool(model)
+        if params.support_boxes > len(pool):
+            raise ValueError(
+                f"IKParams.support_boxes = {params.support_boxes}: the collision model holds "
+                f"{len(pool)} support boxes (motionlib.robot.BOX_POOL); ask for at most that many"
+            )
         self.box_limit = None
         if params.support_boxes:
             self.box_limit = BoxLimit(

@@ -21,7 +21,8 @@ class Sole:
     """A foot's contact spheres in its body frame: centres (S, 3) m and radius (m).
 
     anchors: name -> (3,) m, the points held still during contact: "flat" (sole centre),
-    "toe" (front spheres), "heel" (back spheres), at sphere-centre height.
+    "toe" (front spheres), "heel" (back spheres), at sphere-centre height; anchor_spheres:
+    name -> (k, 3) m, the centres of the spheres each anchor is the mean of.
     """
 
     body: str
@@ -29,6 +30,7 @@ class Sole:
     centres: np.ndarray
     radius: float
     anchors: dict
+    anchor_spheres: dict
 
     @property
     def height(self) -> float:
@@ -125,6 +127,10 @@ def _sole(model: mujoco.MjModel, body: str) -> Sole:
     centres = model.geom_pos[spheres].copy()
     radius = float(model.geom_size[spheres, 0].max())
     x = centres[:, 0]
-    front, back = centres[x >= x.max() - 1e-6], centres[x <= x.min() + 1e-6]
-    anchors = {"flat": centres.mean(axis=0), "toe": front.mean(axis=0), "heel": back.mean(axis=0)}
-    return Sole(body, tuple(model.geom(g).name for g in spheres), centres, radius, anchors)
+    groups = {
+        "flat": centres,
+        "toe": centres[x >= x.max() - 1e-6],
+        "heel": centres[x <= x.min() + 1e-6],
+    }
+    anchors = {name: c.mean(axis=0) for name, c in groups.items()}
+    return Sole(body, tuple(model.geom(g).name for g in spheres), centres, radius, anchors, groups)

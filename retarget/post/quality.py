@@ -62,8 +62,6 @@ def quality_report(
     for foot in feet:
         state = targets.anchor_state[foot]
         sole = robot.soles[foot]
-        x = sole.centres[:, 0]
-        group = {"toe": x >= x.max() - 1e-6, "heel": x <= x.min() + 1e-6}  # front / back spheres
         anchor = np.zeros((T, 3))
         low = np.zeros(T)  # m, lowest centre of the held spheres: a foot rolled on its heel
         # rests on one back sphere, the other (and their mean, the anchor) above the ground
@@ -73,7 +71,7 @@ def quality_report(
             anchor[sel] = foot_pos[foot][sel] + Q.rotate(
                 fq, np.broadcast_to(sole.anchors[name], (sel.sum(), 3))
             )
-            spheres = sole.centres[group[name]]
+            spheres = sole.anchor_spheres[name]
             low[sel] = foot_pos[foot][sel, 2] + np.min(
                 [Q.rotate(fq, np.broadcast_to(c, (sel.sum(), 3)))[:, 2] for c in spheres], axis=0
             )

@@ -224,6 +224,8 @@ class GeometryScanner:
         near = box_near(boxes, T, near_time * traj.fps)
         if traj.source_keypoints is not None:
             near &= human_clear(boxes, traj.source_keypoints[:T], margin, human_inside)
+        # 1 m below the floor: a geom is measured to the box's top or sides, the faces it could
+        # have come through, never to a bottom face at floor level
         solid = [box.solid(margin, depth=1.0) for box in boxes]
         fromto = np.empty(6)
         for t in np.flatnonzero(near.any(axis=1)):

@@ -17,7 +17,8 @@ from ..mapping import IKTargets
 
 @dataclass(frozen=True)
 class IKParams:
-    """Solver settings shared by the IK backends."""
+    """Solver settings shared by the IK backends (placo has no collision constraints and damps
+    its own QP: `damping` and the fields from `collision` on act in mink only)."""
 
     max_iters: int = 1  # QP steps per frame after the first (see mink_backend's docstring)
     first_iters: int = 300  # QP steps allowed for the first frame

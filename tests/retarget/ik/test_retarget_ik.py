@@ -19,7 +19,7 @@ from stubborn.motionlib.robot import (
 )
 from stubborn.retarget.ik import IKParams, IKSolution, MinkIK, PlacoIK
 from stubborn.retarget.ik.mink_limits import ContactGapLimit
-from stubborn.retarget.io import MotionFileError, to_human_motion
+from stubborn.retarget.io import HumanMotion, MotionFileError, to_human_motion
 from stubborn.retarget.io.amass import read_amass
 from stubborn.retarget.mapping import build_targets, load_body_map
 from stubborn.retarget.pipeline import Retargeter, decimate
@@ -209,7 +209,7 @@ def test_an_ik_failure_names_its_frame(monkeypatch):
     assert err.value.frame == 3 and "IK failed (RuntimeError: boom)" in str(err.value)
 
 
-def _arm_over_the_head_and_down() -> object:
+def _arm_over_the_head_and_down() -> HumanMotion:
     """A 6 s synthetic walk whose left arm rises sideways over the head (past the G1's shoulder
     roll limit), stays there, and comes back down."""
     clip = make_lafan1_walk(6.0, 30.0, 0)
@@ -236,11 +236,12 @@ def test_an_arm_that_comes_down_leaves_the_shoulder_roll_limit():
     loose = dataclasses.replace(
         IKParams(), posture_joints=(), previous_weight=0.0, shoulder_pitch_max=np.inf
     )
-    end = {}
-    for key, params in (("loose", loose), ("default", IKParams())):
-        q = MinkIK(robot, bodies, params).solve(targets, human.fps).qpos
-        end[key] = q[-1, [pitch, roll]]
-    assert q[:, pitch].max() <= IKParams().shoulder_pitch_max + 1e-6
+    qpos = {
+        key: MinkIK(robot, bodies, params).solve(targets, human.fps).qpos
+        for key, params in (("loose", loose), ("default", IKParams()))
+    }
+    end = {key: q[-1, [pitch, roll]] for key, q in qpos.items()}
+    assert qpos["default"][:, pitch].max() <= IKParams().shoulder_pitch_max + 1e-6
     top = robot.joint_range[names.index("left_shoulder_roll_joint"), 1]
     assert end["loose"][1] > top - 0.05, end  # stuck at the roll limit
     assert np.all(np.abs(end["default"]) < 0.5), end  # the arm hangs: shoulder near zero

@@ -17,7 +17,6 @@ from .model import (
     build_mj_spec,
     build_pin_model,
     chain_hinges,
-    collision_geoms,
     joint_qpos_indices,
     mj_qpos_to_pin_q,
 )
@@ -34,7 +33,6 @@ __all__ = [
     "build_mj_spec",
     "build_pin_model",
     "chain_hinges",
-    "collision_geoms",
     "data_path",
     "example_robot_data_share",
     "joint_qpos_indices",

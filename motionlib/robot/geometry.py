@@ -1,7 +1,7 @@
-"""Geometry of the G1 derived from `build_mj_model()`: default pose, soles, collision pairs.
+"""Geometry of the G1 derived from `build_mj_model()`: default pose, joint ranges, soles, floor.
 
 Nothing here is hand-tuned: lengths and points come from the model in its default pose, the soles
-from the URDF's foot contact spheres, collision pairs from `data/g1.toml`.
+from the URDF's foot contact spheres.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 
 from .config import RobotConfig, load_robot_config
-from .model import build_mj_model, collision_geoms, joint_qpos_indices
+from .model import build_mj_model, joint_qpos_indices
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,6 @@ class RobotGeometry:
     body_rot: dict  # name -> (3, 3), world, default pose
     soles: dict  # "left"/"right" -> Sole
     floor_geom: str
-    self_pairs: tuple  # ((geom names), (geom names)) per configured self-collision pair
 
     def start_qpos(self, targets) -> np.ndarray:
         """(nq,) the IK's first guess: the default pose placed on the frame-0 root target of
@@ -102,16 +101,13 @@ def robot_geometry(cfg: RobotConfig | None = None) -> RobotGeometry:
     soles = {}
     for foot, body in zip(("left", "right"), cfg.feet):
         soles[foot] = _sole(model, body)
-    pairs = []
-    for a, b in cfg.self_pairs:
-        pairs.append((collision_geoms(model, a), collision_geoms(model, b)))
     floor = next(
         model.geom(g).name
         for g in range(model.ngeom)
         if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE
     )
     return RobotGeometry(
-        cfg, model, qpos, joint_qpos, joint_range, body_pos, body_rot, soles, floor, tuple(pairs)
+        cfg, model, qpos, joint_qpos, joint_range, body_pos, body_rot, soles, floor
     )
 
 

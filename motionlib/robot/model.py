@@ -185,16 +185,6 @@ def joint_qpos_indices(model: mujoco.MjModel, cfg: RobotConfig | None = None) ->
     return np.array([model.joint(n).qposadr[0] for n in cfg.joint_names])
 
 
-def collision_geoms(model: mujoco.MjModel, body: str) -> tuple[str, ...]:
-    """Names of `body`'s collision geoms in a model from :func:`build_mj_model`."""
-    bid = model.body(body).id
-    return tuple(
-        model.geom(g).name
-        for g in range(model.ngeom)
-        if model.geom_bodyid[g] == bid and model.geom_conaffinity[g]
-    )
-
-
 def chain_hinges(model: mujoco.MjModel, body: int) -> list[int]:
     """Ids of the hinge joints between the root and body id `body`, root first."""
     joints = []

@@ -274,12 +274,15 @@ def test_box_step_feet_do_not_float_and_stay_out_of_the_box(retargeter, step):
     assert traj.quality["foot_float_max_mm"] < 5.0
     scanner = GeometryScanner(LAFAN1_KEYPOINTS)
     p = FidelityParams()
-    depth = scanner.box_depth(
-        scanner.qpos(traj), traj, p.box_near_time, p.box_margin, p.box_human_inside
-    )
+    qpos = scanner.qpos(traj)
+    depth = scanner.box_depth(qpos, traj, p.box_near_time, p.box_margin, p.box_human_inside)
     t = np.arange(traj.num_frames) / traj.fps
     assert depth[t < OFF].max() < 0.005, depth[t < OFF].max()
-    assert depth[(t > ON + RAMP) & (t < OFF)].size > 60
+    # the check does measure there: the same robot 5 cm lower is about 5 cm inside the box
+    on = (t > ON + RAMP) & (t < OFF)
+    qpos[on, 2] -= 0.05
+    sunk = scanner.box_depth(qpos, traj, p.box_near_time, p.box_margin, p.box_human_inside)
+    assert np.median(sunk[on]) > 0.04, np.median(sunk[on])
 
 
 def test_a_box_only_constrains_frames_near_its_contacts_and_clear_of_the_human(step):

@@ -244,19 +244,16 @@ def test_walk_quality_meets_the_targets(walk_human, retargeter):
     assert 30 < q["contact_pct"] <= 100
 
 
-def test_root_lowered_where_a_straight_leg_cannot_reach_its_heel_strike():
+def test_root_lowered_where_a_straight_leg_cannot_reach_its_heel_strike(retargeter):
     # these varied walks land heels with the knee straight: without lowering the root a heel
     # hangs 3-8 mm (its lowest held sphere) above the floor, 2-3 mm with it (which clip hangs
     # most moves with every change of the targets: three are checked)
     hanging = []
+    never_lowers = Retargeter(RetargetConfig(cleanup=CleanupParams(reach_passes=0)))
     for seed in (0, 2, 3):
         human = to_human_motion(make_varied_clip(5.0, 30.0, seed=seed), name="reach")
-        unlowered = (
-            Retargeter(RetargetConfig(cleanup=CleanupParams(reach_passes=0)))
-            .retarget(human)[0]
-            .quality
-        )
-        lowered = Retargeter().retarget(human)[0].quality
+        unlowered = never_lowers.retarget(human)[0].quality
+        lowered = retargeter.retarget(human)[0].quality
         hanging.append(unlowered["foot_float_max_mm"])
         assert lowered["foot_float_max_mm"] < unlowered["foot_float_max_mm"] - 1.0
         assert lowered["floor_penetration_max_mm"] < 1.0  # URDF meshes; the lift tolerates 0.5 mm

@@ -104,7 +104,10 @@ def place_boxes(model: mujoco.MjModel, pool: np.ndarray, lo: np.ndarray, hi: np.
     then places it; call it after this)."""
     n = len(lo)
     if n > len(pool):
-        raise ValueError(f"{n} boxes for a pool of {len(pool)}")
+        raise ValueError(
+            f"place_boxes: {n} boxes for a pool of {len(pool)} box geoms: place at most that many "
+            "(the model holds BOX_POOL)"
+        )
     half = np.maximum(0.5 * (np.asarray(hi) - np.asarray(lo)), 1e-4)
     model.geom_pos[pool[:n]] = 0.5 * (np.asarray(hi) + np.asarray(lo))
     model.geom_size[pool[:n]] = half

@@ -1,13 +1,14 @@
 """Closed-loop evaluation of a tracking policy: per-clip tracking metrics and the push-recovery test.
 
-Setting. Every clip is played once from its first frame to its last, one env per clip, many clips
-in parallel, in the MuJoCo CPU backend with nominal physics: no domain randomization, no action
-delay, no observation noise, no random pushes and no termination (neither PT nor hard: a fall stays
-in the averages). The robot starts exactly in the reference state of the clip's first frame (root
-pose and velocity, joint positions and velocities; no reset noise) and is driven by the
-deterministic policy (the mean of rsl-rl's Gaussian, the runner's inference policy). After policy
-step k = 1 .. T-1 (20 ms each; the library runs at the policy rate, one frame per step) the robot is
-compared with reference frame k of the clip (T frames).
+Setting. Every clip is played once from its first frame to its last, one env per clip, many clips in
+parallel, with nominal physics (MuJoCo on the CPU, or MuJoCo Warp on a CUDA device: the eval's
+``--backend``, not the training run's): no domain randomization, no action delay, no observation
+noise, no random pushes and no termination (neither PT nor hard: a fall stays in the averages). The
+robot starts exactly in the reference state of the clip's first frame (root pose and velocity, joint
+positions and velocities; no reset noise) and is driven by the deterministic policy (the mean of
+rsl-rl's Gaussian, the runner's inference policy). After policy step k = 1 .. T-1 (20 ms each; the
+library runs at the policy rate, one frame per step) the robot is compared with reference frame k of
+the clip (T frames).
 
 Per-step errors (B = the 14 tracked bodies of ``data/g1.toml``, pelvis included; J = 29 joints):
 
@@ -277,7 +278,7 @@ class Evaluator:
         motions: library path, or an opened :class:`MotionLibrary` (see :class:`TrackingEnv`).
         num_envs: parallel envs; trials run in batches of this size, sorted by length.
         threads: physics threads (default the configuration's).
-        backend: physics for ``num_envs`` envs (default MuJoCo CPU).
+        backend: physics for ``num_envs`` envs (default the one ``env_cfg.backend`` names).
         success_height: pelvis height error bound of a successful clip, m.
         device: torch device of the env's tensors (the policy must take observations there).
     """

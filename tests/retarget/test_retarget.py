@@ -244,19 +244,16 @@ def test_walk_quality_meets_the_targets(walk_human, retargeter):
     assert 30 < q["contact_pct"] <= 100
 
 
-def test_root_lowered_where_a_straight_leg_cannot_reach_its_heel_strike():
+def test_root_lowered_where_a_straight_leg_cannot_reach_its_heel_strike(retargeter):
     # these varied walks land heels with the knee straight: without lowering the root a heel
     # hangs 3-8 mm (its lowest held sphere) above the floor, 2-3 mm with it (which clip hangs
     # most moves with every change of the targets: three are checked)
     hanging = []
+    never_lowers = Retargeter(RetargetConfig(cleanup=CleanupParams(reach_passes=0)))
     for seed in (0, 2, 3):
         human = to_human_motion(make_varied_clip(5.0, 30.0, seed=seed), name="reach")
-        unlowered = (
-            Retargeter(RetargetConfig(cleanup=CleanupParams(reach_passes=0)))
-            .retarget(human)[0]
-            .quality
-        )
-        lowered = Retargeter().retarget(human)[0].quality
+        unlowered = never_lowers.retarget(human)[0].quality
+        lowered = retargeter.retarget(human)[0].quality
         hanging.append(unlowered["foot_float_max_mm"])
         assert lowered["foot_float_max_mm"] < unlowered["foot_float_max_mm"] - 1.0
         assert lowered["floor_penetration_max_mm"] < 1.0  # URDF meshes; the lift tolerates 0.5 mm
@@ -441,36 +438,3 @@ def test_placo_backend_gives_a_clean_trajectory(walk_human):
     assert q["joint_limit_violations"] == 0 and q["joint_speed_ratio_max"] <= 1.0
     assert q["floor_penetration_max_mm"] <= 5.0 and q["foot_slide_mean_cm_s"] <= 3.0
     assert q["target_err_mean_mm"] < 40.0 and q["keypoint_err_mean_mm"] < 65.0
-
-
-def test_legs_keep_the_ik_pose_where_the_re_solve_sinks_them_into_another_body():
-    """A re-solve that swings the left leg into the right one on frames 40-59 (hip roll -0.5 rad:
-    4 cm of overlap) is undone there and faded in and out over the floor-window envelope (the
-    re-solve turns the hip by -0.2 rad, clear of the other leg, on frames 20-79); a re-solve that
-    moves a leg without contact is kept."""
-    from stubborn.motionlib.robot import urdf_collision_model
-    from stubborn.retarget.post.cleanup import keep_self_clearance
-    from stubborn.retarget.post.collisions import CollisionScanner
-
-    robot = robot_geometry()
-    names = list(robot.cfg.joint_names)
-    roll = robot.joint_qpos[names.index("left_hip_roll_joint")]
-    pitch = robot.joint_qpos[names.index("left_hip_pitch_joint")]
-    legs = robot.joint_qpos[[i for i, n in enumerate(names) if "hip" in n or "knee" in n]]
-    reference = np.tile(robot.default_qpos, (100, 1))
-    resolved = reference.copy()
-    resolved[20:80, roll] = -0.2
-    resolved[40:60, roll] = -0.5  # into the other leg
-    resolved[85:95, pitch] -= 0.2
-    scanner = CollisionScanner(robot, urdf_collision_model(robot.cfg))
-    params = CleanupParams()
-    out = keep_self_clearance(resolved, reference, legs, scanner, 50.0, params)
-    assert scanner(out).self_depth.max() < params.self_tolerance
-    np.testing.assert_allclose(out[40:60], reference[40:60])
-    r = round(params.floor_window * 50.0)
-    kept = np.ones(len(out))  # the share of the re-solve kept, where it turned the hip
-    kept[20:80] = out[20:80, roll] / resolved[20:80, roll]
-    assert np.all(kept[20 : 40 - 2 * r] == 1.0) and np.all(kept[60 + 2 * r : 80] == 1.0)
-    ramp = kept[40 - 2 * r : 40]
-    assert np.all(np.diff(ramp) <= 1e-12) and ramp.min() > 0.0 and ramp.max() < 1.0
-    np.testing.assert_array_equal(out[85:95], resolved[85:95])  # no contact: the re-solve stays

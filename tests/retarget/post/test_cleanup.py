@@ -31,7 +31,8 @@ def test_legs_keep_the_ik_pose_where_the_re_solve_sinks_them_into_another_body()
     assert scanner(out).self_depth.max() < params.self_tolerance
     np.testing.assert_allclose(out[40:60], reference[40:60])
     r = round(params.floor_window * 50.0)
-    kept = out[:, roll] / resolved[:, roll]  # the share of the re-solve kept
+    kept = np.ones(len(out))  # the share of the re-solve kept, where it turned the hip
+    kept[20:80] = out[20:80, roll] / resolved[20:80, roll]
     assert np.all(kept[20 : 40 - 2 * r] == 1.0) and np.all(kept[60 + 2 * r : 80] == 1.0)
     ramp = kept[40 - 2 * r : 40]
     assert np.all(np.diff(ramp) <= 1e-12) and ramp.min() > 0.0 and ramp.max() < 1.0

@@ -2,11 +2,16 @@
 
 Tasks: the poses of all mapped bodies (one BodyPosesTask, `mink_tasks.py`: what one
 FrameTask per body would do, about four times cheaper; position/orientation costs from the
-targets, per frame), a PostureTask toward the default pose (costs per joint where
-`IKParams.posture_joints` says), and, from the second frame on, a PostureTask toward the
-previous frame's solution, re-targeted every frame:
+targets, per frame), and a posture cost toward the default pose q0 (costs w_j per joint,
+`IKParams.posture_weight` and `posture_joints`) plus, from the second frame on, one toward the
+previous frame's solution q(t-1):
 
-    cost  w^2 |q_j - q_j(t-1)|^2   (joints only; w = `IKParams.previous_weight`, rad^-1)
+    sum_j  w_j^2 (q_j - q0_j)^2 + w^2 (q_j - q_j(t-1))^2      (w = `IKParams.previous_weight`)
+        = sum_j  c_j^2 (q_j - qbar_j)^2 + const,   c_j^2 = w_j^2 + w^2,
+          qbar_j = (w_j^2 q0_j + w^2 q_j(t-1)) / c_j^2
+
+one mink PostureTask with cost c and target qbar, re-targeted every frame (a second task would
+cost a second (nv, nv) term in every QP for the same solution).
 
 It keeps the IK on one branch where the bodies' targets leave joints free: with an arm raised
 sideways to the horizontal, the G1's shoulder pitch and yaw axes both lie along the upper arm, so
@@ -81,7 +86,15 @@ class MinkIK:
             posture_cost[model.jnt_dofadr[model.joint(name).id]] = cost
         self.posture = mink.PostureTask(model, cost=posture_cost)
         self.posture.set_target(robot.default_qpos)
-        self.previous = mink.PostureTask(model, cost=params.previous_weight)
+        # the posture and previous-frame costs as one task (module docstring): c^2 and the share
+        # w^2 / c^2 of the previous frame in the target, per dof
+        self._posture_cost = posture_cost
+        self._combined_cost = np.sqrt(posture_cost**2 + params.previous_weight**2)
+        self._previous_share = params.previous_weight**2 / np.maximum(
+            self._combined_cost**2, 1e-300
+        )
+        self._hinge_qpos = robot.joint_qpos
+        self._hinge_dof = model.jnt_dofadr[[model.joint(n).id for n in robot.cfg.joint_names]]
         self.tasks = [self.bodies, self.posture]
         self.joint_limits = mink.ConfigurationLimit(model)
         speed = params.speed_fraction * robot.cfg.velocity_limit
@@ -223,22 +236,29 @@ class MinkIK:
             # Each of a frame's iterations may use 1/max_iters of the frame's speed budget.
             dt = 1.0 / fps / p.max_iters
             iterations = 0
-            if p.previous_weight > 0.0:
-                self.tasks.append(self.previous)
+            prev = p.previous_weight > 0.0
+            if prev:
+                self.posture.set_cost(self._combined_cost)
+                share = self._previous_share[self._hinge_dof]  # (J,) per joint
+                q0 = self.robot.default_qpos[self._hinge_qpos]
+            target = self.robot.default_qpos.copy()
             for t in range(1, T):
                 guess = out[t - 1].copy()
                 if t >= 2:
                     guess[:7] = _extrapolate_root(out[t - 1, :7], out[t - 2, :7])
                 self._place_boxes(targets, t)
                 self.configuration.update(guess)
-                self.previous.set_target(out[t - 1])
+                if prev:
+                    target[self._hinge_qpos] = q0 + share * (out[t - 1, self._hinge_qpos] - q0)
+                    self.posture.set_target(target)
                 self._set_targets(targets, t)
                 iterations += self._iterate(dt, p.max_iters, p.tol, self.limits)
                 out[t] = self.configuration.q
         except Exception as exc:  # a QP failure names the frame it happened on
             raise IKFailed(t, exc) from exc
         finally:
-            self.tasks = [self.bodies, self.posture]
+            self.posture.set_cost(self._posture_cost)
+            self.posture.set_target(self.robot.default_qpos)
         return IKSolution(out, first_frame_iters, iterations)
 
 

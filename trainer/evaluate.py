@@ -121,6 +121,36 @@ class ClipResult:
     success: bool
     diverged: bool
 
+    @classmethod
+    def from_sums(
+        cls,
+        clip: str,
+        trial: int,
+        frames: int,
+        scored: int,
+        sums,
+        max_dz: float,
+        diverged: bool,
+        success_height: float,
+    ) -> ClipResult:
+        """From the per-step sums (4,) of body position error m, joint error rad, joint velocity
+        error rad/s and acceleration difference rad/s^2 over `scored` steps: success while the
+        root height error stayed below `success_height` m and the physics did not diverge."""
+        mean = [float(x) / scored for x in sums] if scored else [float("nan")] * 4
+        return cls(
+            clip=clip,
+            trial=trial,
+            frames=frames,
+            scored_frames=scored,
+            mpbpe_mm=1000 * mean[0],
+            mpjpe_mrad=1000 * mean[1],
+            mpjve_mrad_s=1000 * mean[2],
+            delta_acc_rad_s2=mean[3],
+            max_root_height_error_m=max_dz,
+            success=bool(max_dz < success_height and not diverged),
+            diverged=diverged,
+        )
+
 
 @dataclass
 class EvalReport:
@@ -614,22 +644,15 @@ class Evaluator:
         return self.env.backend.qpos.clone(), q_ref
 
     def _clip_result(self, out: dict, i: int, name: str, frames: int, trial: int) -> ClipResult:
-        n = int(out["scored"][i])
-        mean = (out["sums"][i] / n).tolist() if n else [float("nan")] * 4
-        max_dz = float(out["max_dz"][i])
-        diverged = int(out["diverged_at"][i]) >= 0
-        return ClipResult(
-            clip=name,
-            trial=trial,
-            frames=frames,
-            scored_frames=n,
-            mpbpe_mm=1000 * mean[0],
-            mpjpe_mrad=1000 * mean[1],
-            mpjve_mrad_s=1000 * mean[2],
-            delta_acc_rad_s2=mean[3],
-            max_root_height_error_m=max_dz,
-            success=max_dz < self.success_height and not diverged,
-            diverged=diverged,
+        return ClipResult.from_sums(
+            name,
+            trial,
+            frames,
+            int(out["scored"][i]),
+            out["sums"][i].tolist(),
+            float(out["max_dz"][i]),
+            int(out["diverged_at"][i]) >= 0,
+            self.success_height,
         )
 
     def _recovery_trial(

@@ -23,7 +23,6 @@ closely, not bit for bit.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -284,20 +283,7 @@ class Sim2Sim:
             if record:
                 frames.append((q.copy(), self._ref_qpos(rk, order)))
             obs = self._observation(robot, q, v, rk, ref_t, action)
-        mean = (sums / scored if scored else np.full(4, math.nan)).tolist()
-        result = ClipResult(
-            clip=name,
-            trial=0,
-            frames=T,
-            scored_frames=scored,
-            mpbpe_mm=1000 * mean[0],
-            mpjpe_mrad=1000 * mean[1],
-            mpjve_mrad_s=1000 * mean[2],
-            delta_acc_rad_s2=mean[3],
-            max_root_height_error_m=max_dz,
-            success=bool(max_dz < success_height and not diverged),
-            diverged=diverged,
-        )
+        result = ClipResult.from_sums(name, 0, T, scored, sums, max_dz, diverged, success_height)
         recording = None
         if record:
             robot_q, ref_q = (np.stack(x) for x in zip(*frames))

@@ -12,6 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ...motionlib import quat as Q
 from ..mapping import IKTargets
 
 
@@ -74,6 +75,16 @@ class IKParams:
     def upper_ranges(self) -> dict[str, float]:
         """Joint -> the IK's upper range (rad), where it is narrower than the URDF's."""
         return {f"{s}_shoulder_pitch_joint": self.shoulder_pitch_max for s in ("left", "right")}
+
+
+def extrapolate_root(q1: np.ndarray, q0: np.ndarray) -> np.ndarray:
+    """Constant-velocity root pose (7,) from the last two qpos (nq,): position 2 p1 - p0, and the
+    rotation from q0 to q1 applied once more (wxyz). Backends warm-start a frame from the previous
+    solution with this root (a rigid motion of the whole robot, which changes no self-collision
+    distance)."""
+    g = 2.0 * q1[:7] - q0[:7]
+    g[3:7] = Q.normalize(Q.mul(Q.mul(q1[3:7], Q.conj(q0[3:7])), q1[3:7]))
+    return g
 
 
 @dataclass(frozen=True)

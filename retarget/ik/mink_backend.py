@@ -60,7 +60,7 @@ from ...motionlib.robot import (
     urdf_collision_model,
 )
 from ..mapping import IKTargets
-from .base import IKFailed, IKParams, IKSolution
+from .base import IKFailed, IKParams, IKSolution, extrapolate_root
 from .mink_boxes import BoxLimit
 from .mink_limits import ContactGapLimit
 from .mink_tasks import BodyPosesTask
@@ -86,15 +86,14 @@ class MinkIK:
             posture_cost[model.jnt_dofadr[model.joint(name).id]] = cost
         self.posture = mink.PostureTask(model, cost=posture_cost)
         self.posture.set_target(robot.default_qpos)
-        # the posture and previous-frame costs as one task (module docstring): c^2 and the share
-        # w^2 / c^2 of the previous frame in the target, per dof
+        # the posture and previous-frame costs as one task (module docstring): the cost c per dof
+        # and the previous frame's share w^2 / c^2 of the target, per joint (qpos order)
         self._posture_cost = posture_cost
         self._combined_cost = np.sqrt(posture_cost**2 + params.previous_weight**2)
+        hinge_dof = model.jnt_dofadr[[model.joint(n).id for n in robot.cfg.joint_names]]
         self._previous_share = params.previous_weight**2 / np.maximum(
-            self._combined_cost**2, 1e-300
-        )
-        self._hinge_qpos = robot.joint_qpos
-        self._hinge_dof = model.jnt_dofadr[[model.joint(n).id for n in robot.cfg.joint_names]]
+            self._combined_cost[hinge_dof] ** 2, 1e-300
+        )  # (J,)
         self.tasks = [self.bodies, self.posture]
         self.joint_limits = mink.ConfigurationLimit(model)
         speed = params.speed_fraction * robot.cfg.velocity_limit
@@ -239,17 +238,17 @@ class MinkIK:
             prev = p.previous_weight > 0.0
             if prev:
                 self.posture.set_cost(self._combined_cost)
-                share = self._previous_share[self._hinge_dof]  # (J,) per joint
-                q0 = self.robot.default_qpos[self._hinge_qpos]
+                joints = self.robot.joint_qpos
+                q0 = self.robot.default_qpos[joints]
             target = self.robot.default_qpos.copy()
             for t in range(1, T):
                 guess = out[t - 1].copy()
                 if t >= 2:
-                    guess[:7] = _extrapolate_root(out[t - 1, :7], out[t - 2, :7])
+                    guess[:7] = extrapolate_root(out[t - 1], out[t - 2])
                 self._place_boxes(targets, t)
                 self.configuration.update(guess)
                 if prev:
-                    target[self._hinge_qpos] = q0 + share * (out[t - 1, self._hinge_qpos] - q0)
+                    target[joints] = q0 + self._previous_share * (out[t - 1, joints] - q0)
                     self.posture.set_target(target)
                 self._set_targets(targets, t)
                 iterations += self._iterate(dt, p.max_iters, p.tol, self.limits)
@@ -267,14 +266,3 @@ def _chain_dofs(model: mujoco.MjModel, body: int) -> np.ndarray:
     mask = np.zeros(model.nv, dtype=bool)
     mask[model.jnt_dofadr[chain_hinges(model, body)]] = True
     return mask
-
-
-def _extrapolate_root(q1: np.ndarray, q0: np.ndarray) -> np.ndarray:
-    """Constant-velocity root pose (7,) from the last two: position 2 p1 - p0, rotation on SO(3)."""
-    g = 2.0 * q1 - q0
-    step = np.empty(4)
-    mujoco.mju_negQuat(step, q0[3:7])
-    mujoco.mju_mulQuat(step, q1[3:7], step)
-    mujoco.mju_mulQuat(g[3:7], step, q1[3:7])
-    mujoco.mju_normalize4(g[3:7])
-    return g

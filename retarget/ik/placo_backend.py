@@ -24,7 +24,7 @@ import numpy as np
 from ...motionlib import quat as Q
 from ...motionlib.robot import RobotGeometry, example_robot_data_share
 from ..mapping import IKTargets
-from .base import IKFailed, IKParams, IKSolution
+from .base import IKFailed, IKParams, IKSolution, extrapolate_root
 
 
 def _import_placo():
@@ -131,10 +131,7 @@ class PlacoIK:
             for t in range(1, T):
                 guess = out[t - 1].copy()
                 if t >= 2:
-                    guess[:3] = 2 * out[t - 1, :3] - out[t - 2, :3]
-                    guess[3:7] = Q.normalize(
-                        Q.mul(Q.mul(out[t - 1, 3:7], Q.conj(out[t - 2, 3:7])), out[t - 1, 3:7])
-                    )
+                    guess[:7] = extrapolate_root(out[t - 1], out[t - 2])
                 self._set_q(guess)
                 self.previous.set_joints(
                     dict(zip(names, out[t - 1, self.robot.joint_qpos].tolist()))

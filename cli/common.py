@@ -129,9 +129,12 @@ BACKEND_HELP = (
 
 
 def check_backend(backend: str | None) -> None:
-    """Refuse a --backend value other than auto, cpu, warp (None: not given)."""
-    if backend not in (None, "auto", "cpu", "warp"):
-        raise ValueError(f"--backend must be auto, cpu or warp, got {backend!r}")
+    """Refuse a --backend value the trainer does not know (None: not given)."""
+    from ..trainer.backend import BACKENDS
+
+    if backend is not None and backend not in BACKENDS:
+        names = f"{', '.join(BACKENDS[:-1])} or {BACKENDS[-1]}"
+        raise ValueError(f"--backend must be {names}, got {backend!r}")
 
 
 NO_VERIFY = typer.Option(

@@ -72,6 +72,15 @@ def retarget(
     self_collision: bool = typer.Option(
         True, "--self-collision/--no-self-collision", help="Self-collision avoidance in the IK"
     ),
+    start: float = typer.Option(
+        0.0,
+        "--start",
+        help="Retarget from this second of each source file on (the clip name says the range, "
+        "e.g. walk_10-30s)",
+    ),
+    end: float | None = typer.Option(
+        None, "--end", help="Retarget up to this second of each source file (default: its end)"
+    ),
 ) -> None:
     """Retarget human motion to the Unitree G1 and write a motion library.
 
@@ -87,7 +96,7 @@ def retarget(
     from ..retarget.batch import ClipJob
     from ..retarget.ik import IKParams
     from ..retarget.io import SOURCE_FORMATS as FORMATS
-    from ..retarget.io import clip_name, find_motion_files
+    from ..retarget.io import SourceRange, clip_name, find_motion_files
     from ..retarget.pipeline import SOLVERS, RetargetConfig
 
     console = human_console(as_json)
@@ -102,6 +111,10 @@ def retarget(
         fail("--resume and --overwrite exclude each other")
     if jobs < 0:
         fail(f"--jobs must be >= 0, got {jobs}")
+    try:
+        source_range = SourceRange(start, end)
+    except ValueError as exc:
+        fail(str(exc))
     if body_model is not None:
         import importlib.util
 
@@ -128,7 +141,12 @@ def retarget(
         ) as writer:
             for note in writer.notes():
                 console.print(note, highlight=False, soft_wrap=True)
-            all_jobs = [ClipJob(f, clip_name(f, root), fmt, body_model) for f, root in files]
+            all_jobs = [
+                ClipJob(
+                    f, clip_name(f, root) + source_range.suffix(), fmt, body_model, source_range
+                )
+                for f, root in files
+            ]
             todo = [j for j in all_jobs if not writer.has_clip(j.name)]
             if len(todo) < len(all_jobs):
                 console.print(
@@ -147,6 +165,8 @@ def retarget(
                     "sources": [str(p) for p in paths],
                     "format": fmt,
                     "body_model": str(body_model) if body_model else None,
+                    "start_s": start,
+                    "end_s": end,
                 },
             )
             frames_done = _run(todo, config, fps, workers, writer, results, t_start, console)
@@ -241,6 +261,7 @@ def _report(results, output: Path, elapsed: float, workers: int) -> dict:
             "source_frames": r.source_frames,
         }
         if r.status == "ok":
+            row["source_range_s"] = r.traj.source_range_s
             row["quality"] = r.traj.quality
             row["support_boxes"] = r.traj.support_boxes  # source frames
             row["times_s"] = r.times

@@ -46,6 +46,8 @@ class RobotTrajectory:
     joint_pos: np.ndarray
     source_file: str = ""
     source_format: str = ""
+    source_range_s: tuple[float, float] | None = None
+    """(first, last) frame times (s) within the source file; None: not known (imported motion)."""
     quality: dict = field(default_factory=dict)
     flat_ground: np.ndarray | None = None
     support_boxes: list = field(default_factory=list)

@@ -120,6 +120,8 @@ class Retargeter:
         times = {}
         t0 = time.perf_counter()
         human = decimate(human, self.config.max_ik_fps)
+        start_s = human.source_range_s[0] if human.source_range_s else 0.0
+        source_range_s = (start_s, start_s + (human.num_frames - 1) / human.fps)
         bmap = self.body_map(human)
         cfg = self.config
         targets = build_targets(human, bmap, self.robot, cfg.contact, cfg.calibration, cfg.support)
@@ -156,6 +158,7 @@ class Retargeter:
             joint_pos=qpos[:, self.robot.joint_qpos].copy(),
             source_file=human.source_file,
             source_format=human.source_format,
+            source_range_s=source_range_s,
             quality=quality,
             # support above the floor and the scaled source skeleton, for the library (schema 2)
             flat_ground=targets.support.flat_ground.copy(),

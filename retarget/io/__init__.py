@@ -2,7 +2,7 @@
 
 from .amass import NotAMotionError, read_amass
 from .bvh import BvhClip, parse_bvh, to_human_motion, write_clip
-from .human import HumanMotion, MotionFileError, clip_name
+from .human import HumanMotion, MotionFileError, SourceRange, clip_name
 from .sources import (
     SOURCE_FORMATS,
     detect_source_format,
@@ -16,6 +16,7 @@ __all__ = [
     "HumanMotion",
     "MotionFileError",
     "NotAMotionError",
+    "SourceRange",
     "clip_name",
     "detect_source_format",
     "find_motion_files",

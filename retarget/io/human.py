@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,8 @@ class HumanMotion:
         rest_offsets: (J, 3) metres, each joint's offset from its parent in the rest pose
             (used to measure segment lengths for scaling).
         meta: free-form extra information (e.g. AMASS gender, betas).
+        source_range_s: (first, last) frame times (s) of the source file these frames are, when
+            only part of it was read (`SourceRange`); None for the whole file.
     """
 
     name: str
@@ -36,6 +38,7 @@ class HumanMotion:
     joint_quat_w: np.ndarray
     rest_offsets: np.ndarray
     meta: dict = field(default_factory=dict)
+    source_range_s: tuple[float, float] | None = None
 
     @property
     def num_frames(self) -> int:
@@ -75,3 +78,63 @@ def clip_name(path: str | Path, root: str | Path | None = None) -> str:
             except ValueError:
                 pass
     return path.stem
+
+
+@dataclass(frozen=True)
+class SourceRange:
+    """Seconds [start_s, end_s] of a source file to retarget (``--start`` / ``--end``); end_s None is
+    the file's last frame. The frames kept are those whose time i / fps lies in the range, so the
+    crop does not depend on the source rate's rounding."""
+
+    start_s: float = 0.0
+    end_s: float | None = None
+
+    def __post_init__(self):
+        if not (np.isfinite(self.start_s) and self.start_s >= 0):
+            raise ValueError(f"--start must be a number of seconds >= 0, got {self.start_s}")
+        if self.end_s is not None and not (np.isfinite(self.end_s) and self.end_s > self.start_s):
+            raise ValueError(
+                f"--end must be a number of seconds after --start ({self.start_s:g}), got {self.end_s}"
+            )
+
+    @property
+    def whole(self) -> bool:
+        return self.start_s == 0 and self.end_s is None
+
+    def suffix(self) -> str:
+        """What the clip name gets, e.g. ``_12.5-32s`` or ``_10s-end``; empty for the whole file."""
+        if self.whole:
+            return ""
+        if self.end_s is None:
+            return f"_{self.start_s:g}s-end"
+        return f"_{self.start_s:g}-{self.end_s:g}s"
+
+    def crop(self, human: HumanMotion) -> HumanMotion:
+        """The frames of `human` in the range (its name stays: the caller names the clip with
+        `suffix`); a range outside the file is a MotionFileError."""
+        if self.whole:
+            return human
+        T = human.num_frames
+        duration = (T - 1) / human.fps
+        eps = 1e-6  # a range given to the frame's time (e.g. 1/30 s printed as 0.0333333) keeps it
+        first = int(np.ceil(self.start_s * human.fps - eps))
+        last = T - 1 if self.end_s is None else int(np.floor(self.end_s * human.fps + eps))
+        if self.end_s is not None and self.end_s > duration + eps:
+            raise MotionFileError(
+                human.source_file,
+                f"the file is {duration:.3f} s long: --end {self.end_s:g} is past its end "
+                "(give an end within the file, or leave --end out for its last frame)",
+            )
+        if last - first + 1 < 2:
+            raise MotionFileError(
+                human.source_file,
+                f"the file is {duration:.3f} s long: --start {self.start_s:g} leaves fewer than 2 "
+                "frames to retarget (give an earlier --start)",
+            )
+        keep = slice(first, last + 1)
+        return replace(
+            human,
+            joint_pos_w=human.joint_pos_w[keep],
+            joint_quat_w=human.joint_quat_w[keep],
+            source_range_s=(first / human.fps, last / human.fps),
+        )

@@ -87,6 +87,13 @@ def train(
         help="The actor also reads the anchor position relative to the "
         "reference, with the world root height (BeyondMimic's layout; needs a state estimator)",
     ),
+    preset: str | None = typer.Option(
+        None,
+        "--preset",
+        help="Start from a named configuration: paper (the default: the paper's values, for GPUs) "
+        "or cpu (what learns fastest on a few CPU cores; trainer/config.py says how it differs); "
+        "the options below apply on top",
+    ),
     overrides: list[str] | None = typer.Option(
         None,
         "--set",
@@ -96,13 +103,15 @@ def train(
 ) -> None:
     """Train a tracking policy with probabilistic termination and adaptive sampling (rsl-rl PPO)."""
     from ..trainer.backend import resolve_backend
-    from ..trainer.config import TrainCfg, apply_overrides
+    from ..trainer.config import TrainCfg, apply_overrides, apply_preset
     from ..trainer.train import config_from_checkpoint
     from ..trainer.train import train as run_training
 
     if resume is None and motions is None:
         raise ValueError("--motions LIB.h5 is required (unless --resume gives a checkpoint)")
     cfg = config_from_checkpoint(resume) if resume is not None else TrainCfg()
+    if preset is not None:
+        cfg = apply_preset(cfg, preset)
     if resume is not None and run_dir is None:
         cfg.run_dir = str(resume.parent)
     if device not in (None, "cpu") and not device.startswith("cuda"):
@@ -147,7 +156,7 @@ def train(
     )
     physics = resolve_backend(cfg.env.backend, cfg.runner.device)
     console.print(
-        f"training on {cfg.motions}: {cfg.env.num_envs} envs ({physics} physics), "
+        f"training on {cfg.motions}: preset {cfg.preset}, {cfg.env.num_envs} envs ({physics} physics), "
         f"PT {pt}, AdpS "
         f"{'on' if cfg.env.sampling.enabled else 'off'}, outputs in {cfg.run_dir}"
     )

@@ -23,6 +23,8 @@ from .rewards import RewardCfg
 from .sampling import AdaptiveSamplingCfg
 from .termination import TerminationCfg
 
+ACTION_OFFSETS = ("default", "reference")
+
 
 @dataclass
 class ResetCfg:
@@ -111,6 +113,13 @@ class EnvCfg:
     njmax: int = 320
     """MuJoCo Warp: constraint rows allocated per env (4 per pyramidal contact + joint limits);
     an env that needs more (or more contacts than ``nconmax``) counts as diverged and is reset."""
+    action_offset: str = "default"
+    """What an action is relative to: "default", target = default pose + action_scale * a
+    (BeyondMimic's action model, the paper's); or "reference", target = the reference's joint
+    positions at the step's target frame + action_scale * a, a residual around the motion
+    (RobotDancing, cited by the paper; the ``cpu`` preset): a zero action then already plays the
+    motion back through the PD loop, so a policy starts near the reference instead of near a
+    standing pose. Exported policies record it (metadata ``action_offset``)."""
     max_qvel: float = 1000.0
     """|qvel| (rad/s or m/s) above which an env's physics counts as exploded and is reset."""
     termination: TerminationCfg = field(default_factory=TerminationCfg)
@@ -167,6 +176,8 @@ class RunnerCfg:
 
 @dataclass
 class TrainCfg:
+    preset: str = "paper"
+    """The named preset (:data:`PRESETS`) the run started from; recorded with the run."""
     motions: str = ""
     """Motion library (.h5)."""
     run_dir: str = "runs/stubborn"
@@ -206,6 +217,11 @@ class TrainCfg:
             raise ValueError("env.nthread must be >= 0, env.nconmax and env.njmax >= 1")
         if env.termination.hard_warmup_iterations < 0:
             raise ValueError("env.termination.hard_warmup_iterations must be >= 0")
+        if env.action_offset not in ACTION_OFFSETS:
+            raise ValueError(
+                f"env.action_offset must be one of {', '.join(ACTION_OFFSETS)}, "
+                f"got {env.action_offset!r}"
+            )
         if env.rewards.joint_error not in ("mean", "sum"):
             raise ValueError(
                 f"env.rewards.joint_error must be 'mean' or 'sum', got {env.rewards.joint_error!r}"
@@ -225,6 +241,42 @@ class TrainCfg:
             or not math.isfinite(env.termination.p_term)
         ):
             raise ValueError("env.termination.p_term must lie in [0, 1]")
+
+
+# Named starting points for `stubborn train --preset NAME`: overrides of the paper's defaults, each
+# with why. Command-line options and --set apply on top.
+PRESETS: dict[str, dict[str, object]] = {
+    # The paper's values (the defaults): for GPU runs with thousands of envs.
+    "paper": {},
+    # What learns fastest per minute of a 2-core CPU (benchmarks/train_real.py; figures in the
+    # README). Deviations from the paper, and why:
+    "cpu": {
+        # A few hundred envs is what 2 cores step at a useful rate (paper: 4096 on a GPU).
+        "env.num_envs": 256,
+        # Residual actions around the reference (see EnvCfg.action_offset): on a CPU budget of
+        # ~1e7 steps a default-pose policy is still learning to stand when the time runs out.
+        "env.action_offset": "reference",
+        # Hard termination first, then PT (the paper uses PT from the start): an untrained policy
+        # falls at once, and with PT ~60% of a CPU run's samples are then spent lying down.
+        "env.termination.hard_warmup_iterations": 600,
+        # One torch thread: the physics threads run in between, and on a busy 2-core machine two
+        # torch threads in the PPO update oversubscribe the cores (measured here with other jobs running: 18.4 s
+        # per update with two threads, 2.7 s with one).
+        "runner.torch_threads": 1,
+    },
+}
+
+
+def apply_preset(cfg: TrainCfg, name: str) -> TrainCfg:
+    """``cfg`` with preset ``name``'s overrides applied (and recorded in ``cfg.preset``)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+    values = {"preset": name, **PRESETS[name]}
+    return apply_overrides(cfg, [f"{k}={_yaml_value(v)}" for k, v in values.items()])
+
+
+def _yaml_value(value) -> str:
+    return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
 
 
 def to_dict(cfg) -> dict:

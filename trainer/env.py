@@ -20,7 +20,8 @@ noise, groups); by default the actor reads proprioception and the reference only
 the critic everything (319).
 
 Actions: joint position targets = default pose + action_scale * action (BeyondMimic's action
-model, docs/REFERENCES.md),
+model, docs/REFERENCES.md), or with ``EnvCfg.action_offset = "reference"`` the reference's joint
+positions at the frame the step moves to + action_scale * action (a residual),
 held for the 4 substeps of a policy step after the randomized action delay.
 
 Domain randomization (paper Table: domain randomization), drawn per env at every reset, mapped to
@@ -257,6 +258,15 @@ class TrackingEnv(VecEnv):
             f["root_pos"], f["root_quat"], f["root_lin_vel"], f["root_ang_vel"], tracking
         )
 
+    def action_base(self, frames: torch.Tensor) -> torch.Tensor:
+        """What a zero action targets when the reference is at ``frames`` (E,) long: (E, J) rad,
+        or the default pose (J,) (see ``EnvCfg.action_offset``)."""
+        if self.cfg.action_offset == "reference":
+            a, b, _ = self._ref_fields["joint_pos"]
+            # clamped: a clip's last frame is never stepped from, but the library's last row ends all
+            return self._ref_table.index_select(0, frames.clamp_max(self.num_frames - 1))[:, a:b]
+        return self.default_joint_pos
+
     # -------------------------------------------------------------------------------- evaluation
     def robot_tracking_state(self) -> TrackingState:
         """The robot's :class:`TrackingState` at the backend's current state (paper Appendix)."""
@@ -334,7 +344,7 @@ class TrackingEnv(VecEnv):
         # A copy: resets zero rows of the env's action buffers in place, and the caller (rsl-rl's
         # rollout storage) still holds the tensor it passed.
         self.actions = actions.to(self.device, torch.float32, copy=True)
-        target = self.default_joint_pos + self.action_scale * self.actions
+        target = self.action_base(self.frame + 1) + self.action_scale * self.actions
         # Action delay (paper Table: DR): the previous target holds for the first `delay` substeps.
         held = (self._substep < self.delay.unsqueeze(1)).unsqueeze(-1)
         targets = torch.where(held, self.prev_target.unsqueeze(1), target.unsqueeze(1))
@@ -460,7 +470,7 @@ class TrackingEnv(VecEnv):
         self.episode_length_buf[env_ids] = 0
         self.actions[env_ids] = 0.0
         self.prev_actions[env_ids] = 0.0
-        self.prev_target[env_ids] = self.default_joint_pos
+        self.prev_target[env_ids] = self.action_base(t0)
         self.push_timer[env_ids] = self._push_interval(E)
 
         qpos, qvel = self._reset_state(self.reference(t0))

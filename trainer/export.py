@@ -4,9 +4,11 @@ The graph maps ``obs`` (batch, D) float32, the actor observation of
 :mod:`stubborn.trainer.observations` (terms and order in the ``observation_names`` /
 ``observation_dims`` metadata; D = 157 for the default proprioceptive layout), to ``actions``
 (batch, 29), the deterministic action (the Gaussian's mean); joint position targets are
-``default_joint_pos + action_scale * actions``, tracked by PD gains ``joint_stiffness`` /
-``joint_damping``. The observation normalizer is folded into the first linear layer, so the graph
-is a plain MLP (Gemm / Elu) fed with raw observations.
+``default_joint_pos + action_scale * actions`` (metadata ``action_offset`` "default"), or the
+reference motion's joint positions at the frame being stepped to ``+ action_scale * actions``
+("reference": a residual policy), tracked by PD gains ``joint_stiffness`` / ``joint_damping``.
+The observation normalizer is folded into the first linear layer, so the graph is a plain MLP
+(Gemm / Elu) fed with raw observations.
 
 Metadata (``metadata_props``; lists are comma-separated, as mjlab writes them):
 
@@ -17,7 +19,7 @@ Metadata (``metadata_props``; lists are comma-separated, as mjlab writes them):
     the actor reads joint encoders, IMU, last action and the reference only; "privileged": it also
     reads observation_privileged_terms, which need a state estimator, e.g. anchor_pos and the
     world root height), root_body_name, robot_fingerprint, policy_dt (s), iteration (PPO
-    iterations of the checkpoint).
+    iterations of the checkpoint), action_offset ("default" or "reference", above).
 
 That is everything a deployment stack needs besides the robot model: :mod:`stubborn.trainer.sim2sim`
 runs a policy from this file and its metadata alone.
@@ -77,6 +79,7 @@ def policy_metadata(state: dict, checkpoint: str | Path, robot: RobotConfig) -> 
         "joint_damping": _csv(robot.kd),
         "default_joint_pos": _csv(robot.default_joint_pos),
         "action_scale": _csv(robot.action_scale),
+        "action_offset": checkpoint_config(state).env.action_offset,
         "observation_names": _csv(name for name, _ in layout),
         "observation_dims": _csv(int(n) for _, n in layout),
         "observation_layout": kind,

@@ -6,7 +6,9 @@ the policy is read from the ONNX file's metadata (:mod:`stubborn.trainer.export`
 
     joint_names          which MuJoCo joint/actuator each action and joint observation column is
     joint_stiffness/damping   PD gains written into the position actuators
-    default_joint_pos, action_scale   target = default_joint_pos + action_scale * action
+    default_joint_pos, action_scale, action_offset   target = default_joint_pos + action_scale *
+                         action, or (offset "reference") reference joint_pos of the next frame +
+                         action_scale * action
     policy_dt            control period; physics substeps = policy_dt / the model's timestep
     observation_names/dims   the actor's terms and their order (trainer.observations)
     body_names, anchor_body_name, root_body_name   the tracked bodies, anchor and root
@@ -49,6 +51,7 @@ class PolicyMetadata:
     damping: np.ndarray  # (J,) N m s/rad
     default_joint_pos: np.ndarray  # (J,) rad
     action_scale: np.ndarray  # (J,) rad per unit action
+    action_offset: str  # "default" or "reference" (what a zero action targets)
     policy_dt: float  # s
     observation_names: list[str]
     observation_dims: list[int]
@@ -88,6 +91,8 @@ class PolicyMetadata:
             damping=floats("joint_damping"),
             default_joint_pos=floats("default_joint_pos"),
             action_scale=floats("action_scale"),
+            # files exported before the setting existed are default-pose policies
+            action_offset=meta.get("action_offset", "default"),
             policy_dt=float(meta["policy_dt"]),
             observation_names=meta["observation_names"].split(","),
             observation_dims=[int(v) for v in meta["observation_dims"].split(",")],
@@ -260,7 +265,12 @@ class Sim2Sim:
             action = self.session.run(None, {"obs": obs.astype(np.float32)})[0][0].astype(
                 np.float64
             )
-            d.ctrl[self.actuators] = meta.default_joint_pos + meta.action_scale * action
+            base = (
+                ref_all["joint_pos"][k, order].double().numpy()
+                if meta.action_offset == "reference"
+                else meta.default_joint_pos
+            )
+            d.ctrl[self.actuators] = base + meta.action_scale * action
             for _ in range(self.decimation):
                 mujoco.mj_step(m, d)
             if not np.isfinite(d.qvel).all() or np.abs(d.qvel).max() > 1000.0:

@@ -32,24 +32,24 @@ def lib(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def exports(lib, tmp_path_factory):
-    """Layout (actor_anchor_pos) -> (checkpoint, ONNX), made once per module."""
+    """(actor_anchor_pos, action_offset) -> (checkpoint, ONNX), made once per module."""
     made = {}
 
-    def get(actor_anchor_pos: bool):
-        if actor_anchor_pos not in made:
-            made[actor_anchor_pos] = exported(
-                lib, tmp_path_factory.mktemp("export"), actor_anchor_pos
-            )
-        return made[actor_anchor_pos]
+    def get(actor_anchor_pos: bool, action_offset: str = "default"):
+        key = (actor_anchor_pos, action_offset)
+        if key not in made:
+            made[key] = exported(lib, tmp_path_factory.mktemp("export"), *key)
+        return made[key]
 
     return get
 
 
-def exported(lib, folder, actor_anchor_pos: bool):
+def exported(lib, folder, actor_anchor_pos: bool, action_offset: str = "default"):
     """An untrained tiny policy with non-trivial normalizer statistics: checkpoint and ONNX."""
     cfg = TrainCfg(motions=lib)
     cfg.env.num_envs = 2
     cfg.env.observations.anchor_pos.actor = actor_anchor_pos
+    cfg.env.action_offset = action_offset
     cfg.policy.actor_hidden_dims = [32, 32]
     cfg.policy.critic_hidden_dims = [32, 32]
     torch.manual_seed(0)
@@ -65,13 +65,18 @@ def exported(lib, folder, actor_anchor_pos: bool):
     return ckpt, policy
 
 
-@pytest.mark.parametrize("actor_anchor_pos", [False, True])
-def test_sim2sim_agrees_with_eval_of_the_checkpoint(lib, exports, tmp_path, actor_anchor_pos):
-    ckpt, policy = exports(actor_anchor_pos)
+@pytest.mark.parametrize(
+    "actor_anchor_pos, action_offset", [(False, "default"), (True, "default"), (False, "reference")]
+)
+def test_sim2sim_agrees_with_eval_of_the_checkpoint(
+    lib, exports, tmp_path, actor_anchor_pos, action_offset
+):
+    ckpt, policy = exports(actor_anchor_pos, action_offset)
     report = evaluate_checkpoint(ckpt, lib, num_envs=2)
     alone = tmp_path / "policy.onnx"  # sim2sim reads the ONNX file only: nothing else beside it
     shutil.copy(policy, alone)
     sim = Sim2Sim(alone)
+    assert sim.meta.action_offset == action_offset
     assert sim.meta.observation_layout == ("privileged" if actor_anchor_pos else "proprioceptive")
     assert sim.obs_dim == (160 if actor_anchor_pos else 157)
     library = sim.open_library(lib)

@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from . import quat as Q
-from .library import LibraryError, MotionLibrary
+from .library.reader import MotionLibrary
+from .library.schema import LibraryError
 from .robot import data_path, load_robot_config
 from .trajectory import RobotTrajectory, resample
 

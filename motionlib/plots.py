@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .library import MotionLibrary
+from .library.reader import MotionLibrary
 
 
 def plot_clip(lib: MotionLibrary, clip: str, out: str | os.PathLike) -> Path:

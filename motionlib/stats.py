@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .library import ClipInfo, MotionLibrary
+from .library.reader import MotionLibrary
+from .library.schema import ClipInfo
 from .robot import build_mj_model, joint_qpos_indices
 
 

@@ -317,7 +317,7 @@ HOLDER = textwrap.dedent("""
 
 def test_second_writer_refuses_naming_the_first_and_a_killed_ones_lock_is_taken_over(tmp_path):
     path = write_lib(tmp_path / "lib.h5", walk_trajectory("first"))
-    repo = str(Path(__file__).resolve().parents[2])
+    repo = str(Path(__file__).resolve().parents[3])
     proc = subprocess.Popen(
         [sys.executable, "-c", HOLDER, str(path)],
         stdout=subprocess.PIPE,

@@ -46,13 +46,13 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 # (label, LAFAN1 file stem, start s, end s): what each segment is, read off the source's hip and
 # head heights (the ground routine lies on the floor until ~119 s, crawls and kneels until ~153 s,
-# stands up by ~156 s).
+# stands up by ~156 s; the obstacle course crouches at ~146 s, on flat ground from 143 s on).
 SEGMENTS = [
     ("walk", "walk4_subject1", 10.0, 30.0),
     ("dance", "dance1_subject1", 20.0, 40.0),
     ("floor_to_knees", "ground1_subject4", 117.0, 125.0),
     ("kneel_to_stand", "ground1_subject4", 150.0, 158.0),
-    ("crouch", "obstacles1_subject1", 140.0, 150.0),
+    ("crouch", "obstacles1_subject1", 143.0, 151.0),
 ]
 CURVES = [
     ("tracking/keypoint_error", "keypoint error e_kp (m)"),

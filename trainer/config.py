@@ -256,6 +256,11 @@ PRESETS: dict[str, dict[str, object]] = {
         # Residual actions around the reference (see EnvCfg.action_offset): on a CPU budget of
         # ~1e7 steps a default-pose policy is still learning to stand when the time runs out.
         "env.action_offset": "reference",
+        # Exploration noise sized for residual actions: std 1 is +-0.25 effort/kp rad on every
+        # joint target (0.55 rad at the hips) around a motion the policy already follows; with
+        # 0.4, hard-terminated episodes after 30 iterations last 45 steps instead of 33 (measured
+        # here on the benchmarks/train_real.py segments).
+        "policy.init_std": 0.4,
         # Hard termination first, then PT (the paper uses PT from the start): an untrained policy
         # falls at once, and with PT ~60% of a CPU run's samples are then spent lying down.
         "env.termination.hard_warmup_iterations": 600,

@@ -26,6 +26,9 @@ Added in schema version 2 (a version-1 file reads as all frames flat, no boxes, 
                                            attr names (JSON list, S); NaN for clips without one
     /clips/support           (C,) str      JSON list of support boxes {lo, hi (2,) m, top m,
                                            top_human m, segments [[start, stop] library frames]}
+    /clips/source_range_s    (C, 2) float64 s (optional): times of the clip's first and last frame
+                                           in its source file (``retarget --start/--end``); NaN
+                                           where not known (imported motion)
 
 The bottom of the package: every other module of it imports from here, this one from none of them.
 """
@@ -79,6 +82,7 @@ class ClipInfo:
     length: int
     quality: dict = field(default_factory=dict)
     support: list = field(default_factory=list)  # support boxes (dicts, see the module docstring)
+    source_range_s: tuple[float, float] | None = None  # s within the source file; None: unknown
 
     @property
     def stop(self) -> int:

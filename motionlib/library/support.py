@@ -1,6 +1,7 @@
 """Schema version 2: support above the floor and the source skeleton (see :mod:`.schema`).
 
-The per-frame `flat_ground` flags, the optional source skeleton and the per-clip support boxes:
+The per-frame `flat_ground` flags, the optional source skeleton, the per-clip support boxes and
+the optional source time range:
 created with a new file, added to a version-1 file being appended to, written per clip, read and
 checked on open.
 """
@@ -44,10 +45,16 @@ def support_frames(src: h5py.File, c: ClipInfo) -> dict[str, np.ndarray]:
 
 
 def write_support(
-    h: h5py.File, frames: dict, start: int, n: int, boxes: list, keypoint_names
+    h: h5py.File,
+    frames: dict,
+    start: int,
+    n: int,
+    boxes: list,
+    keypoint_names,
+    source_range_s: tuple[float, float] | None = None,
 ) -> None:
-    """Append a clip's flat_ground (all True if absent), source skeleton (NaN if absent) and
-    support boxes."""
+    """Append a clip's flat_ground (all True if absent), source skeleton (NaN if absent), support
+    boxes and source time range (NaN if not known)."""
     flat = frames.get("flat_ground")
     ds = h["frames/flat_ground"]
     ds.resize(start + n, axis=0)
@@ -76,6 +83,14 @@ def write_support(
     col = h["clips/support"]
     col.resize(col.shape[0] + 1, axis=0)
     col[-1] = json.dumps(boxes)
+    c = col.shape[0] - 1
+    if source_range_s is not None and "source_range_s" not in h["clips"]:
+        create_dataset(h["clips"], "source_range_s", (2,), np.float64, 256).resize(c, axis=0)
+        h["clips/source_range_s"][:] = np.nan  # clips written before the first known range
+    if "source_range_s" in h["clips"]:
+        ds = h["clips/source_range_s"]
+        ds.resize(c + 1, axis=0)
+        ds[c] = (np.nan, np.nan) if source_range_s is None else source_range_s
 
 
 def read_support(
@@ -98,6 +113,14 @@ def read_support(
         raise LibraryError(path, "clips/support has a different length than the clip table")
     for c, s in zip(clips, support):
         c.support = json.loads(s or "[]")
+    if "clips/source_range_s" in h:
+        ranges = h["clips/source_range_s"][...]
+        if ranges.shape != (len(clips), 2):
+            raise LibraryError(
+                path, f"clips/source_range_s has shape {ranges.shape}, expected {(len(clips), 2)}"
+            )
+        for c, r in zip(clips, ranges):
+            c.source_range_s = (float(r[0]), float(r[1])) if np.isfinite(r).all() else None
     names = []
     if "frames/source_keypoints" in h:
         ds = h["frames/source_keypoints"]

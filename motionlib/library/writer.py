@@ -252,6 +252,7 @@ class LibraryWriter:
             n,
             {k: float(v) for k, v in traj.quality.items()},
             [resample_box(b, traj.fps, self.fps) for b in traj.support_boxes],
+            traj.source_range_s,
         )
         problem = check_values(
             frames,
@@ -286,6 +287,7 @@ class LibraryWriter:
             n,
             info.quality,
             info.support,
+            info.source_range_s,
         )
         clips = self._h5["clips"]
         c = clips["name"].shape[0]
@@ -294,7 +296,7 @@ class LibraryWriter:
         row = {**info.__dict__, "quality": json.dumps(info.quality)}
         for key in CLIP_COLUMNS:
             clips[key][c] = row[key]
-        write_support(self._h5, frames, start, n, info.support, keypoint_names)
+        write_support(self._h5, frames, start, n, info.support, keypoint_names, info.source_range_s)
         self._h5.attrs["num_frames"] = start + n
         self._names.add(info.name)
         return info

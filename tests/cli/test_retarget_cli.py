@@ -150,3 +150,31 @@ def test_mixed_amass_and_bvh_folder(tmp_path):
     assert (
         result.exit_code == 0 and len(MotionLibrary.open(tmp_path / "a.h5", fields=()).clips) == 1
     )
+
+
+def test_start_end_cut_the_same_seconds_of_every_file(tmp_path):
+    """A folder with --start/--end: every clip is those seconds of its file, named by the range;
+    a file too short for the range fails by itself with the reason, the others are written."""
+    src = _folder(tmp_path, bad=False)
+    write_clip(src / "short_subject9.bvh", make_lafan1_walk(0.8, 30.0, seed=9))
+    out, report = tmp_path / "seg.h5", tmp_path / "seg.json"
+    args = ["retarget", str(src), "-o", str(out), "--jobs", "1", "--start", "0.5", "--end", "1.5"]
+    result = runner.invoke(app, [*args, "--report", str(report)])
+    assert result.exit_code == 1, result.output
+    assert "short_subject9" in result.output and "past its end" in result.output
+    lib = MotionLibrary.open(out)
+    assert sorted(c.name for c in lib.clips) == [
+        "walk1_subject1_0.5-1.5s",
+        "walk2_subject2_0.5-1.5s",
+    ]
+    assert all(c.length == 51 for c in lib.clips)  # 1 s at 50 Hz, both ends kept
+    assert [c.source_range_s for c in lib.clips] == [(0.5, 1.5), (0.5, 1.5)]
+    doc = json.loads(report.read_text())
+    ok = [c for c in doc["clips"] if c["status"] == "ok"]
+    assert [c["source_frames"] for c in ok] == [31, 31] and ok[0]["source_range_s"] == [0.5, 1.5]
+    # --resume knows the segments by their names; a bad range is refused before any work
+    again = runner.invoke(app, [*args, "--resume"])
+    assert "2 clip(s) already in" in again.output
+    assert [c.source_range_s for c in MotionLibrary.open(out).clips] == [(0.5, 1.5), (0.5, 1.5)]
+    bad = runner.invoke(app, ["retarget", str(src), "-o", str(out), "--start", "2", "--end", "1"])
+    assert bad.exit_code == 2 and "--end must be" in bad.output

@@ -28,10 +28,10 @@ from pathlib import Path
 import torch
 from env_speed import synthetic_library
 
-from stubborn.trainer.backend import resolve_backend
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
-from stubborn.trainer.train import StubbornRunner
+from stubborn.trainer.physics import resolve_backend
+from stubborn.trainer.rl.runner import StubbornRunner
 
 
 def sync(device: torch.device) -> None:

@@ -26,8 +26,9 @@ from stubborn.motionlib.robot import load_robot_config
 from stubborn.motionlib.trajectory import RobotTrajectory
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
-from stubborn.trainer.evaluate import eval_env_cfg, evaluate_checkpoint
-from stubborn.trainer.train import StubbornRunner
+from stubborn.trainer.eval.rollout import eval_env_cfg
+from stubborn.trainer.evaluate import evaluate_checkpoint
+from stubborn.trainer.rl.runner import StubbornRunner
 
 
 def synthetic_library(path: Path, clips: int, seconds: float) -> None:

@@ -5,7 +5,7 @@
 #   bash benchmarks/gpu_check.sh            # PYTHON=... to use another interpreter
 #
 # 1. install this checkout and the [gpu] extra (skipped when they import)       <= 30 + 30 s
-# 2. parity test against MuJoCo C on CUDA (tests/trainer/test_backend_warp.py); on a cold Warp cache
+# 2. parity test against MuJoCo C on CUDA (tests/trainer/physics/test_backend_warp.py); on a cold Warp cache
 #    this is where the CUDA kernels compile (cached for the next parts)          <= 110 s
 # 3. physics / env.step / end-to-end PPO throughput at 1024, 4096, 8192 envs    <= 95 s
 # 4. 3 minutes of training at 4096 envs, paper defaults (PT from the first iteration, AdpS,
@@ -43,7 +43,7 @@ $PY -c "import mujoco_warp, warp; print('mujoco_warp', mujoco_warp.__version__ i
     || { echo "MuJoCo Warp is not importable: nothing else can run"; exit 1; }
 
 part "2. parity test on $WARP_DEVICE (compiles the kernels into the Warp cache)"
-STUBBORN_WARP_DEVICE=$WARP_DEVICE timeout 110 $PY -m pytest -q -x -p no:cacheprovider tests/trainer/test_backend_warp.py \
+STUBBORN_WARP_DEVICE=$WARP_DEVICE timeout 110 $PY -m pytest -q -x -p no:cacheprovider tests/trainer/physics/test_backend_warp.py \
     -k "not cli_trains" -s 2>&1 | grep -v "^Module " | tail -15 || true
 
 part "3. throughput on $DEVICE"

@@ -18,8 +18,8 @@ import json
 import math
 import time
 
+from stubborn.trainer.eval.recovery import FallenTest, PushTest
 from stubborn.trainer.evaluate import evaluate_checkpoint
-from stubborn.trainer.recovery import FallenTest, PushTest
 
 
 def pct(r: dict) -> str:

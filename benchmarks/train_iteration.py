@@ -17,7 +17,7 @@ from env_speed import synthetic_library
 
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
-from stubborn.trainer.train import StubbornRunner
+from stubborn.trainer.rl.runner import StubbornRunner
 
 
 def main() -> None:

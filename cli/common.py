@@ -130,7 +130,7 @@ BACKEND_HELP = (
 
 def check_backend(backend: str | None) -> None:
     """Refuse a --backend value the trainer does not know (None: not given)."""
-    from ..trainer.backend import BACKENDS
+    from ..trainer.physics import BACKENDS
 
     if backend is not None and backend not in BACKENDS:
         names = f"{', '.join(BACKENDS[:-1])} or {BACKENDS[-1]}"

@@ -28,7 +28,7 @@ _MOTIONS = typer.Option(
 def _tests(
     push, push_time, push_window, thresholds, trials, seed, fallen, fallen_window, fallen_threshold
 ):
-    from ..trainer.recovery import FallenTest, PushTest
+    from ..trainer.eval.recovery import FallenTest, PushTest
 
     push_test = fallen_test = None
     if push is not None:
@@ -310,7 +310,7 @@ def export(
     ),
 ) -> None:
     """Export the policy to ONNX (normalizer folded in) with BeyondMimic/mjlab deployment metadata."""
-    from ..trainer.export import export_onnx
+    from ..trainer.rl.export import export_onnx
 
     out = out or checkpoint.with_suffix(".onnx")
     metadata = export_onnx(checkpoint, out)
@@ -359,8 +359,8 @@ def play(
     """
     from ..motionlib.render import render_qpos
     from ..motionlib.robot import load_robot_config
+    from ..trainer.eval.recovery import PushTest
     from ..trainer.evaluate import evaluate_checkpoint, ghost_qpos
-    from ..trainer.recovery import PushTest
 
     require_library(motions)
     if out.suffix.lower() not in (".mp4", ".gif"):

@@ -43,7 +43,7 @@ def sim2sim(
     model builder, and nothing from the checkpoint: observation layout, joint order, gains,
     default pose, action scale and policy rate come from the ONNX metadata. Reports the metrics of
     `stubborn eval` (MPBPE, MPJPE, MPJVE, Δacc, success) on each clip from its first frame."""
-    from ..trainer.sim2sim import Sim2Sim
+    from ..trainer.eval.sim2sim import Sim2Sim
 
     if out is not None and out.suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"{out}: output must end in .mp4 or .gif")

@@ -95,8 +95,8 @@ def train(
     ),
 ) -> None:
     """Train a tracking policy with probabilistic termination and adaptive sampling (rsl-rl PPO)."""
-    from ..trainer.backend import resolve_backend
     from ..trainer.config import TrainCfg, apply_overrides
+    from ..trainer.physics import resolve_backend
     from ..trainer.train import config_from_checkpoint
     from ..trainer.train import train as run_training
 

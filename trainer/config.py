@@ -1,334 +1,44 @@
-"""Typed configuration of a training run; defaults are the paper's values (and BeyondMimic's where
-the paper follows it without giving numbers).
-
-A run is described by one :class:`TrainCfg`; :func:`to_dict` / :func:`from_dict` round-trip it
-through plain data (the ``config.yaml`` a run writes next to its outputs and the copy stored in
-every checkpoint), and :func:`apply_overrides` sets any field from ``section.field=value`` strings
-(the CLI's ``--set``).
+"""The configuration of a training run in one place: every section's dataclass and the helpers
+that read, override and write it. Each is defined next to what it configures (the env's in
+:mod:`.env.config` and the terms' modules, the run's in :mod:`.rl.config`, the recovery probe's in
+:mod:`.eval.recovery`); this module gathers them for users and the CLI.
 """
 
-from __future__ import annotations
+from .env.config import DomainRandCfg, EnvCfg, PushCfg, ResetCfg
+from .env.observations import ObservationsCfg
+from .env.rewards import RewardCfg
+from .env.sampling import AdaptiveSamplingCfg
+from .env.termination import TerminationCfg
+from .eval.recovery import RecoveryProbeCfg
+from .rl.config import (
+    PolicyCfg,
+    PPOCfg,
+    RunnerCfg,
+    TrainCfg,
+    apply_overrides,
+    dump_yaml,
+    from_dict,
+    rsl_rl_config,
+    to_dict,
+)
 
-import dataclasses
-import math
-import types
-import typing
-from dataclasses import dataclass, field
-
-import yaml
-
-from .observations import ObservationsCfg
-from .recovery import RecoveryProbeCfg
-from .rewards import RewardCfg
-from .sampling import AdaptiveSamplingCfg
-from .termination import TerminationCfg
-
-
-@dataclass
-class ResetCfg:
-    """Perturbation of the reference state an episode starts from (BeyondMimic's ranges, +-a)."""
-
-    pos_xy: float = 0.05
-    """m."""
-    pos_z: float = 0.01
-    """m."""
-    roll_pitch: float = 0.1
-    """rad."""
-    yaw: float = 0.2
-    """rad."""
-    lin_vel_xy: float = 0.5
-    """m/s, world frame."""
-    lin_vel_z: float = 0.2
-    ang_vel_roll_pitch: float = 0.52
-    """rad/s, world frame."""
-    ang_vel_yaw: float = 0.78
-    joint_pos: float = 0.1
-    """rad, then clipped to the joint limits."""
-
-
-@dataclass
-class PushCfg:
-    """Random root-velocity kicks during training (BeyondMimic's push_by_setting_velocity)."""
-
-    enabled: bool = True
-    interval_s: tuple[float, float] = (1.0, 3.0)
-    """Time between pushes, drawn per env, s."""
-    lin_vel_xy: float = 0.5
-    """Added root linear velocity U(-a, a), m/s, world frame."""
-    lin_vel_z: float = 0.2
-    ang_vel_roll_pitch: float = 0.52
-    """Added root angular velocity U(-a, a), rad/s, world frame."""
-    ang_vel_yaw: float = 0.78
-
-
-@dataclass
-class DomainRandCfg:
-    """paper Table: domain randomization; drawn per env at every reset (U = uniform).
-
-    Friction: MuJoCo's contact model has one coefficient mu, which bounds the friction cone (a
-    contact sticks while |F_t| <= mu F_n, the role of the paper's static friction) and is also the
-    coefficient of a sliding contact. We draw mu from the paper's static range and apply it to every
-    floor contact (the floor has geom priority, so its mu is used as is). The paper's dynamic range
-    [0.4, 0.8] has no counterpart: MuJoCo cannot make sliding weaker than sticking.
-    """
-
-    enabled: bool = True
-    friction: tuple[float, float] = (0.6, 1.0)
-    """Floor friction coefficient (the paper's static friction range)."""
-    action_delay_s: tuple[float, float] = (0.0, 0.02)
-    """Delay before a new target reaches the motors, s; rounded to whole substeps of sim_dt."""
-    kp_kd_scale: tuple[float, float] = (0.8, 1.2)
-    """Factor on each joint's Kp and, drawn independently, on its Kd."""
-    armature_scale: tuple[float, float] = (0.8, 1.2)
-    """Factor on each joint's armature."""
-    link_mass_scale: tuple[float, float] = (0.8, 1.2)
-    """Factor on each link's mass and inertia, drawn per link."""
-    base_mass_add: tuple[float, float] = (-5.0, 5.0)
-    """kg added to the base body."""
-    base_com_add: tuple[float, float] = (-0.05, 0.05)
-    """m added to each coordinate of the base body's centre of mass (body frame)."""
-    base_body: str = "torso_link"
-    """The "base" of the table. The G1 pelvis weighs 3.8 kg and cannot lose 5 kg; the torso
-    (6.8 kg, the anchor body, the body BeyondMimic's base_com event randomizes) can."""
-
-
-@dataclass
-class EnvCfg:
-    verify_library: bool = True
-    """Check the library's values when it is opened (joint limits, unit quaternions, velocities
-    against positions; ``--no-verify`` skips it: about 2 s per 800k frames)."""
-    num_envs: int = 4096
-    """BeyondMimic's count; CPU runs use a few hundred (``--num-envs``)."""
-    episode_length: int = 1000
-    """T_max, control steps (paper: 1000 = 20 s at 50 Hz)."""
-    backend: str = "auto"
-    """Physics: "cpu" (MuJoCo, CPU threads), "warp" (MuJoCo Warp on the run's device), or "auto"
-    (warp on a CUDA device, cpu otherwise)."""
-    nthread: int = 0
-    """Physics threads of the CPU backend; 0 = the cores this process may use."""
-    nconmax: int = 48
-    """MuJoCo Warp: contacts allocated per env (pooled over envs)."""
-    njmax: int = 320
-    """MuJoCo Warp: constraint rows allocated per env (4 per pyramidal contact + joint limits);
-    an env that needs more (or more contacts than ``nconmax``) counts as diverged and is reset."""
-    max_qvel: float = 1000.0
-    """|qvel| (rad/s or m/s) above which an env's physics counts as exploded and is reset."""
-    termination: TerminationCfg = field(default_factory=TerminationCfg)
-    sampling: AdaptiveSamplingCfg = field(default_factory=AdaptiveSamplingCfg)
-    rewards: RewardCfg = field(default_factory=RewardCfg)
-    observations: ObservationsCfg = field(default_factory=ObservationsCfg)
-    reset: ResetCfg = field(default_factory=ResetCfg)
-    push: PushCfg = field(default_factory=PushCfg)
-    domain_rand: DomainRandCfg = field(default_factory=DomainRandCfg)
-
-
-@dataclass
-class PolicyCfg:
-    """Actor and critic MLPs (BeyondMimic's sizes), rsl-rl ``MLPModel``."""
-
-    actor_hidden_dims: list[int] = field(default_factory=lambda: [512, 256, 128])
-    critic_hidden_dims: list[int] = field(default_factory=lambda: [512, 256, 128])
-    activation: str = "elu"
-    init_std: float = 1.0
-    obs_normalization: bool = True
-
-
-@dataclass
-class PPOCfg:
-    """rsl-rl PPO arguments (BeyondMimic's values)."""
-
-    learning_rate: float = 1.0e-3
-    schedule: str = "adaptive"
-    desired_kl: float = 0.01
-    gamma: float = 0.99
-    lam: float = 0.95
-    clip_param: float = 0.2
-    entropy_coef: float = 0.005
-    value_loss_coef: float = 1.0
-    use_clipped_value_loss: bool = True
-    max_grad_norm: float = 1.0
-    num_learning_epochs: int = 5
-    num_mini_batches: int = 4
-
-
-@dataclass
-class RunnerCfg:
-    num_steps_per_env: int = 24
-    max_iterations: int = 30000
-    save_interval: int = 500
-    """Iterations between checkpoints (one is also written at the end and on Ctrl-C)."""
-    max_minutes: float = 0.0
-    """Wall-clock budget of one invocation (checkpoint and stop when spent); 0 = none."""
-    seed: int = 1
-    device: str = "cpu"
-    torch_threads: int = 0
-    """torch intra-op threads for the PPO update (collection always uses 1); 0 keeps torch's default."""
-
-
-@dataclass
-class TrainCfg:
-    motions: str = ""
-    """Motion library (.h5)."""
-    run_dir: str = "runs/stubborn"
-    env: EnvCfg = field(default_factory=EnvCfg)
-    policy: PolicyCfg = field(default_factory=PolicyCfg)
-    algorithm: PPOCfg = field(default_factory=PPOCfg)
-    runner: RunnerCfg = field(default_factory=RunnerCfg)
-    recovery_probe: RecoveryProbeCfg = field(default_factory=RecoveryProbeCfg)
-
-    def validate(self) -> None:
-        """Raise ValueError for settings that cannot work together."""
-        env = self.env
-        if env.num_envs < 1 or env.episode_length < 1:
-            raise ValueError("env.num_envs and env.episode_length must be positive")
-        if env.sampling.t_max != env.episode_length:
-            raise ValueError(
-                f"env.sampling.t_max ({env.sampling.t_max}) must equal env.episode_length "
-                f"({env.episode_length}): T_max is the same in paper Eqs. (5)-(6)"
-            )
-        if self.runner.num_steps_per_env * env.num_envs < self.algorithm.num_mini_batches:
-            raise ValueError("fewer samples per iteration than PPO mini-batches")
-        for name in (
-            "friction",
-            "action_delay_s",
-            "kp_kd_scale",
-            "armature_scale",
-            "link_mass_scale",
-            "base_mass_add",
-            "base_com_add",
-        ):
-            lo, hi = getattr(env.domain_rand, name)
-            if not lo <= hi:
-                raise ValueError(f"env.domain_rand.{name}: low {lo} > high {hi}")
-        if env.backend not in ("auto", "cpu", "warp"):
-            raise ValueError(f"env.backend must be auto, cpu or warp, got {env.backend!r}")
-        if env.nthread < 0 or env.nconmax < 1 or env.njmax < 1:
-            raise ValueError("env.nthread must be >= 0, env.nconmax and env.njmax >= 1")
-        if env.termination.hard_warmup_iterations < 0:
-            raise ValueError("env.termination.hard_warmup_iterations must be >= 0")
-        if env.rewards.joint_error not in ("mean", "sum"):
-            raise ValueError(
-                f"env.rewards.joint_error must be 'mean' or 'sum', got {env.rewards.joint_error!r}"
-            )
-        if env.termination.orientation_error not in ("tilt", "full"):
-            raise ValueError(
-                "env.termination.orientation_error must be 'tilt' or 'full', "
-                f"got {env.termination.orientation_error!r}"
-            )
-        obs = env.observations
-        terms = [f.name for f in dataclasses.fields(obs) if "func" in f.metadata]
-        if not any(getattr(obs, name).actor for name in terms):
-            raise ValueError("env.observations: no term is in the actor group")
-        if (
-            env.termination.p_term < 0
-            or env.termination.p_term > 1
-            or not math.isfinite(env.termination.p_term)
-        ):
-            raise ValueError("env.termination.p_term must lie in [0, 1]")
-
-
-def to_dict(cfg) -> dict:
-    """Plain nested dict (tuples become lists) for yaml/json and checkpoints."""
-    return dataclasses.asdict(cfg, dict_factory=lambda items: {k: _plain(v) for k, v in items})
-
-
-def _plain(value):
-    return [_plain(v) for v in value] if isinstance(value, (list, tuple)) else value
-
-
-def from_dict(cls: type, data: dict):
-    """Inverse of :func:`to_dict`; unknown keys are an error, missing keys keep their defaults."""
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    names = {f.name for f in dataclasses.fields(cls)}
-    for key, value in data.items():
-        if key not in names:
-            raise ValueError(f"unknown configuration key {cls.__name__}.{key}")
-        kwargs[key] = _coerce(hints[key], value, f"{cls.__name__}.{key}")
-    return cls(**kwargs)
-
-
-def _coerce(tp, value, where: str):
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ValueError(f"{where}: expected a mapping")
-        return from_dict(tp, value)
-    origin = typing.get_origin(tp)
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)) or len(value) != len(args):
-            raise ValueError(f"{where}: expected {len(args)} values, got {value!r}")
-        return tuple(_coerce(a, v, where) for a, v in zip(args, value))
-    if origin is list:
-        (arg,) = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{where}: expected a list, got {value!r}")
-        return [_coerce(arg, v, where) for v in value]
-    if origin in (typing.Union, types.UnionType):
-        raise TypeError(f"{where}: union types are not supported in configs")
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{where}: expected true/false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        return str(value)
-    raise TypeError(f"{where}: unsupported config type {tp}")
-
-
-def apply_overrides(cfg: TrainCfg, overrides: list[str]) -> TrainCfg:
-    """Return a copy of ``cfg`` with ``dotted.path=value`` overrides applied (values parsed as YAML,
-    e.g. ``env.domain_rand.enabled=false``, ``env.push.interval_s=[2, 4]``)."""
-    data = to_dict(cfg)
-    for item in overrides:
-        if "=" not in item:
-            raise ValueError(f"override {item!r} is not of the form section.field=value")
-        path, raw = item.split("=", 1)
-        keys = path.strip().split(".")
-        node = data
-        for k in keys[:-1]:
-            if not isinstance(node, dict) or k not in node:
-                raise ValueError(f"override {item!r}: no configuration section {k!r}")
-            node = node[k]
-        if not isinstance(node, dict) or keys[-1] not in node or isinstance(node[keys[-1]], dict):
-            raise ValueError(f"override {item!r}: no configuration field {path!r}")
-        node[keys[-1]] = yaml.safe_load(raw)
-    return from_dict(TrainCfg, data)
-
-
-def dump_yaml(cfg: TrainCfg) -> str:
-    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
-
-
-def rsl_rl_config(cfg: TrainCfg) -> dict:
-    """The ``train_cfg`` dict rsl-rl 5.5.1's ``OnPolicyRunner`` reads."""
-    p = cfg.policy
-    model = {
-        "class_name": "MLPModel",
-        "activation": p.activation,
-        "obs_normalization": p.obs_normalization,
-    }
-    return {
-        "num_steps_per_env": cfg.runner.num_steps_per_env,
-        "save_interval": cfg.runner.save_interval,
-        "obs_groups": {"actor": ["actor"], "critic": ["critic"]},
-        "actor": {
-            **model,
-            "hidden_dims": list(p.actor_hidden_dims),
-            "distribution_cfg": {
-                "class_name": "GaussianDistribution",
-                "init_std": p.init_std,
-                "std_type": "scalar",
-            },
-        },
-        "critic": {**model, "hidden_dims": list(p.critic_hidden_dims)},
-        "algorithm": {"class_name": "PPO", **to_dict(cfg.algorithm)},
-        "check_for_nan": True,
-    }
+__all__ = [
+    "AdaptiveSamplingCfg",
+    "DomainRandCfg",
+    "EnvCfg",
+    "ObservationsCfg",
+    "PPOCfg",
+    "PolicyCfg",
+    "PushCfg",
+    "RecoveryProbeCfg",
+    "ResetCfg",
+    "RewardCfg",
+    "RunnerCfg",
+    "TerminationCfg",
+    "TrainCfg",
+    "apply_overrides",
+    "dump_yaml",
+    "from_dict",
+    "rsl_rl_config",
+    "to_dict",
+]

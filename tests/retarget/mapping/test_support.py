@@ -26,7 +26,7 @@ from stubborn.retarget.mapping import contacts as C
 from stubborn.retarget.mapping.support import _trim_overlaps, human_clear
 from stubborn.retarget.pipeline import Retargeter
 from stubborn.retarget.post.fidelity import LAFAN1_KEYPOINTS, FidelityParams, GeometryScanner
-from stubborn.trainer.sampling import AdaptiveSampler, AdaptiveSamplingCfg, valid_starts
+from stubborn.trainer.env.sampling import AdaptiveSampler, AdaptiveSamplingCfg, valid_starts
 from tests.fixtures.box_step import make_box_step
 from tests.fixtures.synthetic import make_lafan1_walk
 

@@ -9,9 +9,10 @@ import yaml
 from typer.testing import CliRunner
 
 from stubborn.cli.main import app
-from stubborn.trainer.checkpoint import CheckpointMismatch, load_checkpoint
 from stubborn.trainer.config import TrainCfg, apply_overrides, from_dict, to_dict
-from stubborn.trainer.train import StubbornRunner, train
+from stubborn.trainer.rl.checkpoint import CheckpointMismatch, load_checkpoint
+from stubborn.trainer.rl.runner import StubbornRunner
+from stubborn.trainer.train import train
 from tests.fixtures.libraries import write_library
 from tests.fixtures.training import tiny_cfg, tiny_train_args
 
@@ -270,10 +271,10 @@ def test_progress_goes_through_logging_and_the_trainer_never_imports_the_cli(lib
     cfg = tiny_cfg(lib, tmp_path, max_iterations=2, save_interval=100)
     with caplog.at_level("INFO", logger="stubborn.trainer"):
         train(cfg)
-    lines = [r.getMessage() for r in caplog.records if r.name == "stubborn.trainer.train"]
+    lines = [r.getMessage() for r in caplog.records if r.name == "stubborn.trainer.rl.runner"]
     assert [line.split()[1] for line in lines if line.startswith("it ")] == ["1/2", "2/2"]
     code = (
-        "import sys, stubborn.trainer.train, stubborn.trainer.sim2sim; "
+        "import sys, stubborn.trainer.train, stubborn.trainer.eval.sim2sim; "
         "sys.exit(any(m.startswith('stubborn.cli') for m in sys.modules))"
     )
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0

@@ -8,14 +8,18 @@ import math
 import pytest
 import torch
 
-from stubborn.trainer.rewards import RewardCfg, RewardInputs, TrackingState, compute_rewards
-from stubborn.trainer.sampling import (
+from stubborn.trainer.env.rewards import RewardCfg, RewardInputs, TrackingState, compute_rewards
+from stubborn.trainer.env.sampling import (
     AdaptiveSampler,
     AdaptiveSamplingCfg,
     EpisodeErrorTracker,
     keypoint_error,
 )
-from stubborn.trainer.termination import TerminationCfg, probabilistic_termination, termination_at
+from stubborn.trainer.env.termination import (
+    TerminationCfg,
+    probabilistic_termination,
+    termination_at,
+)
 from stubborn.trainer.torch_math import (
     projected_gravity,
     quat_conj,
@@ -627,7 +631,7 @@ def test_rewards_invariant_to_drift():
 
 def test_reward_terms_are_the_table_rows_and_configurable():
     from stubborn.trainer.config import TrainCfg, apply_overrides
-    from stubborn.trainer.rewards import reward_terms
+    from stubborn.trainer.env.rewards import reward_terms
 
     names = [name for name, _, _ in reward_terms(RewardCfg())]
     assert names == [*TRACKING, "action_rate", "undesired_contacts"]

@@ -16,10 +16,10 @@ from typer.testing import CliRunner
 from stubborn.cli.main import app
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
+from stubborn.trainer.eval.sim2sim import Sim2Sim
 from stubborn.trainer.evaluate import evaluate_checkpoint
-from stubborn.trainer.export import export_onnx
-from stubborn.trainer.sim2sim import Sim2Sim
-from stubborn.trainer.train import StubbornRunner
+from stubborn.trainer.rl.export import export_onnx
+from stubborn.trainer.rl.runner import StubbornRunner
 from tests.fixtures.libraries import write_library
 
 

@@ -9,8 +9,8 @@ import pytest
 from typer.testing import CliRunner
 
 from stubborn.cli.main import app
-from stubborn.trainer.backend import available_cores, resolve_backend
 from stubborn.trainer.config import TrainCfg
+from stubborn.trainer.physics import available_cores, resolve_backend
 
 
 def test_auto_is_cpu_off_cuda_and_names_are_checked(monkeypatch):
@@ -42,7 +42,7 @@ def test_the_package_imports_without_mujoco_warp():
         "import stubborn.trainer.train, stubborn.trainer.env, stubborn.cli.main\n"
         "print('imported')\n"
         "try:\n"
-        "    import stubborn.trainer.backend_warp\n"
+        "    import stubborn.trainer.physics.warp\n"
         "except ImportError as exc:\n"
         "    print(exc)\n"
     )

@@ -1,7 +1,7 @@
 """ONNX export of a tracking policy for deployment, with the metadata BeyondMimic/mjlab stacks read.
 
 The graph maps ``obs`` (batch, D) float32, the actor observation of
-:mod:`stubborn.trainer.observations` (terms and order in the ``observation_names`` /
+:mod:`stubborn.trainer.env.observations` (terms and order in the ``observation_names`` /
 ``observation_dims`` metadata; D = 157 for the default proprioceptive layout), to ``actions``
 (batch, 29), the deterministic action (the Gaussian's mean); joint position targets are
 ``default_joint_pos + action_scale * actions``, tracked by PD gains ``joint_stiffness`` /
@@ -19,7 +19,7 @@ Metadata (``metadata_props``; lists are comma-separated, as mjlab writes them):
     world root height), root_body_name, robot_fingerprint, policy_dt (s), iteration (PPO
     iterations of the checkpoint).
 
-That is everything a deployment stack needs besides the robot model: :mod:`stubborn.trainer.sim2sim`
+That is everything a deployment stack needs besides the robot model: :mod:`stubborn.trainer.eval.sim2sim`
 runs a policy from this file and its metadata alone.
 
 Stubborn's observation terms are named after what they are, not after mjlab's terms: ``anchor_pos``
@@ -41,9 +41,9 @@ import onnx
 import torch
 from rsl_rl.modules import EmpiricalNormalization
 
-from ..motionlib.robot import RobotConfig, load_robot_config
+from ...motionlib.robot import RobotConfig, load_robot_config
+from ..env.observations import Dims, layout_kind
 from .checkpoint import checkpoint_config, inference_policy, read_checkpoint
-from .observations import Dims, layout_kind
 
 
 def fold_normalizer(onnx_module: torch.nn.Module) -> torch.nn.Module:

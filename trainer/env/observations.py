@@ -43,8 +43,8 @@ from typing import NamedTuple
 
 import torch
 
+from ..torch_math import projected_gravity, quat_conj, quat_mul, quat_rotate_inverse, quat_to_rot6d
 from .rewards import TrackingState
-from .torch_math import projected_gravity, quat_conj, quat_mul, quat_rotate_inverse, quat_to_rot6d
 
 GROUPS = ("actor", "critic")
 

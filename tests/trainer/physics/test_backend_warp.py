@@ -18,8 +18,8 @@ pytest.importorskip("mujoco_warp", reason="MuJoCo Warp is the optional gpu extra
 
 from stubborn.cli.main import app
 from stubborn.motionlib.robot import load_robot_config
-from stubborn.trainer.backend import MujocoCpuBackend, PhysicsParams
-from stubborn.trainer.backend_warp import _BATCHED_FIELDS, MujocoWarpBackend
+from stubborn.trainer.physics import MujocoCpuBackend, PhysicsParams
+from stubborn.trainer.physics.warp import _BATCHED_FIELDS, MujocoWarpBackend
 from tests.fixtures.libraries import write_library
 from tests.fixtures.training import tiny_train_args
 

@@ -26,7 +26,7 @@ Decisions where the paper leaves a gap:
 - Frames where the source stands on something above the floor (the library's ``flat_ground``
   False: a box that the simulation does not have) are excluded too, by default
   (``flat_ground_only``; not in the paper, whose trainer has the same flat world).
-- Several processes (multi-GPU, :mod:`stubborn.trainer.distributed`): with
+- Several processes (multi-GPU, :mod:`stubborn.trainer.rl.distributed`): with
   :attr:`AdaptiveSampler.reduce` set, :meth:`~AdaptiveSampler.update` only accumulates its
   increments; :meth:`~AdaptiveSampler.synchronize`, called once per env step by every process,
   sums them over processes and then clips, so every process holds the weights of one sampler that

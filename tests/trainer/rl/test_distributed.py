@@ -8,7 +8,7 @@ import socket
 import torch
 import torch.multiprocessing as mp
 
-from stubborn.trainer.distributed import Rank, rank_device
+from stubborn.trainer.rl.distributed import Rank, rank_device
 from tests.fixtures.libraries import write_library
 from tests.fixtures.training import tiny_cfg
 
@@ -30,7 +30,7 @@ def _rank_main(rank: int, world: int, port: int, lib: str, run_dir: str, out: st
         LOCAL_RANK=str(rank),
     )
     torch.set_num_threads(1)
-    from stubborn.trainer import distributed
+    from stubborn.trainer.rl import distributed
     from stubborn.trainer.train import train
 
     cfg = tiny_cfg(lib, run_dir, max_iterations=1, num_steps_per_env=24)
@@ -76,7 +76,7 @@ def test_rank_device_maps_cuda_to_the_local_rank():
 def test_deferred_adps_increments_equal_the_direct_update_once_reduced():
     """With ``reduce`` set, update() only accumulates; synchronize() then gives the weights a direct
     update would (one rank), and the increments of two ranks add up before the clip."""
-    from stubborn.trainer.sampling import AdaptiveSampler
+    from stubborn.trainer.env.sampling import AdaptiveSampler
 
     t0 = torch.tensor([0, 5, 20])
     length = torch.tensor([30, 12, 9])

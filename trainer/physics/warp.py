@@ -3,7 +3,7 @@
 Needs the optional extra ``pip install -e ".[gpu]"`` (``mujoco-warp``, ``warp-lang``); nothing
 else in the package imports this module unless the warp backend is asked for.
 
-Design (same model and interface as :class:`~stubborn.trainer.backend.MujocoCpuBackend`):
+Design (same model and interface as :class:`~stubborn.trainer.physics.cpu.MujocoCpuBackend`):
 
 - One ``mujoco_warp`` model with ``nworld = num_envs``. The fields that domain randomization
   changes, and the constants ``set_const`` derives from them, have one row per world
@@ -48,15 +48,10 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
         "(mujoco-warp, warp-lang), or train with --backend cpu"
     ) from exc
 
-from ..motionlib.robot import RobotConfig
-from .backend import (
-    PhysicsParams,
-    StoredStateBackend,
-    add_contact_sensors,
-    build_training_spec,
-    collision_bodies,
-)
-from .torch_math import quat_rotate_inverse
+from ...motionlib.robot import RobotConfig
+from ..torch_math import quat_rotate_inverse
+from .backend import PhysicsParams, StoredStateBackend
+from .model import add_contact_sensors, build_training_spec, collision_bodies
 
 # Model fields randomized per world, and the set_const outputs that depend on them.
 _BATCHED_FIELDS = (

@@ -20,12 +20,10 @@ from tensordict import TensorDict
 from typer.testing import CliRunner
 
 from stubborn.cli.main import app
-from stubborn.trainer.backend import MujocoCpuBackend
-from stubborn.trainer.checkpoint import inference_policy, load_checkpoint, read_checkpoint
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
-from stubborn.trainer.evaluate import Evaluator, RecoveryProbe, ghost_qpos
-from stubborn.trainer.recovery import (
+from stubborn.trainer.eval.probe import RecoveryProbe
+from stubborn.trainer.eval.recovery import (
     FallenTest,
     PushTest,
     RecoveryProbeCfg,
@@ -34,8 +32,13 @@ from stubborn.trainer.recovery import (
     push_summary,
     rate,
 )
+from stubborn.trainer.eval.rollout import Evaluator
+from stubborn.trainer.evaluate import ghost_qpos
+from stubborn.trainer.physics import MujocoCpuBackend
+from stubborn.trainer.rl.checkpoint import inference_policy, load_checkpoint, read_checkpoint
+from stubborn.trainer.rl.runner import StubbornRunner
 from stubborn.trainer.torch_math import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse
-from stubborn.trainer.train import StubbornRunner, train
+from stubborn.trainer.train import train
 from tests.fixtures.libraries import ROBOT, write_library
 
 CLIPS = [("walk", 60, 0.4), ("sway", 40, 0.0), ("short", 12, 0.2)]

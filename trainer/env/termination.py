@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import torch
 
-from .torch_math import projected_gravity, quat_error_angle
+from ..torch_math import projected_gravity, quat_error_angle
 
 
 @dataclass

@@ -46,7 +46,7 @@ from typing import NamedTuple
 
 import torch
 
-from .torch_math import to_yaw_frame, yaw_align
+from ..torch_math import to_yaw_frame, yaw_align
 
 
 @dataclass

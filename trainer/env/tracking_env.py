@@ -15,7 +15,7 @@ gravity-relative orientation stay in the world frame. Every observation and rewa
 therefore unchanged when the whole world (robot and reference) is rotated about z or shifted.
 
 Observations (rsl-rl groups "actor" and "critic"): the terms of
-:class:`~stubborn.trainer.observations.ObservationsCfg`, each defined once there (function, size,
+:class:`~stubborn.trainer.env.observations.ObservationsCfg`, each defined once there (function, size,
 noise, groups); by default the actor reads proprioception and the reference only (157 columns),
 the critic everything (319).
 
@@ -23,35 +23,30 @@ Actions: joint position targets = default pose + action_scale * action (BeyondMi
 model, docs/REFERENCES.md),
 held for the 4 substeps of a policy step after the randomized action delay.
 
-Domain randomization (paper Table: domain randomization), drawn per env at every reset, mapped to
-MuJoCo (:class:`~stubborn.trainer.backend.PhysicsParams`, :class:`~stubborn.trainer.config.DomainRandCfg`):
-    friction U[0.6, 1.0]         floor geom friction[0] (floor has priority: used for every floor
-                                 contact); MuJoCo's one coefficient plays the static-friction role
-    action delay U[0, 0.02] s    new target applied after round(delay / 5 ms) substeps (0..4)
-    Kp/Kd factor U[0.8, 1.2]     actuator gainprm[0] = -biasprm[1] (Kp), -biasprm[2] (Kd); per joint,
-                                 Kp and Kd drawn independently
-    armature factor U[0.8, 1.2]  dof_armature, per joint
-    link mass factor U[0.8, 1.2] body_mass and body_inertia, per body
-    base mass U[-5, 5] kg        added to torso_link (inertia scaled by the mass ratio)
-    base CoM U[-0.05, 0.05] m    added to torso_link's body_ipos, per axis
-then ``mj_setConst`` recomputes the mass-dependent constants. Pushes (BeyondMimic): every
-U[1, 3] s a root velocity kick U(+-0.5, +-0.5, +-0.2) m/s, U(+-0.52, +-0.52, +-0.78) rad/s.
+Reset noise, domain randomization and pushes: :mod:`.randomization`; the precomputed reference:
+:mod:`.reference`.
+
+Interface (rsl-rl ``VecEnv``; N = num_envs, J = 29 joints, D_a / D_c = actor / critic columns):
+    get_observations() -> TensorDict {"actor": (N, D_a), "critic": (N, D_c)} float32
+    step(actions (N, J)) -> (observations as above, rewards (N,) float32, dones (N,) bool,
+                             extras {"time_outs": (N,) bool, "log": {name: scalar tensor}})
+    num_envs, num_actions (J), max_episode_length, episode_length_buf (N,) long, device
 """
 
 from __future__ import annotations
 
 import hashlib
 import time
-from dataclasses import dataclass
 
 import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from ..motionlib.library import MotionLibrary
-from ..motionlib.robot import RobotConfig, load_robot_config
-from ..motionlib.trajectory import FRAME_FIELDS
-from .backend import PhysicsBackend, PhysicsParams, make_backend
+from ...motionlib.library import MotionLibrary
+from ...motionlib.robot import RobotConfig, load_robot_config
+from ...motionlib.trajectory import FRAME_FIELDS
+from ..physics import PhysicsBackend, make_backend
+from . import randomization as rnd
 from .config import EnvCfg
 from .observations import (
     Dims,
@@ -61,21 +56,10 @@ from .observations import (
     obs_layout,
     observation_terms,
 )
+from .reference import Reference, ReferenceTable
 from .rewards import RewardInputs, TrackingState, compute_rewards
 from .sampling import AdaptiveSampler, EpisodeErrorTracker, keypoint_error, valid_starts
 from .termination import TerminationOut, probabilistic_termination
-from .torch_math import quat_mul, quat_rotate_inverse, to_yaw_frame, yaw_align
-
-
-@dataclass
-class _Reference:
-    """The reference at a batch of frames (views into the precomputed table)."""
-
-    root_pos: torch.Tensor  # (N, 3) world
-    root_quat: torch.Tensor  # (N, 4) world
-    root_lin_vel: torch.Tensor  # (N, 3) world
-    root_ang_vel: torch.Tensor  # (N, 3) world
-    tracking: TrackingState  # yaw-aligned bodies, joints
 
 
 class TrackingEnv(VecEnv):
@@ -88,7 +72,7 @@ class TrackingEnv(VecEnv):
         device: torch device of every tensor the env returns.
         seed: seeds the env's random streams (resets, noise, PT, DR, pushes).
         robot: robot configuration (default the bundled G1).
-        backend: physics; default ``cfg.backend`` (:func:`~stubborn.trainer.backend.make_backend`)
+        backend: physics; default ``cfg.backend`` (:func:`~stubborn.trainer.physics.make_backend`)
             for ``cfg.num_envs`` envs.
     """
 
@@ -143,7 +127,7 @@ class TrackingEnv(VecEnv):
         self.num_frames = lib.num_frames
         self.clip_index = lib.clip_index.to(self.device)
         self.frames_left = lib.frames_left.to(self.device)
-        self._build_reference_table(lib)
+        self._reference = ReferenceTable(lib, robot.root_body, self.device)
 
         self.backend = backend or make_backend(
             cfg.backend,
@@ -202,60 +186,9 @@ class TrackingEnv(VecEnv):
         self.reset(torch.arange(N, device=self.device))
 
     # ---------------------------------------------------------------------------------- reference
-    def _build_reference_table(self, lib: MotionLibrary) -> None:
-        """Precompute, per library frame, everything the env reads from the reference.
-
-        The yaw-aligned body quantities of the reference depend on the frame only, so aligning
-        them once here takes their cost off every step; the table replaces the library's arrays.
-        """
-        fields = {}
-        root = lib.body_names.index(self.robot.root_body)
-        chunk = 65536
-        parts = []
-        for start in range(0, lib.num_frames, chunk):
-            idx = torch.arange(start, min(start + chunk, lib.num_frames), device=self.device)
-            g = lib.gather(idx)
-            p_tilde, q_tilde = yaw_align(
-                g["root_pos"], g["root_quat"], g["body_pos_w"], g["body_quat_w"]
-            )
-            cols = {
-                "root_pos": g["root_pos"],
-                "root_quat": g["root_quat"],
-                "root_lin_vel": g["body_lin_vel_w"][:, root],
-                "root_ang_vel": g["body_ang_vel_w"][:, root],
-                "joint_pos": g["joint_pos"],
-                "joint_vel": g["joint_vel"],
-                "body_pos": p_tilde,
-                "body_quat": q_tilde,
-                "body_lin_vel": to_yaw_frame(g["root_quat"], g["body_lin_vel_w"]),
-                "body_ang_vel": to_yaw_frame(g["root_quat"], g["body_ang_vel_w"]),
-            }
-            if not fields:
-                col = 0
-                for key, value in cols.items():
-                    shape = value.shape[1:]
-                    fields[key] = (col, col + shape.numel(), shape)
-                    col += shape.numel()
-            parts.append(torch.cat([v.reshape(len(idx), -1) for v in cols.values()], dim=1))
-        self._ref_table = torch.cat(parts).contiguous()
-        self._ref_fields = fields
-
-    def reference(self, frames: torch.Tensor) -> _Reference:
+    def reference(self, frames: torch.Tensor) -> Reference:
         """The reference at global frames (E,) long."""
-        rows = self._ref_table.index_select(0, frames)
-        n = rows.shape[0]
-        f = {k: rows[:, a:b].view(n, *shape) for k, (a, b, shape) in self._ref_fields.items()}
-        tracking = TrackingState(
-            f["joint_pos"],
-            f["joint_vel"],
-            f["body_pos"],
-            f["body_quat"],
-            f["body_lin_vel"],
-            f["body_ang_vel"],
-        )
-        return _Reference(
-            f["root_pos"], f["root_quat"], f["root_lin_vel"], f["root_ang_vel"], tracking
-        )
+        return self._reference(frames)
 
     # -------------------------------------------------------------------------------- evaluation
     def robot_tracking_state(self) -> TrackingState:
@@ -273,7 +206,7 @@ class TrackingEnv(VecEnv):
             v[:, 6:],
         )
 
-    def evaluate(self) -> tuple[TrackingState, _Reference, dict[str, torch.Tensor], TerminationOut]:
+    def evaluate(self) -> tuple[TrackingState, Reference, dict[str, torch.Tensor], TerminationOut]:
         """Robot state, reference, weighted reward terms and PT outcome at the current state/frames."""
         robot = self.robot_tracking_state()
         ref = self.reference(self.frame)
@@ -295,7 +228,7 @@ class TrackingEnv(VecEnv):
         )
         return robot, ref, rewards, term
 
-    def obs_inputs(self, robot: TrackingState, ref: _Reference) -> ObsInputs:
+    def obs_inputs(self, robot: TrackingState, ref: Reference) -> ObsInputs:
         """What the observation terms read at the current state."""
         q, v = self.backend.qpos, self.backend.qvel
         return ObsInputs(
@@ -313,8 +246,8 @@ class TrackingEnv(VecEnv):
             anchor=self.anchor,
         )
 
-    def compute_observations(self, robot: TrackingState, ref: _Reference) -> TensorDict:
-        """The observation groups (:mod:`~stubborn.trainer.observations`) at the current state;
+    def compute_observations(self, robot: TrackingState, ref: Reference) -> TensorDict:
+        """The observation groups (:mod:`~stubborn.trainer.env.observations`) at the current state;
         the actor's copy gets its terms' noise."""
         groups = compute_groups(self.obs_terms, self.obs_inputs(robot, ref))
         if self.cfg.observations.noise_enabled:
@@ -343,7 +276,9 @@ class TrackingEnv(VecEnv):
         # e_kp of the state the step starts from: frames t0 .. t0 + T - 1 of paper Eq. (4).
         self.tracker.add(self.e_kp)
         if self.cfg.push.enabled:
-            self._push()
+            rnd.push(
+                self.cfg.push, self.backend, self.push_timer, self.step_dt, self.gen, self.device
+            )
         self.backend.step(targets)
         self.frame += 1
         self.episode_length_buf += 1
@@ -392,34 +327,6 @@ class TrackingEnv(VecEnv):
         self.step_time_s += time.perf_counter() - t_start
         return self._obs, reward, dones, {"time_outs": time_outs, "log": log}
 
-    def _push(self) -> None:
-        """BeyondMimic-style kicks: add a random root velocity when an env's timer runs out."""
-        self.push_timer -= 1
-        ids = (self.push_timer <= 0).nonzero().squeeze(-1)
-        if len(ids) == 0:
-            return
-        p = self.cfg.push
-        lin = self._uniform(len(ids), (p.lin_vel_xy, p.lin_vel_xy, p.lin_vel_z))
-        ang = self._uniform(len(ids), (p.ang_vel_roll_pitch, p.ang_vel_roll_pitch, p.ang_vel_yaw))
-        self.backend.push(ids, lin, ang)
-        self.push_timer[ids] = self._push_interval(len(ids))
-
-    def _push_interval(self, n: int) -> torch.Tensor:
-        lo, hi = self.cfg.push.interval_s
-        s = lo + (hi - lo) * torch.rand(n, generator=self.gen, device=self.device)
-        return torch.round(s / self.step_dt).long().clamp_min(1)
-
-    def _uniform(self, n: int, half_widths) -> torch.Tensor:
-        """(n, len(half_widths)) samples of U(-a, a) per column."""
-        a = torch.as_tensor(half_widths, dtype=torch.float32, device=self.device)
-        return (
-            torch.rand(n, len(half_widths), generator=self.gen, device=self.device) * 2.0 - 1.0
-        ) * a
-
-    def _range(self, shape, bounds: tuple[float, float]) -> torch.Tensor:
-        lo, hi = bounds
-        return lo + (hi - lo) * torch.rand(shape, generator=self.gen, device=self.device)
-
     # ------------------------------------------------------------------------------------- reset
     def reset(
         self,
@@ -461,55 +368,24 @@ class TrackingEnv(VecEnv):
         self.actions[env_ids] = 0.0
         self.prev_actions[env_ids] = 0.0
         self.prev_target[env_ids] = self.default_joint_pos
-        self.push_timer[env_ids] = self._push_interval(E)
+        gen, dev = self.gen, self.device
+        self.push_timer[env_ids] = rnd.push_interval(self.cfg.push, E, self.step_dt, gen, dev)
 
-        qpos, qvel = self._reset_state(self.reference(t0))
+        qpos, qvel = rnd.reset_state(
+            self.cfg.reset, self.reference(t0), self.joint_limits, gen, dev
+        )
         self.backend.set_state(env_ids, qpos, qvel)
         dr = self.cfg.domain_rand
         if dr.enabled:
-            self.backend.set_params(env_ids, self._sample_params(E))
-            # Uniform delay in seconds, quantized to whole substeps (what the simulator can apply).
-            self.delay[env_ids] = torch.round(
-                self._range(E, dr.action_delay_s) / self.backend.sim_dt
-            ).long()
+            J, L = self.num_actions, len(self.backend.link_names)
+            self.backend.set_params(env_ids, rnd.physics_params(dr, E, J, L, gen, dev))
+            self.delay[env_ids] = rnd.action_delay(dr, E, self.backend.sim_dt, gen, dev)
         if not finished:
             robot = self.robot_tracking_state()
             ref = self.reference(self.frame)
             self.e_kp = keypoint_error(robot.body_pos, ref.tracking.body_pos)
             self._obs = self.compute_observations(robot, ref)
         return log
-
-    def _reset_state(self, ref: _Reference) -> tuple[torch.Tensor, torch.Tensor]:
-        """Reference state plus BeyondMimic's pose/velocity/joint noise -> qpos, qvel."""
-        c = self.cfg.reset
-        E = ref.root_pos.shape[0]
-        pos = ref.root_pos + self._uniform(E, (c.pos_xy, c.pos_xy, c.pos_z))
-        rpy = self._uniform(E, (c.roll_pitch, c.roll_pitch, c.yaw))
-        quat = quat_mul(_quat_from_rpy(rpy), ref.root_quat)  # world-frame perturbation
-        lin = ref.root_lin_vel + self._uniform(E, (c.lin_vel_xy, c.lin_vel_xy, c.lin_vel_z))
-        ang = ref.root_ang_vel + self._uniform(
-            E, (c.ang_vel_roll_pitch, c.ang_vel_roll_pitch, c.ang_vel_yaw)
-        )
-        joints = ref.tracking.joint_pos + self._uniform(E, (c.joint_pos,) * self.num_actions)
-        joints = joints.clamp(self.joint_limits[:, 0], self.joint_limits[:, 1])
-        qpos = torch.cat([pos, quat, joints], dim=1)
-        # MuJoCo's free joint: linear velocity in the world frame, angular in the root frame.
-        qvel = torch.cat([lin, quat_rotate_inverse(quat, ang), ref.tracking.joint_vel], dim=1)
-        return qpos, qvel
-
-    def _sample_params(self, E: int) -> PhysicsParams:
-        """paper Table: domain randomization, one draw per env."""
-        dr = self.cfg.domain_rand
-        J, L = self.num_actions, len(self.backend.link_names)
-        return PhysicsParams(
-            friction=self._range(E, dr.friction),
-            kp_scale=self._range((E, J), dr.kp_kd_scale),
-            kd_scale=self._range((E, J), dr.kp_kd_scale),
-            armature_scale=self._range((E, J), dr.armature_scale),
-            link_mass_scale=self._range((E, L), dr.link_mass_scale),
-            base_mass_add=self._range(E, dr.base_mass_add),
-            base_com_add=self._range((E, 3), dr.base_com_add),
-        )
 
     # --------------------------------------------------------------------------------- sampler
     def hardest_segments(self, k: int = 10, seg_len: int = 50) -> list[tuple[str, int, float]]:
@@ -529,18 +405,3 @@ def library_id(lib: MotionLibrary) -> str:
     for clip in lib.clips:
         h.update(f"{clip.name}\0{clip.length}\n".encode())
     return h.hexdigest()[:16]
-
-
-def _quat_from_rpy(rpy: torch.Tensor) -> torch.Tensor:
-    """Rz(yaw) Ry(pitch) Rx(roll) as quaternions (E, 4) wxyz, rpy (E, 3) rad (closed form)."""
-    c, s = torch.cos(0.5 * rpy).unbind(-1), torch.sin(0.5 * rpy).unbind(-1)
-    (cr, cp, cy), (sr, sp, sy) = c, s
-    return torch.stack(
-        (
-            cy * cp * cr + sy * sp * sr,
-            cy * cp * sr - sy * sp * cr,
-            cy * sp * cr + sy * cp * sr,
-            sy * cp * cr - cy * sp * sr,
-        ),
-        dim=-1,
-    )

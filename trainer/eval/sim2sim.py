@@ -2,16 +2,16 @@
 
 Nothing comes from the checkpoint or the training configuration. The robot is the G1 of
 :func:`stubborn.motionlib.robot.build_mj_model` (one ``MjData``, ``mj_step``); everything about
-the policy is read from the ONNX file's metadata (:mod:`stubborn.trainer.export`):
+the policy is read from the ONNX file's metadata (:mod:`stubborn.trainer.rl.export`):
 
     joint_names          which MuJoCo joint/actuator each action and joint observation column is
     joint_stiffness/damping   PD gains written into the position actuators
     default_joint_pos, action_scale   target = default_joint_pos + action_scale * action
     policy_dt            control period; physics substeps = policy_dt / the model's timestep
-    observation_names/dims   the actor's terms and their order (trainer.observations)
+    observation_names/dims   the actor's terms and their order (trainer.env.observations)
     body_names, anchor_body_name, root_body_name   the tracked bodies, anchor and root
 
-Protocol and metrics are :mod:`stubborn.trainer.evaluate`'s: each clip starts exactly in the
+Protocol and metrics are :mod:`stubborn.trainer.eval.rollout`'s: each clip starts exactly in the
 reference state of its first frame, the policy's deterministic action is held for one control
 period, the robot is compared with reference frame k after step k = 1 .. T-1, nominal physics, no
 noise, no termination; MPBPE, MPJPE, MPJVE, Delta-acc and the root-height success rule as
@@ -31,13 +31,13 @@ import numpy as np
 import onnx
 import torch
 
-from ..motionlib.library import MotionLibrary
-from ..motionlib.robot import RobotConfig, build_mj_model, load_robot_config
-from ..motionlib.trajectory import FRAME_FIELDS
-from .evaluate import SUCCESS_HEIGHT, ClipResult
-from .observations import ObsInputs, term_functions
-from .rewards import TrackingState
-from .sampling import keypoint_error
+from ...motionlib.library import MotionLibrary
+from ...motionlib.robot import RobotConfig, build_mj_model, load_robot_config
+from ...motionlib.trajectory import FRAME_FIELDS
+from ..env.observations import ObsInputs, term_functions
+from ..env.rewards import TrackingState
+from ..env.sampling import keypoint_error
+from .report import SUCCESS_HEIGHT, ClipResult
 
 
 @dataclass(frozen=True)

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from stubborn.trainer.backend import MujocoCpuBackend, PhysicsParams
 from stubborn.trainer.config import EnvCfg
 from stubborn.trainer.env import TrackingEnv
+from stubborn.trainer.physics import MujocoCpuBackend, PhysicsParams
 from stubborn.trainer.torch_math import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse
 from tests.fixtures.libraries import ROBOT, write_library
 
@@ -254,7 +254,7 @@ def test_backend_kinematics_match_mujoco_and_params_apply():
 
 
 def test_reset_orientation_noise_is_zyx_euler():
-    from stubborn.trainer.env import _quat_from_rpy
+    from stubborn.trainer.env.randomization import quat_from_rpy
 
     rpy = torch.randn(50, 3, dtype=torch.float64)
 
@@ -265,7 +265,7 @@ def test_reset_orientation_noise_is_zyx_euler():
         )
 
     expected = quat_mul(axis(2, rpy[:, 2]), quat_mul(axis(1, rpy[:, 1]), axis(0, rpy[:, 0])))
-    torch.testing.assert_close(_quat_from_rpy(rpy), expected)
+    torch.testing.assert_close(quat_from_rpy(rpy), expected)
 
 
 # -------------------------------------------------------------------------------- observations
@@ -319,7 +319,7 @@ def expected_terms(env: TrackingEnv) -> dict[str, torch.Tensor]:
 def test_every_named_observation_slice_holds_its_term(libs, actor_anchor_pos):
     import dataclasses as dc
 
-    from stubborn.trainer.observations import ObservationsCfg
+    from stubborn.trainer.env.observations import ObservationsCfg
 
     cfg = quiet_cfg(6)
     cfg.observations.anchor_pos.actor = actor_anchor_pos

@@ -1,7 +1,7 @@
 """Recovery protocols: push recovery and getting up from a fall (paper Q2), and their statistics.
 
 Both tests watch the body position error e_pos of the evaluation (the yaw-aligned, root-relative
-mean per-body position error, :func:`stubborn.trainer.sampling.keypoint_error`) after an event:
+mean per-body position error, :func:`stubborn.trainer.env.sampling.keypoint_error`) after an event:
 
 - **Push** (paper Sec. Ablation, Table "PT"): just before policy step k_p + 1 the root's linear
   velocity gets v (cos theta, sin theta, 0) m/s added (world frame, paper: v = 5 m/s). For a
@@ -13,7 +13,7 @@ mean per-body position error, :func:`stubborn.trainer.sampling.keypoint_error`) 
   not as a recovery), or failed (exceeded and not back within the window, or diverged physics).
 - **Fallen start**: the robot starts lying on its back, front or side (made by dropping it in
   physics from a randomised pose and letting it settle, :func:`fallen_drop_poses` and
-  :func:`stubborn.trainer.backend.drop_and_settle`), the reference plays from the clip's first
+  :func:`stubborn.trainer.physics.drop_and_settle`), the reference plays from the clip's first
   frame; it *gets up* at the first j = 0..W with e_pos < theta_e (default 0.25 m within 10 s).
 
 The paper gives neither the push time nor the window; the defaults scale to the clip (push at
@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .torch_math import quat_from_yaw, quat_mul
+from ..torch_math import quat_from_yaw, quat_mul
 
 MIN_WINDOW_S = 1.0
 """s: the shortest recovery window a clip must leave after its event to take part."""
@@ -293,7 +293,7 @@ def fallen_summary(trials: list[RecoveryTrial], threshold: float) -> dict:
 
 @dataclass
 class RecoveryProbeCfg:
-    """The recovery probe run during training (``stubborn.trainer.evaluate.RecoveryProbe``): the
+    """The recovery probe run during training (``stubborn.trainer.eval.probe.RecoveryProbe``): the
     paper plots recovery success and recovery steps over training under a 5 m/s push."""
 
     interval: int = 0

@@ -36,9 +36,9 @@ from rsl_rl.models import MLPModel
 from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
-from ..motionlib.robot import RobotConfig, load_robot_config
+from ...motionlib.robot import RobotConfig, load_robot_config
+from ..env.observations import Dims, obs_layout
 from .config import TrainCfg, from_dict, rsl_rl_config, to_dict
-from .observations import Dims, obs_layout
 
 CHECKPOINT_VERSION = 2
 log = logging.getLogger(__name__)

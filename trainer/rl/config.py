@@ -1,0 +1,234 @@
+"""Typed configuration of a training run (:class:`TrainCfg`: the env's, PPO's, the runner's and
+the recovery probe's sections); defaults are the paper's values (and BeyondMimic's where
+the paper follows it without giving numbers).
+
+A run is described by one :class:`TrainCfg`; :func:`to_dict` / :func:`from_dict` round-trip it
+through plain data (the ``config.yaml`` a run writes next to its outputs and the copy stored in
+every checkpoint), and :func:`apply_overrides` sets any field from ``section.field=value`` strings
+(the CLI's ``--set``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+
+import yaml
+
+from ..env.config import EnvCfg
+from ..eval.recovery import RecoveryProbeCfg
+
+
+@dataclass
+class PolicyCfg:
+    """Actor and critic MLPs (BeyondMimic's sizes), rsl-rl ``MLPModel``."""
+
+    actor_hidden_dims: list[int] = field(default_factory=lambda: [512, 256, 128])
+    critic_hidden_dims: list[int] = field(default_factory=lambda: [512, 256, 128])
+    activation: str = "elu"
+    init_std: float = 1.0
+    obs_normalization: bool = True
+
+
+@dataclass
+class PPOCfg:
+    """rsl-rl PPO arguments (BeyondMimic's values)."""
+
+    learning_rate: float = 1.0e-3
+    schedule: str = "adaptive"
+    desired_kl: float = 0.01
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip_param: float = 0.2
+    entropy_coef: float = 0.005
+    value_loss_coef: float = 1.0
+    use_clipped_value_loss: bool = True
+    max_grad_norm: float = 1.0
+    num_learning_epochs: int = 5
+    num_mini_batches: int = 4
+
+
+@dataclass
+class RunnerCfg:
+    num_steps_per_env: int = 24
+    max_iterations: int = 30000
+    save_interval: int = 500
+    """Iterations between checkpoints (one is also written at the end and on Ctrl-C)."""
+    max_minutes: float = 0.0
+    """Wall-clock budget of one invocation (checkpoint and stop when spent); 0 = none."""
+    seed: int = 1
+    device: str = "cpu"
+    torch_threads: int = 0
+    """torch intra-op threads for the PPO update (collection always uses 1); 0 keeps torch's default."""
+
+
+@dataclass
+class TrainCfg:
+    motions: str = ""
+    """Motion library (.h5)."""
+    run_dir: str = "runs/stubborn"
+    env: EnvCfg = field(default_factory=EnvCfg)
+    policy: PolicyCfg = field(default_factory=PolicyCfg)
+    algorithm: PPOCfg = field(default_factory=PPOCfg)
+    runner: RunnerCfg = field(default_factory=RunnerCfg)
+    recovery_probe: RecoveryProbeCfg = field(default_factory=RecoveryProbeCfg)
+
+    def validate(self) -> None:
+        """Raise ValueError for settings that cannot work together."""
+        env = self.env
+        if env.num_envs < 1 or env.episode_length < 1:
+            raise ValueError("env.num_envs and env.episode_length must be positive")
+        if env.sampling.t_max != env.episode_length:
+            raise ValueError(
+                f"env.sampling.t_max ({env.sampling.t_max}) must equal env.episode_length "
+                f"({env.episode_length}): T_max is the same in paper Eqs. (5)-(6)"
+            )
+        if self.runner.num_steps_per_env * env.num_envs < self.algorithm.num_mini_batches:
+            raise ValueError("fewer samples per iteration than PPO mini-batches")
+        for name in (
+            "friction",
+            "action_delay_s",
+            "kp_kd_scale",
+            "armature_scale",
+            "link_mass_scale",
+            "base_mass_add",
+            "base_com_add",
+        ):
+            lo, hi = getattr(env.domain_rand, name)
+            if not lo <= hi:
+                raise ValueError(f"env.domain_rand.{name}: low {lo} > high {hi}")
+        if env.backend not in ("auto", "cpu", "warp"):
+            raise ValueError(f"env.backend must be auto, cpu or warp, got {env.backend!r}")
+        if env.nthread < 0 or env.nconmax < 1 or env.njmax < 1:
+            raise ValueError("env.nthread must be >= 0, env.nconmax and env.njmax >= 1")
+        if env.termination.hard_warmup_iterations < 0:
+            raise ValueError("env.termination.hard_warmup_iterations must be >= 0")
+        if env.rewards.joint_error not in ("mean", "sum"):
+            raise ValueError(
+                f"env.rewards.joint_error must be 'mean' or 'sum', got {env.rewards.joint_error!r}"
+            )
+        if env.termination.orientation_error not in ("tilt", "full"):
+            raise ValueError(
+                "env.termination.orientation_error must be 'tilt' or 'full', "
+                f"got {env.termination.orientation_error!r}"
+            )
+        obs = env.observations
+        terms = [f.name for f in dataclasses.fields(obs) if "func" in f.metadata]
+        if not any(getattr(obs, name).actor for name in terms):
+            raise ValueError("env.observations: no term is in the actor group")
+        if (
+            env.termination.p_term < 0
+            or env.termination.p_term > 1
+            or not math.isfinite(env.termination.p_term)
+        ):
+            raise ValueError("env.termination.p_term must lie in [0, 1]")
+
+
+def to_dict(cfg) -> dict:
+    """Plain nested dict (tuples become lists) for yaml/json and checkpoints."""
+    return dataclasses.asdict(cfg, dict_factory=lambda items: {k: _plain(v) for k, v in items})
+
+
+def _plain(value):
+    return [_plain(v) for v in value] if isinstance(value, (list, tuple)) else value
+
+
+def from_dict(cls: type, data: dict):
+    """Inverse of :func:`to_dict`; unknown keys are an error, missing keys keep their defaults."""
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key, value in data.items():
+        if key not in names:
+            raise ValueError(f"unknown configuration key {cls.__name__}.{key}")
+        kwargs[key] = _coerce(hints[key], value, f"{cls.__name__}.{key}")
+    return cls(**kwargs)
+
+
+def _coerce(tp, value, where: str):
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: expected a mapping")
+        return from_dict(tp, value)
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)) or len(value) != len(args):
+            raise ValueError(f"{where}: expected {len(args)} values, got {value!r}")
+        return tuple(_coerce(a, v, where) for a, v in zip(args, value))
+    if origin is list:
+        (arg,) = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where}: expected a list, got {value!r}")
+        return [_coerce(arg, v, where) for v in value]
+    if origin in (typing.Union, types.UnionType):
+        raise TypeError(f"{where}: union types are not supported in configs")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        return str(value)
+    raise TypeError(f"{where}: unsupported config type {tp}")
+
+
+def apply_overrides(cfg: TrainCfg, overrides: list[str]) -> TrainCfg:
+    """Return a copy of ``cfg`` with ``dotted.path=value`` overrides applied (values parsed as YAML,
+    e.g. ``env.domain_rand.enabled=false``, ``env.push.interval_s=[2, 4]``)."""
+    data = to_dict(cfg)
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} is not of the form section.field=value")
+        path, raw = item.split("=", 1)
+        keys = path.strip().split(".")
+        node = data
+        for k in keys[:-1]:
+            if not isinstance(node, dict) or k not in node:
+                raise ValueError(f"override {item!r}: no configuration section {k!r}")
+            node = node[k]
+        if not isinstance(node, dict) or keys[-1] not in node or isinstance(node[keys[-1]], dict):
+            raise ValueError(f"override {item!r}: no configuration field {path!r}")
+        node[keys[-1]] = yaml.safe_load(raw)
+    return from_dict(TrainCfg, data)
+
+
+def dump_yaml(cfg: TrainCfg) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)
+
+
+def rsl_rl_config(cfg: TrainCfg) -> dict:
+    """The ``train_cfg`` dict rsl-rl 5.5.1's ``OnPolicyRunner`` reads."""
+    p = cfg.policy
+    model = {
+        "class_name": "MLPModel",
+        "activation": p.activation,
+        "obs_normalization": p.obs_normalization,
+    }
+    return {
+        "num_steps_per_env": cfg.runner.num_steps_per_env,
+        "save_interval": cfg.runner.save_interval,
+        "obs_groups": {"actor": ["actor"], "critic": ["critic"]},
+        "actor": {
+            **model,
+            "hidden_dims": list(p.actor_hidden_dims),
+            "distribution_cfg": {
+                "class_name": "GaussianDistribution",
+                "init_std": p.init_std,
+                "std_type": "scalar",
+            },
+        },
+        "critic": {**model, "hidden_dims": list(p.critic_hidden_dims)},
+        "algorithm": {"class_name": "PPO", **to_dict(cfg.algorithm)},
+        "check_for_nan": True,
+    }

@@ -9,6 +9,7 @@ from .motion import export_motion, import_motion, inspect_motion
 from .retarget import retarget
 from .sim2sim import sim2sim
 from .train import train
+from .view import view
 
 app = typer.Typer(
     no_args_is_help=True,
@@ -26,6 +27,7 @@ app.command("eval")(evaluate)
 app.command("export")(export)
 app.command("play")(play)
 app.command("sim2sim")(sim2sim)
+app.command("view")(view)
 
 if __name__ == "__main__":
     app()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import time
 from pathlib import Path
 
@@ -60,10 +61,15 @@ def view(
             f"then open http://localhost:{app.port}",
             highlight=False,
         )
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # `kill` stops it as Ctrl-C does
     try:
-        while True:
-            time.sleep(1.0)
+        app.wait()
     except KeyboardInterrupt:
         err_console.print("stopped", highlight=False)
     finally:
+        signal.signal(signal.SIGTERM, previous)
         app.stop()
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt

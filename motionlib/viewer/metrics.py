@@ -38,7 +38,7 @@ import mujoco
 import numpy as np
 
 from .. import quat as Q
-from ..robot import body_names, build_mj_model, load_robot_config, robot_geometry, robot_geoms
+from ..robot import body_names, load_robot_config, robot_geometry, robot_geoms
 from .targets import FrameTargets
 
 METRICS = ("keypoint_err_mm", "foot_slide_cm_s", "penetration_mm")
@@ -105,7 +105,7 @@ class RobotParts:
 
 @functools.lru_cache(maxsize=1)
 def robot_parts() -> RobotParts:
-    model = build_mj_model()
+    model = robot_geometry().model  # shared, read only: one copy of the meshes in memory
     geoms = np.array(robot_geoms(model))
     spheres = {model.geom(n).id for sole in robot_geometry().soles.values() for n in sole.geoms}
     feet = tuple(

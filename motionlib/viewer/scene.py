@@ -2,7 +2,7 @@
 the support boxes and the floor.
 
 The robot is drawn the way `motionlib/render.py` draws it, from the one model builder
-(`build_mj_model`): each body's visual mesh geoms (the URDF's meshes and colours) hang under a
+(`build_mj_model`, through `robot_geometry`): each body's visual mesh geoms (the URDF's meshes and colours) hang under a
 frame node per body, and a frame is shown by setting those nodes to the stored body poses
 (`frames/body_pos_w`, `body_quat_w`): no kinematics in the viewer.
 """
@@ -14,7 +14,7 @@ import numpy as np
 import viser
 
 from ..render import skeleton_bones
-from ..robot import body_names, build_mj_model
+from ..robot import body_names, robot_geometry
 
 SKELETON_RGB = (255, 90, 25)  # the orange of render.py's stick figure
 BOX_RGB = (140, 115, 75)
@@ -25,7 +25,7 @@ class RobotScene:
 
     def __init__(self, server: viser.ViserServer, opacity: float = 0.8):
         self.server = server
-        model = build_mj_model()
+        model = robot_geometry().model  # the model builder's G1, shared read only (metrics.py)
         self.model = model
         self.names = body_names(model)
         scene = server.scene

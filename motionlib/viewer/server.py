@@ -477,6 +477,11 @@ class ViewerApp:
         host = socket.gethostname() if self.host in ("0.0.0.0", "::") else self.host
         return f"http://{host}:{self.port}"
 
+    def wait(self) -> None:
+        """Serve until stop() (or Ctrl-C in the main thread)."""
+        while not self._stop.wait(0.5):
+            pass
+
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)

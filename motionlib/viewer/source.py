@@ -53,7 +53,8 @@ class ClipFrames:
 @dataclass(frozen=True)
 class ClipEntry:
     """One row of the clip list: `key` (the clip name, "<library stem>/<clip>" when several
-    libraries are open), the library it is in, its stored quality and its eval row (or {})."""
+    libraries are open, "<stem>#<position>/<clip>" for libraries of the same file name), the
+    library it is in, its stored quality and its eval row (or {})."""
 
     key: str
     library: int
@@ -164,15 +165,18 @@ def clip_entries(sources: list[LibrarySource], evals: list[tuple[str, dict]]) ->
     """The rows of the clip list. An eval report's rows go to the clips of the same name in the
     library the report names, or, if that library is not open, in every open library."""
     several = len(sources) > 1
+    stems = [s.path.stem for s in sources]
     out = []
     for i, src in enumerate(sources):
+        # libraries of the same file name (in different folders) are told apart by their position
+        stem = stems[i] if stems.count(stems[i]) == 1 else f"{stems[i]}#{i + 1}"
         mine = {}
         for library, rows in evals:
             named = [s for s in sources if library and _same_file(s.path, library)]
             if not named or named[0] is src:
                 mine.update(rows)
         for c in src.lib.clips:
-            key = f"{src.path.stem}/{c.name}" if several else c.name
+            key = f"{stem}/{c.name}" if several else c.name
             out.append(
                 ClipEntry(key, i, c.name, c.length, src.lib.fps, c.quality, mine.get(c.name, {}))
             )

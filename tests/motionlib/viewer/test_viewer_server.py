@@ -98,3 +98,27 @@ def test_port_in_use_names_a_free_one(library):
         port = s.getsockname()[1]
         with pytest.raises(PortInUse, match=rf"port {port} on 127.0.0.1 is in use.*try --port \d+"):
             ViewerApp([LibrarySource(library)], port=port)
+
+
+def test_several_libraries_and_an_eval_of_one(library, tmp_path):
+    import shutil
+
+    other = tmp_path / "b" / "lib.h5"
+    other.parent.mkdir()
+    shutil.copy(library, other)
+    report = tmp_path / "eval.json"
+    report.write_text(json.dumps(V.eval_report(str(other))))
+    app = ViewerApp(
+        [LibrarySource(library), LibrarySource(other)],
+        [load_eval(report)],
+        port=free_port("127.0.0.1"),
+    )
+    try:
+        assert len(app.entries) == 6 and "lib#2/glide" in app.by_key
+        # the report names the second library: its rows go there only
+        assert app.by_key["lib#2/glide"].eval["success"] is False
+        assert app.by_key["lib#1/glide"].eval == {}
+        app.select("lib#2/box", frame=3)
+        assert app.clip.key == "lib#2/box" and len(app.scene.boxes) == 1
+    finally:
+        app.stop()

@@ -49,6 +49,10 @@ class PPOCfg:
     max_grad_norm: float = 1.0
     num_learning_epochs: int = 5
     num_mini_batches: int = 4
+    use_mixed_precision: bool = False
+    """rsl-rl's bfloat16 autocast of the update's forward pass and losses (float32 weights,
+    gradients and optimizer state; rollouts stay float32). Not in BeyondMimic's recipe; CPUs with
+    AMX or AVX512-BF16 and recent GPUs run those products several times faster."""
 
 
 @dataclass
@@ -159,6 +163,9 @@ PRESETS: dict[str, dict[str, object]] = {
         # torch threads in the PPO update oversubscribe the cores (measured here with other jobs running: 18.4 s
         # per update with two threads, 2.7 s with one).
         "runner.torch_threads": 1,
+        # rsl-rl's bfloat16 autocast in the update: this machine's AMX halves the update's time
+        # (3.6-4.2 s -> 1.7-2.1 s per iteration at 256 envs, measured back to back).
+        "algorithm.use_mixed_precision": True,
     },
 }
 

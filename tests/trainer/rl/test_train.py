@@ -278,3 +278,25 @@ def test_progress_goes_through_logging_and_the_trainer_never_imports_the_cli(lib
         "sys.exit(any(m.startswith('stubborn.cli') for m in sys.modules))"
     )
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_mixed_precision_reaches_rsl_rl_and_keeps_the_update_close(lib, tmp_path):
+    """algorithm.use_mixed_precision is rsl-rl's bfloat16 autocast: from the same start and the
+    same rollouts, the first update (20 Adam steps) moves the actor's weights in the direction the
+    float32 one does (bfloat16's 3 significant digits leave ~15% apart in norm after 20 steps)."""
+    from stubborn.trainer.env import TrackingEnv
+
+    moved = {}
+    for mixed in (False, True):
+        cfg = tiny_cfg(lib, tmp_path / f"run{mixed}")
+        cfg.algorithm.use_mixed_precision = mixed
+        torch.manual_seed(0)
+        runner = StubbornRunner(TrackingEnv(cfg.env, lib, seed=0), cfg, run_dir=None)
+        assert runner.alg.use_mixed_precision is mixed
+        before = torch.cat([p.detach().flatten() for p in runner.alg.actor.parameters()])
+        runner.learn(1)
+        after = torch.cat([p.detach().flatten() for p in runner.alg.actor.parameters()])
+        moved[mixed] = after - before
+    assert torch.isfinite(moved[True]).all() and moved[False].norm() > 0
+    cos = torch.nn.functional.cosine_similarity(moved[True], moved[False], dim=0)
+    assert cos > 0.95, f"bf16 update points {float(cos):.3f} (cosine) along the fp32 one"

@@ -7,7 +7,8 @@ For each env count N, with the paper's defaults (domain randomization, pushes, P
   sampling included), env-steps/s;
 - end to end: full PPO iterations (``num_steps_per_env`` x N samples collected with the policy,
   then the update), env-steps/s of the median iteration after a warm-up one;
-- on CUDA, device memory in use (whole device, torch + Warp pools) and Warp's pool peak.
+- on CUDA, device memory in use (whole device, torch + Warp pools), torch's peak allocation
+  (``torch.cuda.max_memory_allocated``, since the env count's start) and Warp's pool peak.
 
 Warm-up steps are not timed (Warp compiles its kernels on the first step of a cold cache; the
 CUDA graph is captured on the second). Labels say which backend and device produced each figure.
@@ -53,6 +54,7 @@ def memory(device: torch.device) -> str:
         return ""
     free, total = torch.cuda.mem_get_info(device)
     text = f", device memory in use {(total - free) / 2**30:.1f} of {total / 2**30:.0f} GiB"
+    text += f", torch peak {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB"
     try:
         import warp as wp
 
@@ -65,6 +67,8 @@ def memory(device: torch.device) -> str:
 def measure(cfg: TrainCfg, num_envs: int, steps: int, iterations: int, train: bool) -> None:
     cfg.env.num_envs = num_envs
     device = torch.device(cfg.runner.device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
     t0 = time.perf_counter()
     env = TrackingEnv(cfg.env, cfg.motions, device=device, seed=0)
     be = env.backend

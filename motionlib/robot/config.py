@@ -9,12 +9,18 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import os
 import tomllib
 from dataclasses import dataclass
 from importlib import metadata, resources
 from pathlib import Path
 
 import numpy as np
+
+# A folder laid out like example-robot-data's `robots/g1_description` (`urdf/<file>.urdf` and the
+# `meshes/` it names) that replaces the installed example-robot-data: machines that cannot install
+# the 131 MB wheel get only this folder (benchmarks/gpu_bundle.py makes it).
+DESCRIPTION_ENV = "STUBBORN_G1_DESCRIPTION"
 
 
 def data_path(name: str) -> Path:
@@ -41,6 +47,26 @@ def example_robot_data_share() -> Path:
             "`pip install --force-reinstall example-robot-data==6.0.0`"
         )
     return share
+
+
+def urdf_path(relpath: str) -> Path:
+    """The robot's URDF: under $STUBBORN_G1_DESCRIPTION when set, else in example-robot-data.
+
+    `relpath` is the URDF's path inside example-robot-data's share folder
+    (`robots/g1_description/urdf/g1_29dof_rev_1_0.urdf`); a description folder holds its last two
+    parts (`urdf/g1_29dof_rev_1_0.urdf`), and the meshes beside `urdf/` (see model.py).
+    """
+    description = os.environ.get(DESCRIPTION_ENV)
+    if not description:
+        return example_robot_data_share() / relpath
+    path = Path(description).joinpath(*Path(relpath).parts[-2:])
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{DESCRIPTION_ENV}={description}: {path} is missing; point {DESCRIPTION_ENV} at a "
+            "g1_description folder (urdf/ and meshes/, as benchmarks/gpu_bundle.py writes it) "
+            "or unset it to use the installed example-robot-data"
+        )
+    return path
 
 
 @dataclass(frozen=True, eq=False)  # identity hash: cached per loaded file
@@ -116,10 +142,9 @@ def load_robot_config(path: str | None = None) -> RobotConfig:
     def per_joint(key: str) -> np.ndarray:
         return np.array([motors[j["motor"]][key] for j in joints], dtype=np.float64)
 
-    share = example_robot_data_share()
     return RobotConfig(
         name=robot["name"],
-        urdf_path=share / robot["urdf_relpath"],
+        urdf_path=urdf_path(robot["urdf_relpath"]),
         root_body=robot["root_body"],
         anchor_body=robot["anchor_body"],
         sim_dt=float(robot["sim_dt"]),

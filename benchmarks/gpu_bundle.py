@@ -52,7 +52,7 @@ WHEELS = (
     "mujoco==4.0.1",  # mujoco's __init__ only; the bindings are mujoco-core
     "mujoco-core==4.0.1",
     "mujoco-warp==4.0.0",
-    "warp-lang==1.20.1",  # the newest mujoco-warp 4.0.0 accepts (>=1.15), and the smallest of those
+    "warp-lang==1.20.1",  # the newest mujoco-warp 4.0.0 accepts (>=1.15); 1.15.0 is larger
     "rsl-rl-lib==5.5.1",
     "tensordict==0.15.7",
     "pyvers==0.2.3",  # tensordict

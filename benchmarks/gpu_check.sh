@@ -55,7 +55,7 @@ print('mujoco', mujoco.__version__, 'warp', warp.__version__, 'urdf', r.load_rob
 
 if want parity; then
     part "2. parity test on $WARP_DEVICE (compiles the kernels into the Warp cache)"
-    STUBBORN_WARP_DEVICE=$WARP_DEVICE timeout 90 $PY -m pytest -q -x -p no:cacheprovider \
+    STUBBORN_WARP_DEVICE=$WARP_DEVICE timeout 90 $PY -m pytest -x -p no:cacheprovider \
         "$(find tests -name test_backend_warp.py | head -1)" -k "not cli_trains" 2>&1 | tail -15
 fi
 

@@ -17,8 +17,8 @@ checks each whole file's sha256, installs the wheels with ``pip install --no-ind
 as it was. Problems are named (piece, file, requirement) and exit with code 2. ``status`` says
 what is there and what is missing.
 
-The store afterwards: ``site/`` (the wheels, on PYTHONPATH), ``src/stubborn`` (links into this
-checkout, laid out as pyproject.toml's package-dir says, so no build backend is needed),
+The store afterwards: ``site/`` (the wheels, on PYTHONPATH), ``src/stubborn`` (a link to this
+checkout's root package, as pyproject.toml's package-dir says, so no build backend is needed),
 ``g1_description/`` (for STUBBORN_G1_DESCRIPTION), the bundle's files (the sample library) and
 ``env.sh``.
 """
@@ -278,26 +278,19 @@ def join_pieces(store: Store, item: dict, dest: Path) -> None:
 
 
 def link_source(repo: Path, dest: Path) -> None:
-    """`dest/stubborn`: the package laid out as pyproject.toml's package-dir maps it, as links.
-
-    The root package's files are linked one by one; every subpackage whose folder is not already
-    inside its parent's folder gets a link of its own.
-    """
+    """`dest/stubborn`: a link to the root package's folder (pyproject.toml's package-dir), which
+    holds every subpackage in the folder of its name, so no build backend is needed."""
     dirs = tomllib.loads((repo / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+    for package, folder in dirs.items():
+        parent, _, leaf = package.rpartition(".")
+        if parent and Path(dirs.get(parent, parent)) / leaf != Path(folder):
+            raise BundleError(
+                f"{repo}/pyproject.toml maps {package} to {folder}, outside {parent}'s folder"
+            )
     tmp = dest.with_name(f".{dest.name}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    root = tmp / "stubborn"
-    root.mkdir(parents=True)
-    for entry in (repo / dirs["stubborn"]).iterdir():
-        if entry.name != "__pycache__":
-            (root / entry.name).symlink_to(entry.resolve())
-    for package, folder in sorted(dirs.items()):
-        parent, _, leaf = package.rpartition(".")
-        if not parent:
-            continue
-        if parent != "stubborn" and Path(dirs[parent]) / leaf == Path(folder):
-            continue  # nested inside its parent's folder: reached through the parent's link
-        (root / Path(*package.split(".")[1:])).symlink_to((repo / folder).resolve())
+    tmp.mkdir(parents=True)
+    (tmp / "stubborn").symlink_to((repo / dirs["stubborn"]).resolve())
     shutil.rmtree(dest, ignore_errors=True)
     os.replace(tmp, dest)
 

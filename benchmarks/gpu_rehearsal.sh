@@ -50,7 +50,7 @@ REH=$REH BUNDLE=$BUNDLE LAST=$LAST unshare -n bash -c '
         echo "the network is still there: not a rehearsal"; exit 1
     fi
     echo "network off: pip download mujoco failed, as on the GPU machine"
-    rm -rf "$STORE"
+    rm -rf "$STORE" "$REH/out"
     for run in $(ls -d "$BUNDLE"/run* | sort -V); do
         [ "$run" = "$LAST" ] && break
         $PY benchmarks/gpu_install.py receive "$run" --store "$STORE" || exit 1

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -115,9 +116,9 @@ def test_pieces_over_several_runs_then_install(bundle, tmp_path, capsys):
     assert f"{store.resolve()}/site" in env and "STUBBORN_G1_DESCRIPTION" in env
     # the source links give `stubborn` as pyproject.toml lays it out
     assert (store / "src" / "stubborn" / "trainer").resolve() == (REPO / "trainer").resolve()
-    assert (store / "src" / "stubborn" / "__init__.py").resolve() == (
-        REPO / "motionlib/_root/__init__.py"
-    ).resolve()
+    dirs = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+    linked = (store / "src" / "stubborn" / "__init__.py").resolve()
+    assert linked == (REPO / dirs["stubborn"] / "__init__.py").resolve()
     out = subprocess.run(
         [
             sys.executable,

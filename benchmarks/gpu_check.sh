@@ -9,7 +9,7 @@
 #
 # 1. install the bundle from the run folders carried in this run and the pieces earlier runs left in
 #    the store (benchmarks/gpu_install.py; reports what is missing or wrong by name and stops)  <= 120 s
-# 2. parity test against MuJoCo C on CUDA (tests/.../test_backend_warp.py); on a cold Warp cache
+# 2. parity test against MuJoCo C on CUDA (tests/trainer/physics/test_backend_warp.py); on a cold Warp cache
 #    this is where the CUDA kernels compile (cached for the next parts)                          <= 90 s
 # 3. physics / env.step / end-to-end PPO throughput at 1024, 4096, 8192 envs, GPU memory         <= 90 s
 # 4. TRAIN_MIN (2) minutes of training at 4096 envs, paper defaults (PT from the first iteration,

@@ -27,12 +27,13 @@ import time
 from pathlib import Path
 
 import torch
-from env_speed import synthetic_library
 
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
 from stubborn.trainer.physics import resolve_backend
 from stubborn.trainer.rl.runner import StubbornRunner
+
+from env_speed import synthetic_library
 
 
 def sync(device: torch.device) -> None:

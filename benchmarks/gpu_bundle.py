@@ -38,9 +38,9 @@ import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from gpu_install import sha256_file
-
 from stubborn.motionlib.robot.config import DESCRIPTION_ENV, load_robot_config
+
+from gpu_install import sha256_file
 
 REPO = Path(__file__).resolve().parent.parent
 MIB = 1 << 20

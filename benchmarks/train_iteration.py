@@ -13,11 +13,11 @@ import statistics
 import tempfile
 from pathlib import Path
 
-from env_speed import synthetic_library
-
 from stubborn.trainer.config import TrainCfg
 from stubborn.trainer.env import TrackingEnv
 from stubborn.trainer.rl.runner import StubbornRunner
+
+from env_speed import synthetic_library
 
 
 def main() -> None:

@@ -18,9 +18,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-import gpu_install  # noqa: E402
-
 import gpu_bundle  # noqa: E402
+import gpu_install  # noqa: E402
 
 PYTHON = f"{sys.version_info.major}.{sys.version_info.minor}"
 

@@ -40,6 +40,7 @@ from stubborn.trainer.rl.runner import StubbornRunner
 from stubborn.trainer.torch_math import quat_from_yaw, quat_mul, quat_rotate, quat_rotate_inverse
 from stubborn.trainer.train import train
 from tests.fixtures.libraries import ROBOT, write_library
+from tests.fixtures.training import small_video_args
 
 CLIPS = [("walk", 60, 0.4), ("sway", 40, 0.0), ("short", 12, 0.2)]
 
@@ -490,20 +491,7 @@ def test_cli_eval_writes_json_and_csv_and_play_renders(ckpt, lib, tmp_path):
     video = tmp_path / "short.mp4"
     result = cli.invoke(
         app,
-        [
-            "play",
-            str(ckpt),
-            "--motions",
-            lib,
-            "--clip",
-            "short",
-            "-o",
-            str(video),
-            "--width",
-            "160",
-            "--height",
-            "120",
-        ],
+        ["play", str(ckpt), "--motions", lib, *small_video_args("short", video)],
     )
     assert result.exit_code == 0, result.output
     assert video.stat().st_size > 0 and "short" in result.output and "MPBPE" in result.output

@@ -21,6 +21,7 @@ from stubborn.trainer.evaluate import evaluate_checkpoint
 from stubborn.trainer.rl.export import export_onnx
 from stubborn.trainer.rl.runner import StubbornRunner
 from tests.fixtures.libraries import write_library
+from tests.fixtures.training import small_video_args
 
 
 @pytest.fixture(scope="module")
@@ -98,21 +99,7 @@ def test_cli_sim2sim_prints_json_renders_and_refuses_bad_input(lib, exports, tmp
     video = tmp_path / "walk.mp4"
     # A process of its own: rendering here, in the test process, made test_support's colour
     # check of a later render fail when the whole suite runs (cause not found).
-    args = [
-        "sim2sim",
-        str(policy),
-        "--motions",
-        lib,
-        "--clip",
-        "walk",
-        "-o",
-        str(video),
-        "--width",
-        "160",
-        "--height",
-        "120",
-        "--json",
-    ]
+    args = ["sim2sim", str(policy), "--motions", lib, *small_video_args("walk", video), "--json"]
     run = subprocess.run(
         [sys.executable, "-m", "stubborn.cli.main", *args], capture_output=True, text=True
     )

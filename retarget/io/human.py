@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ...motionlib import quat as Q
+
 
 @dataclass
 class HumanMotion:
@@ -138,3 +140,30 @@ class SourceRange:
             joint_quat_w=human.joint_quat_w[keep],
             source_range_s=(first / human.fps, last / human.fps),
         )
+
+
+def local_pose(human: HumanMotion) -> tuple[np.ndarray, np.ndarray]:
+    """Each joint's pose in its parent's frame: rotations (T, J, 4) wxyz and offsets (T, J, 3) m
+    (the root's: its world rotation and position). `world_pose` composes them back."""
+    q, p = human.joint_quat_w, human.joint_pos_w
+    parent = np.where(human.parents < 0, np.arange(len(human.parents)), human.parents)
+    root = human.parents < 0
+    q_par = np.where(root[:, None], [1.0, 0.0, 0.0, 0.0], q[:, parent])
+    p_par = np.where(root[:, None], 0.0, p[:, parent])
+    inv = Q.conj(q_par)
+    return Q.mul(inv, q), Q.rotate(inv, p - p_par)
+
+
+def world_pose(
+    parents: np.ndarray, q_local: np.ndarray, offset_local: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """World positions (T, J, 3) m and rotations (T, J, 4) wxyz from `local_pose`'s (T, J, 4)
+    rotations and (T, J, 3) m offsets, parents before children (as every reader orders them)."""
+    pos, quat = np.empty_like(offset_local), np.empty_like(q_local)
+    for j, p in enumerate(parents):
+        if p < 0:
+            pos[:, j], quat[:, j] = offset_local[:, j], q_local[:, j]
+        else:
+            quat[:, j] = Q.mul(quat[:, p], q_local[:, j])
+            pos[:, j] = pos[:, p] + Q.rotate(quat[:, p], offset_local[:, j])
+    return pos, quat

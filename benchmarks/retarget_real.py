@@ -10,17 +10,24 @@ swing drag, jerk, joint speed) and prints one row per clip, the keypoint error o
 The default folder is `shared/lafan1` next to the repository (or next to a folder above it, as
 for a git worktree); LAFAN1 is CC BY-NC-ND: nothing this script prints may be committed.
 
-`--reversed` also runs every clip played backwards (`<clip>_rev`: its BVH frames in reverse
-order, written to a temporary folder): motion the retargeter was not tuned on (walking backwards,
-getting down where the actor got up), a check that the figures hold beyond the dev clips.
+Variants (`--variants`, default all): every clip is also run as new performances made from it
+on the parsed source (tests/fixtures/source_variants.py), motion the retargeter was not tuned
+on: mirrored left-right, played backwards (walking backwards, getting down where the actor got
+up), sped up 1.5x and 2x, and with capture glitches injected at seeded places (half-turn joint
+flips, marker jumps, 1-3 frames each; scored against the clip without them, so the figures say
+what the glitches still cost after the source cleaning; `--no-clean` turns the cleaning off to
+compare). One row per clip and variant, `<clip>` for the original, `<clip>_<variant>` else.
 
 Usage: OMP_NUM_THREADS=1 nice -n 10 python benchmarks/retarget_real.py [--data DIR] [--jobs 2]
-       [--clips walk4_subject1 ...] [--solver mink|placo] [--reversed]
+       [--clips walk4_subject1 ...] [--solver mink|placo] [--variants original mirror ...]
+       [--start S] [--end E] [--seed 0] [--no-clean]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,7 +36,7 @@ import numpy as np
 
 from stubborn.motionlib.library import LibraryWriter
 from stubborn.retarget.batch import ClipJob, retarget_jobs
-from stubborn.retarget.io import read_motion
+from stubborn.retarget.io import SourceCleanParams, SourceRange, read_motion
 from stubborn.retarget.pipeline import RetargetConfig
 from stubborn.retarget.post.fidelity import (
     GeometryScanner,
@@ -37,6 +44,9 @@ from stubborn.retarget.post.fidelity import (
     keypoints_for,
     worst_self_pairs,
 )
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/fixtures: the variants
+from tests.fixtures.source_variants import VARIANTS, glitch, variant
 
 COLUMNS = (
     ("keypoint_err_mean_mm", "kp mean", "{:.1f}"),
@@ -50,6 +60,8 @@ COLUMNS = (
     ("jerk_mean", "jerk", "{:.0f}"),
     ("joint_speed_over_pct", "v>0.9 %", "{:.1f}"),
     ("joint_speed_over_run", "run", "{:.0f}"),
+    ("joint_speed_ratio_max", "v/lim max", "{:.2f}"),
+    ("source_repaired_frames", "fixed fr", "{:.0f}"),
 )
 SEGMENTS = (
     ("low_pct", "low %", "{:.1f}"),
@@ -73,25 +85,15 @@ def default_data() -> Path:
     return here.parent / "shared" / "lafan1"
 
 
-def write_reversed(path: Path, folder: Path) -> Path:
-    """`path`'s BVH with its motion frames in reverse order, as `folder/<stem>_rev.bvh`."""
-    lines = path.read_text().splitlines()
-    start = next(i for i, line in enumerate(lines) if line.startswith("Frame Time")) + 1
-    frames = [line for line in lines[start:] if line.strip()]
-    out = folder / f"{path.stem}_rev.bvh"
-    out.write_text("\n".join(lines[:start] + frames[::-1]) + "\n")
-    return out
-
-
 def table(rows: list[tuple[str, dict]], columns) -> str:
-    head = f"{'clip':24s}" + "".join(f"{label:>13s}" for _, label, *_ in columns)
+    head = f"{'clip':30s}" + "".join(f"{label:>13s}" for _, label, *_ in columns)
     lines = [head]
     for name, values in rows:
         cells = []
         for key, _, *fmt in columns:
             v = values.get(key, float("nan"))
             cells.append(f"{(fmt[0] if fmt else '{:.2f}').format(v):>13s}")
-        lines.append(f"{name:24s}" + "".join(cells))
+        lines.append(f"{name:30s}" + "".join(cells))
     return "\n".join(lines)
 
 
@@ -104,8 +106,16 @@ def main() -> None:
     parser.add_argument("--clips", nargs="*", help="clip names (default: all)")
     parser.add_argument("--solver", default="mink")
     parser.add_argument(
-        "--reversed", action="store_true", help="also every clip played backwards (<clip>_rev)"
+        "--variants",
+        nargs="*",
+        default=list(VARIANTS),
+        choices=VARIANTS,
+        help="which variants of every clip (default all)",
     )
+    parser.add_argument("--start", type=float, default=0.0, help="crop every file from (s)")
+    parser.add_argument("--end", type=float, default=None, help="crop every file to (s)")
+    parser.add_argument("--seed", type=int, default=0, help="where the glitches go")
+    parser.add_argument("--no-clean", action="store_true", help="no source cleaning")
     args = parser.parse_args()
     files = sorted(args.data.glob("*.bvh"))
     if args.clips:
@@ -113,14 +123,32 @@ def main() -> None:
     if not files:
         raise SystemExit(f"{args.data}: no .bvh files (pass --data DIR)")
     with tempfile.TemporaryDirectory() as tmp:
-        if args.reversed:
-            files += [write_reversed(f, Path(tmp)) for f in files]
         run(args, files, Path(tmp))
 
 
+def variant_jobs(args: argparse.Namespace, files: list[Path]) -> tuple[list[ClipJob], dict]:
+    """A job per clip and variant, and per job name the source its fidelity is scored against
+    (the variant itself; for "glitch" the clip without the glitches)."""
+    crop = SourceRange(args.start, args.end)
+    jobs, reference = [], {}
+    for f in files:
+        human = crop.crop(read_motion(f, f.stem))
+        for v in args.variants:
+            name = f.stem if v == "original" else f"{f.stem}_{v}"
+            if v == "glitch":
+                motion, glitches = glitch(human, args.seed)
+                where = ", ".join(f"{g.kind} {g.joint} {g.first}-{g.last}" for g in glitches)
+                print(f"{name}: glitches injected (source frames): {where}")
+            else:
+                motion = variant(human, v)
+            jobs.append(ClipJob(f, name, motion=dataclasses.replace(motion, name=name)))
+            reference[name] = human if v == "glitch" else motion
+    return jobs, reference
+
+
 def run(args: argparse.Namespace, files: list[Path], tmp: Path) -> None:
-    config = RetargetConfig(solver=args.solver)
-    jobs = [ClipJob(f, f.stem) for f in files]
+    config = RetargetConfig(solver=args.solver, source=SourceCleanParams(repair=not args.no_clean))
+    jobs, reference = variant_jobs(args, files)
     results = []
     t0 = time.perf_counter()
     with LibraryWriter(tmp / "lib.h5", fps=50.0, overwrite=True) as writer:
@@ -133,18 +161,20 @@ def run(args: argparse.Namespace, files: list[Path], tmp: Path) -> None:
     frames = sum(r.source_frames for r in results)
     print(
         f"{len(results)} clips, {frames:,} source frames from {args.data}, solver {args.solver}, "
-        f"{args.jobs} worker(s): {wall:.1f} s = {frames / wall:,.0f} source frames/s end to end"
+        f"{args.jobs} worker(s): {wall:.1f} s = {frames / wall:,.0f} source frames/s end to end; "
+        f"source cleaning {'off' if args.no_clean else 'on'}"
     )
 
     rows, seg_rows, lib_rows, notes = [], [], [], []
     scanner = None
     for res in results:
-        human = read_motion(res.job.path, res.job.name)
+        human = reference[res.job.name]
         kp = keypoints_for(human.source_format)
         scanner = scanner or GeometryScanner(kp)
         report = fidelity_report(human, res.traj, scanner, kp)
         speed = res.source_frames / sum(v for k, v in res.times.items())
-        rows.append((res.job.name, {**report, "speed": speed}))
+        repaired = res.traj.quality["source_repaired_frames"]
+        rows.append((res.job.name, {**report, "source_repaired_frames": repaired, "speed": speed}))
         seg_rows.append((res.job.name, report))
         lib_rows.append((res.job.name, res.traj.quality))
         scan = scanner(scanner.qpos(res.traj))

@@ -10,6 +10,7 @@ from rich.table import Table
 
 from ..motionlib.library import LibraryWriter, MotionLibrary
 from ..motionlib.stats import clip_summary
+from ..motionlib.windows import FIELDS, FIGURES, stored_windows
 from .common import (
     JSON_HELP,
     NO_VERIFY,
@@ -65,6 +66,10 @@ def inspect_motion(
     clips = [lib.clip(clip)] if clip else lib.clips
     rows = [clip_summary(lib, c) for c in clips]
     for r, c in zip(rows, clips):  # support above the floor (schema 2): retarget/mapping/support.py
+        r["worst_windows"] = {
+            figure: [dict(zip(FIELDS, w)) for w in windows]
+            for figure, windows in stored_windows(c.quality).items()
+        }
         r["support_boxes"] = c.support
         flat = lib.flat_ground[c.start : c.stop]
         r["flat_ground_pct"] = 100 * float(flat.mean())
@@ -91,6 +96,8 @@ def inspect_motion(
     else:
         _print_library_table(lib, library, rows)
         _print_support(lib, rows)
+        if clip:
+            _print_windows(library, rows[0])
     target = clips[0].name if clips else None
     out = human_console(as_json)
     if (plot or render) and len(clips) != 1 and not clip:
@@ -140,6 +147,29 @@ def _print_support(lib: MotionLibrary, rows: list[dict]) -> None:
                     f"{a / lib.fps:.1f}-{b / lib.fps:.1f} s" for a, b in r["not_flat_frames"]
                 )
             )
+
+
+def _print_windows(library: Path, row: dict) -> None:
+    """The clip's stored worst windows (motionlib/windows.py), and how to render one."""
+    name, windows = row["name"], row["worst_windows"]
+    if not windows:
+        console.print(f"{name}: no worst windows stored (retargeted before they were)")
+        return
+    length = max(w["end_s"] - w["start_s"] for ws in windows.values() for w in ws)
+    console.print(f"worst {length:g} s windows of {name} (start-end s: mean):")
+    for figure, label in FIGURES.items():
+        cells = [
+            f"{w['start_s']:.1f}-{w['end_s']:.1f} s: {w['value']:.2f}"
+            for w in windows.get(figure, [])
+        ]
+        console.print(f"  {label:20s} " + ("; ".join(cells) or "none"), highlight=False)
+    first = next(iter(windows.values()))[0]
+    console.print(
+        f"render one: stubborn inspect-motion {library} --clip {name} --render {name}.mp4 "
+        f"--start {first['start_s']:.1f} --seconds {length:g}",
+        highlight=False,
+        soft_wrap=True,
+    )
 
 
 # Quality figures shown per clip (every metric is in --json).

@@ -20,6 +20,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
+from ..motionlib.windows import is_window_key
 from .common import (
     JSON_HELP,
     err_console,
@@ -31,16 +32,19 @@ from .common import (
     user_errors,
 )
 
-# Figures shown per clip (the full report goes to the library and to --report).
+# Figures shown per clip, label and format (the full report goes to the library and to --report).
 _COLUMNS = {
-    "keypoint_err_mean_mm": "kp mm",
-    "floor_penetration_max_mm": "pen mm",
-    "foot_slide_mean_cm_s": "slide cm/s",
-    "foot_float_max_mm": "float mm",
-    "self_collision_pct": "self %",
-    "joint_limit_violations": "lim viol",
-    "joint_speed_ratio_max": "speed/lim",
-    "jerk_mean": "jerk",
+    "keypoint_err_mean_mm": ("kp mm", "{:.2f}"),
+    "floor_penetration_max_mm": ("pen mm", "{:.2f}"),
+    "foot_slide_mean_cm_s": ("slide cm/s", "{:.2f}"),
+    "foot_float_max_mm": ("float mm", "{:.2f}"),
+    "self_collision_pct": ("self %", "{:.2f}"),
+    "joint_limit_violations": ("lim viol", "{:.2f}"),
+    "joint_speed_ratio_max": ("speed/lim", "{:.2f}"),
+    "jerk_mean": ("jerk", "{:.2f}"),
+    # source glitches repaired before the IK (retarget/io/cleaning.py)
+    "source_repaired_frames": ("fixed fr", "{:.0f}"),
+    "source_repaired_joints": ("fixed j", "{:.0f}"),
 }
 
 
@@ -236,11 +240,12 @@ def _print_summary(
         table = Table(title="quality per clip", title_justify="left")
         table.add_column("clip", no_wrap=True)
         table.add_column("frames", justify="right")
-        for label in _COLUMNS.values():
+        for label, _ in _COLUMNS.values():
             table.add_column(label, justify="right")
         for r in ok:
             q = r.traj.quality
-            table.add_row(r.job.name, str(r.source_frames), *(f"{q[k]:.2f}" for k in _COLUMNS))
+            cells = (fmt.format(q[k]) if k in q else "-" for k, (_, fmt) in _COLUMNS.items())
+            table.add_row(r.job.name, str(r.source_frames), *cells)
         print_table(table, console)
     failed = sum(r.status == "failed" for r in results)
     skipped = sum(r.status == "skipped" for r in results)
@@ -271,10 +276,11 @@ def _report(results, output: Path, elapsed: float, workers: int) -> dict:
         clips.append(row)
     ok = [r.traj.quality for r in results if r.status == "ok"]
     summary = {}
-    if ok:
-        for key in ok[0]:
-            values = np.array([q[key] for q in ok])
-            summary[key] = {"mean": float(values.mean()), "max": float(values.max())}
+    # figures every clip has; a worst window's seconds are per clip, not to be averaged
+    keys = [k for k in (ok[0] if ok else ()) if all(k in q for q in ok) and not is_window_key(k)]
+    for key in keys:
+        values = np.array([q[key] for q in ok])
+        summary[key] = {"mean": float(values.mean()), "max": float(values.max())}
     return {
         "output": str(output),
         "elapsed_s": elapsed,

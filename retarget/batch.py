@@ -18,20 +18,22 @@ from pathlib import Path
 
 from ..motionlib.robot import BatchedFK
 from ..motionlib.trajectory import RobotTrajectory, library_frames
-from .io import MotionFileError, NotAMotionError, SourceRange, read_motion
+from .io import HumanMotion, MotionFileError, NotAMotionError, SourceRange, read_motion
 from .pipeline import RetargetConfig, Retargeter
 
 
 @dataclass(frozen=True)
 class ClipJob:
     """One file to retarget as clip `name`; fmt forces a format; body_model: see read_motion;
-    source_range: the seconds of the file to retarget (default all of it)."""
+    source_range: the seconds of the file to retarget (default all of it); motion: the source
+    already read (a generated test-set variant: `path` then only names where it came from)."""
 
     path: Path
     name: str
     fmt: str | None = None
     body_model: Path | None = None
     source_range: SourceRange = SourceRange()
+    motion: HumanMotion | None = None
 
 
 @dataclass
@@ -60,7 +62,12 @@ class _Worker:
     def __call__(self, job: ClipJob) -> RetargetResult:
         t0 = time.perf_counter()
         try:
-            human = job.source_range.crop(read_motion(job.path, job.name, job.fmt, job.body_model))
+            human = (
+                job.motion
+                if job.motion is not None
+                else read_motion(job.path, job.name, job.fmt, job.body_model)
+            )
+            human = job.source_range.crop(human)
         except NotAMotionError as exc:
             return RetargetResult(job, "skipped", error=str(exc))
         except MotionFileError as exc:

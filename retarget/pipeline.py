@@ -1,4 +1,5 @@
-"""One clip from HumanMotion to RobotTrajectory: targets -> IK -> cleanup -> quality report.
+"""One clip from HumanMotion to RobotTrajectory: source cleaning -> targets -> IK -> cleanup ->
+quality report.
 
 The report joins the retargeter's own figures (post/quality.py) and the independent fidelity
 figures (post/fidelity.py: the definitions a checker outside Stubborn would use).
@@ -19,7 +20,7 @@ import numpy as np
 from ..motionlib.robot import robot_geometry, urdf_collision_model
 from ..motionlib.trajectory import RobotTrajectory
 from .ik import IKFailed, IKParams, IKSolver, MinkIK, PlacoIK
-from .io import HumanMotion, MotionFileError
+from .io import HumanMotion, MotionFileError, SourceCleanParams, clean_source
 from .mapping import (
     BodyMap,
     CalibrationParams,
@@ -54,6 +55,7 @@ class RetargetConfig:
     solver: str = "mink"
     body_map: str | None = None
     max_ik_fps: float = 60.0
+    source: SourceCleanParams = field(default_factory=SourceCleanParams)  # glitch repair
     ik: IKParams = field(default_factory=IKParams)
     contact: ContactParams = field(default_factory=ContactParams)
     calibration: CalibrationParams = field(default_factory=CalibrationParams)
@@ -116,9 +118,13 @@ class Retargeter:
         return self._solvers[key]
 
     def retarget(self, human: HumanMotion) -> tuple[RobotTrajectory, dict[str, float]]:
-        """The cleaned robot trajectory (quality report attached) and stage times (s)."""
+        """The cleaned robot trajectory (quality report attached) and stage times (s). The
+        fidelity figures compare it with the source as repaired (`io/cleaning.py`); how much was
+        repaired is in the report (source_repaired_frames, source_repaired_joints)."""
         times = {}
         t0 = time.perf_counter()
+        # glitches are found at the source rate, before decimation drops frames around them
+        human, repairs = clean_source(human, self.config.source)
         human = decimate(human, self.config.max_ik_fps)
         start_s = human.source_range_s[0] if human.source_range_s else 0.0
         source_range_s = (start_s, start_s + (human.num_frames - 1) / human.fps)
@@ -150,6 +156,7 @@ class Retargeter:
         )
         t3 = time.perf_counter()
         quality = quality_report(qpos, targets, self.robot, human.fps, lift, fk=self.replant.fk)
+        quality.update(repairs.figures())
         traj = RobotTrajectory(
             name=human.name,
             fps=human.fps,

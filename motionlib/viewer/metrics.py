@@ -24,7 +24,7 @@ the clip's frames; nothing here knows how the clip was made. Definitions, frame 
   rule of fidelity.py's box penetration: elsewhere the box was never there).
 
 Worst windows: per figure, the `windows` non-overlapping windows of `window` seconds with the
-largest mean, found greedily; ranked by mean / target (targets.FrameTargets).
+largest mean, found greedily (`motionlib.windows`); ranked by mean / target (targets.FrameTargets).
 """
 
 from __future__ import annotations
@@ -39,14 +39,12 @@ import numpy as np
 
 from .. import quat as Q
 from ..robot import body_names, load_robot_config, robot_geometry, robot_geoms
+from ..windows import FIGURES
+from ..windows import worst_windows as clip_worst_windows
 from .targets import FrameTargets
 
-METRICS = ("keypoint_err_mm", "foot_slide_cm_s", "penetration_mm")
-LABELS = {
-    "keypoint_err_mm": "keypoint error (mm)",
-    "foot_slide_cm_s": "foot slide (cm/s)",
-    "penetration_mm": "penetration (mm)",
-}
+METRICS = tuple(FIGURES)
+LABELS = FIGURES
 
 
 @dataclass(frozen=True)
@@ -249,23 +247,11 @@ def worst_windows(
 ) -> list[Window]:
     """The worst windows of every figure (module docstring), worst (highest ratio) first."""
     out = []
+    n = int(round(params.window * fps))
     for metric in METRICS:
-        x = metrics.get(metric)
-        T = len(x)
-        n = max(1, min(T, int(round(params.window * fps))))
-        # window means over the frames with a value (a clip without skeleton has none)
-        valid = np.isfinite(x)
-        sums = np.concatenate([[0.0], np.cumsum(np.where(valid, x, 0.0))])
-        counts = np.concatenate([[0], np.cumsum(valid)])
-        num, cnt = sums[n:] - sums[:-n], counts[n:] - counts[:-n]
-        mean = np.where(cnt > 0, num / np.maximum(cnt, 1), -np.inf)  # (T - n + 1,) by start
         target = getattr(targets, metric)
-        for _ in range(params.windows):
-            s = int(np.argmax(mean))
-            if not np.isfinite(mean[s]) or mean[s] <= 0.0:
-                break
-            out.append(Window(metric, s, s + n, float(mean[s]), float(mean[s] / target)))
-            mean[max(0, s - n + 1) : s + n] = -np.inf  # no overlap with the chosen window
+        for s, stop, mean in clip_worst_windows(metrics.get(metric), n, params.windows):
+            out.append(Window(metric, s, stop, mean, mean / target))
     return sorted(out, key=lambda w: -w.ratio)
 
 

@@ -37,6 +37,13 @@ linear interpolation. All figures are then computed frame by frame:
   is more than `box_human_inside` inside it.
 - per segment: keypoint error on upright and on low frames, low meaning the human hip midpoint
   is less than `low_fraction` x the rest leg length (hip to ankle) above the floor level.
+- worst windows: the `windows` worst non-overlapping windows of `window_s` seconds
+  (`motionlib.windows`, stored there as flat keys) of three per-frame figures: keypoint error
+  (mm, mean over the keypoints), planted-foot slide (cm/s, the faster planted foot, 0 when
+  none is) and penetration (mm, the deeper of floor and support boxes).
+
+All the definitions are in this one module, so that a checker reads them in one place; hence
+its length (a little over 500 lines).
 """
 
 from __future__ import annotations
@@ -57,6 +64,7 @@ from ...motionlib.robot import (
     urdf_collision_model,
 )
 from ...motionlib.trajectory import RobotTrajectory, resample
+from ...motionlib.windows import window_keys, worst_windows
 from ..io import HumanMotion
 from ..mapping.support import SupportBox, box_near, human_clear
 from .collisions import deepest_contacts
@@ -80,6 +88,8 @@ class FidelityParams:
     box_human_inside: float = 0.03  # m: ... unless a source joint is this deep inside it
     box_margin: float = 0.05  # m the stored footprints are padded by around the feet that stood
     # there (the retargeter's default); the solid box is the footprint less this margin
+    window_s: float = 5.0  # s, length of a worst window
+    windows: int = 3  # worst windows per figure
 
 
 @dataclass(frozen=True)
@@ -355,7 +365,8 @@ def foot_figures(
     scale: float,
     p: FidelityParams,
 ) -> tuple:
-    """One foot: planted-frame slide speeds (n,) m/s and swing-frame drag flags (m,) bool.
+    """One foot: planted-frame slide speeds (n,) m/s, swing-frame drag flags (m,) bool and the
+    planted frames (T,) bool (the n).
 
     ankle, toe (T, 3) m human tracks; low (T,) m robot foot lowest point; centre (T, 3) m its
     geometry centre; floor: human floor level (m); any_low (T,) bool: some human joint near it.
@@ -370,7 +381,7 @@ def foot_figures(
         toe[:, 2] - planted_height(toe[:, 2], slow_t, p.planted_percentile),
     )
     drag = low[fast] < scale * rise[fast] - p.drag_tol
-    return slide, drag
+    return slide, drag, planted
 
 
 def resample_points(x: np.ndarray, fps: float, new_fps: float) -> np.ndarray:
@@ -430,8 +441,9 @@ def fidelity_report(
     low_frames = hip_mid < p.low_fraction * leg
 
     slides, drags = [], []
+    slide_frames = np.zeros(T)  # m/s, the faster planted foot
     for side, (ankle, toe, _) in kp.feet.items():
-        s, dr = foot_figures(
+        s, dr, on = foot_figures(
             src[:, human.index(ankle)],
             src[:, human.index(toe)],
             scan.foot_low[side],
@@ -444,6 +456,7 @@ def fidelity_report(
         )
         slides.append(s)
         drags.append(dr)
+        slide_frames[on] = np.maximum(slide_frames[on], s)
     slide, drag = np.concatenate(slides), np.concatenate(drags)
 
     def seg(mask: np.ndarray, key: str) -> dict:
@@ -475,6 +488,15 @@ def fidelity_report(
         "jerk_mean": jerk_mean(robot.joint_pos, p.fps),
         **speed_figures(robot.joint_pos, p.fps, scanner.cfg.velocity_limit, p.speed_fraction),
     }
+    per_frame = {
+        "keypoint_err_mm": 1e3 * err.mean(axis=1),
+        "foot_slide_cm_s": 100 * slide_frames,
+        "penetration_mm": 1e3 * np.maximum(np.maximum(scan.floor_depth, box), 0.0),
+    }
+    n = int(round(p.window_s * p.fps))
+    for figure, x in per_frame.items():
+        windows = worst_windows(x, n, p.windows)
+        report.update(window_keys(figure, [(a / p.fps, b / p.fps, v) for a, b, v in windows]))
     return report
 
 

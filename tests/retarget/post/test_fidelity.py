@@ -65,8 +65,10 @@ def test_foot_slide_and_swing_drag():
     toe = np.zeros((T, 3)) + [0.15, 0.0, 0.02]
     centre = np.stack([0.05 * t, 0 * t, 0 * t + 0.03], axis=1)
     low = np.full(T, 0.003)
-    slide, drag = F.foot_figures(ankle, toe, low, centre, fps, 0.02, np.ones(T, bool), 1.0, p)
-    assert slide.size == T and slide.mean() == pytest.approx(0.05)
+    slide, drag, planted = F.foot_figures(
+        ankle, toe, low, centre, fps, 0.02, np.ones(T, bool), 1.0, p
+    )
+    assert slide.size == T == planted.sum() and slide.mean() == pytest.approx(0.05)
     assert drag.size == 0
     # swinging human foot at 1 m/s, rising 10 cm (half of the frames planted first for the
     # planted height); robot foot 2 cm up: drags; robot foot as high as the human: does not
@@ -74,12 +76,12 @@ def test_foot_slide_and_swing_drag():
     ankle[moving] += np.stack([t[moving] - 1.0, 0 * t[moving], np.full(moving.sum(), 0.1)], axis=1)
     toe[moving] += np.stack([t[moving] - 1.0, 0 * t[moving], np.full(moving.sum(), 0.1)], axis=1)
     low[moving] = 0.02
-    _, drag = F.foot_figures(ankle, toe, low, centre, fps, 0.02, np.ones(T, bool), 1.0, p)
+    _, drag, _ = F.foot_figures(ankle, toe, low, centre, fps, 0.02, np.ones(T, bool), 1.0, p)
     assert drag.size > 20 and drag.mean() > 0.9
-    _, drag = F.foot_figures(ankle, toe, low, centre, fps, 0.02, np.ones(T, bool), 0.2, p)
+    _, drag, _ = F.foot_figures(ankle, toe, low, centre, fps, 0.02, np.ones(T, bool), 0.2, p)
     assert not drag.any()  # scaled clearance 2 cm
     # in flight (no human joint near the floor) there is no swing frame
-    _, drag = F.foot_figures(ankle, toe, low, centre, fps, 0.02, np.zeros(T, bool), 1.0, p)
+    _, drag, _ = F.foot_figures(ankle, toe, low, centre, fps, 0.02, np.zeros(T, bool), 1.0, p)
     assert drag.size == 0
 
 

@@ -28,7 +28,9 @@ from .common import (
 @user_errors
 def inspect_motion(
     library: Path = typer.Argument(..., help="Motion library (.h5)"),
-    clip: str | None = typer.Option(None, "--clip", help="Show one clip only"),
+    clip: str | None = typer.Option(
+        None, "--clip", help="Show one clip only, with its worst windows"
+    ),
     as_json: bool = typer.Option(False, "--json", help=JSON_HELP),
     plot: Path | None = typer.Option(
         None, "--plot", help="Write joint trajectories and root path of a clip (PNG)"

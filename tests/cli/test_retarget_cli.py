@@ -178,3 +178,47 @@ def test_start_end_cut_the_same_seconds_of_every_file(tmp_path):
     assert [c.source_range_s for c in MotionLibrary.open(out).clips] == [(0.5, 1.5), (0.5, 1.5)]
     bad = runner.invoke(app, ["retarget", str(src), "-o", str(out), "--start", "2", "--end", "1"])
     assert bad.exit_code == 2 and "--end must be" in bad.output
+
+
+def test_repaired_source_glitches_are_counted_and_worst_windows_listed(tmp_path):
+    """A walk whose BVH has a left knee turned half a turn for 2 frames and the root thrown 80 cm
+    for one: `retarget` repairs and counts them (table and report), the clean walk has none;
+    `inspect-motion --clip` lists the stored worst windows and how to render one."""
+    src = tmp_path / "src"
+    src.mkdir()
+    clean = make_lafan1_walk(6.0, 30.0, seed=1)
+    write_clip(src / "clean.bvh", clean)
+    columns = clean.channel_columns()
+    knee = columns[clean.joint_names.index("LeftLeg")][0]  # Zrotation, degrees
+    clean.motion[80:82, knee] += 180.0
+    clean.motion[120, columns[0][0]] += 80.0  # root Xposition, cm
+    write_clip(src / "glitched.bvh", clean)
+    out, report = tmp_path / "lib.h5", tmp_path / "report.json"
+    result = runner.invoke(
+        app, ["retarget", str(src), "-o", str(out), "--jobs", "1", "--report", str(report)]
+    )
+    assert result.exit_code == 0, result.output
+    rows = {line.split()[0]: line.split() for line in result.output.splitlines() if line}
+    header = rows["clip"]
+    assert header[-4:] == ["fixed", "fr", "fixed", "j"]
+    assert rows["glitched"][-2:] == ["3", "2"] and rows["clean"][-2:] == ["0", "0"]
+    quality = {c["name"]: c["quality"] for c in json.loads(report.read_text())["clips"]}
+    assert quality["glitched"]["source_repaired_frames"] == 3
+    assert quality["glitched"]["source_repaired_joints"] == 2
+    assert quality["clean"]["source_repaired_frames"] == 0
+    # repaired, a glitch costs a few frames: elsewhere the robot moves as on the clean walk
+    lib = MotionLibrary.open(out)
+    a, b = (lib.clip_fields(n)["joint_pos"] for n in ("clean", "glitched"))
+    differ = np.flatnonzero(np.abs(a - b).max(axis=1) > 0.01) / lib.fps  # s
+    assert np.all(np.minimum(np.abs(differ - 81 / 30), np.abs(differ - 120 / 30)) < 0.15)
+
+    shown = runner.invoke(app, ["inspect-motion", str(out), "--clip", "clean"])
+    assert shown.exit_code == 0, shown.output
+    assert "worst 5 s windows of clean" in shown.output
+    for label in ("keypoint error (mm)", "foot slide (cm/s)", "penetration (mm)"):
+        assert label in shown.output
+    start = lib.clip("clean").quality["worst_keypoint_err_mm_1_start_s"]
+    assert f"--render clean.mp4 --start {start:.1f} --seconds 5" in shown.output
+    doc = json.loads(runner.invoke(app, ["inspect-motion", str(out), "--json"]).output)
+    windows = doc["clips"][0]["worst_windows"]["keypoint_err_mm"]
+    assert windows[0]["end_s"] - windows[0]["start_s"] == 5.0 and windows[0]["value"] > 0

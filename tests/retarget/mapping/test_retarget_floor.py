@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +13,7 @@ from stubborn.retarget.io import read_motion, to_human_motion
 from stubborn.retarget.mapping import ContactParams, build_targets, load_body_map
 from stubborn.retarget.mapping import contacts as C
 from stubborn.retarget.mapping import planting as P
+from tests.fixtures.real_clips import lafan1_folder
 from tests.fixtures.synthetic import make_lafan1_walk
 
 
@@ -104,23 +104,16 @@ def test_swing_foot_targets_clear_the_floor_as_high_as_the_scaled_human_foot():
         assert lowest[swing].max() > 0.03  # the swing foot does lift
 
 
-def _lafan1() -> Path | None:
-    here = Path(__file__).resolve().parents[1]
-    for base in (here, *here.parents):
-        folder = base.parent / "shared" / "lafan1"
-        if (folder / "ground1_subject4.bvh").is_file():
-            return folder
-    return None
-
-
-@pytest.mark.skipif(_lafan1() is None, reason="real LAFAN1 clips (../shared/lafan1) not present")
+@pytest.mark.skipif(
+    lafan1_folder() is None, reason="real LAFAN1 clips (../shared/lafan1) not present"
+)
 def test_kneeling_on_real_mocap_meets_the_targets():
     """Ten seconds of ground1_subject4 (getting down, kneeling, on all fours): the issue's targets."""
     from dataclasses import replace
 
     from stubborn.retarget.pipeline import Retargeter
 
-    human = read_motion(_lafan1() / "ground1_subject4.bvh", "ground1_subject4")
+    human = read_motion(lafan1_folder() / "ground1_subject4.bvh", "ground1_subject4")
     sl = slice(270, 570)
     human = replace(human, joint_pos_w=human.joint_pos_w[sl], joint_quat_w=human.joint_quat_w[sl])
     q = Retargeter().retarget(human)[0].quality

@@ -152,3 +152,9 @@ def test_report_of_a_retargeted_walk(scanner):
     assert report["floor_penetration_max_mm"] < 5.0
     assert report["low_pct"] == 0.0
     assert 0.5 < report["keypoint_scale"] < 1.0  # the G1 is smaller than the actor
+    # worst windows: a clip shorter than a window has one, the whole clip, at its mean
+    from stubborn.motionlib.windows import stored_windows
+
+    ((start, end, value),) = stored_windows(report)["keypoint_err_mm"]
+    assert (start, end) == (0.0, report["eval_frames"] / 30.0)
+    assert value == pytest.approx(report["keypoint_err_mean_mm"])

@@ -1,0 +1,116 @@
+"""The test-set generators of tests/fixtures/source_variants.py: mirror, reverse, speed, glitch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stubborn.motionlib import quat as Q
+from stubborn.retarget.io import local_pose, read_motion, to_human_motion, world_pose
+from stubborn.retarget.mapping import load_body_map
+from stubborn.retarget.mapping.calibration import calibrated_offsets
+from tests.fixtures import source_variants as V
+from tests.fixtures.real_clips import lafan1_folder
+from tests.fixtures.synthetic_variants import make_varied_clip
+
+
+@pytest.fixture(scope="module")
+def human():
+    return to_human_motion(make_varied_clip(4.0, 30.0, seed=2), name="varied")
+
+
+def _bones(h) -> np.ndarray:
+    """(T, J-1) m lengths of every bone."""
+    c = np.flatnonzero(h.parents >= 0)
+    return np.linalg.norm(h.joint_pos_w[:, c] - h.joint_pos_w[:, h.parents[c]], axis=-1)
+
+
+def test_mirror_is_a_valid_motion_and_its_own_inverse(human):
+    m = V.mirror(human)
+    # rigid bones, as long as the counterpart's; world poses compose from the mirrored rest offsets
+    assert np.ptp(_bones(m), axis=0).max() < 1e-9
+    np.testing.assert_allclose(
+        _bones(m)[0], np.linalg.norm(m.rest_offsets[m.parents >= 0], axis=-1), atol=1e-9
+    )
+    q, off = local_pose(m)
+    np.testing.assert_allclose(world_pose(m.parents, q, off)[0], m.joint_pos_w, atol=1e-12)
+    assert np.allclose(
+        np.linalg.det(Q.to_matrix(m.joint_quat_w)), 1.0
+    )  # rotations, not reflections
+    # the left hand goes where the right one was, reflected in the sagittal plane (y: lateral)
+    assert np.array_equal(V.lateral_axis(human), [0.0, 1.0, 0.0])
+    left, right = human.index("LeftHand"), human.index("RightHand")
+    np.testing.assert_allclose(m.joint_pos_w[:, left], human.joint_pos_w[:, right] * [1, -1, 1])
+    # the frames keep the skeleton's conventions: the same twist flips calibrated (this synthetic
+    # skeleton's legs have the other convention from LAFAN1's: all six flip, on both)
+    bmap = load_body_map("lafan1")
+    assert calibrated_offsets(m, bmap)[1] == calibrated_offsets(human, bmap)[1]
+    twice = V.mirror(m)
+    assert np.array_equal(twice.joint_pos_w, human.joint_pos_w)
+    assert np.array_equal(twice.joint_quat_w, human.joint_quat_w)
+    assert np.array_equal(twice.rest_offsets, human.rest_offsets)
+
+
+def test_mirror_names():
+    assert V.mirror_name("LeftUpLeg") == "RightUpLeg" and V.mirror_name("R_Wrist") == "L_Wrist"
+    assert V.mirror_name("Spine1") == "Spine1"
+
+
+def test_speed_resamples_in_time_with_rigid_bones(human):
+    fast = V.speed(human, 2.0)
+    assert fast.num_frames == (human.num_frames - 1) // 2 + 1 and fast.fps == human.fps
+    np.testing.assert_allclose(fast.joint_pos_w, human.joint_pos_w[::2], atol=1e-12)
+    faster = V.speed(human, 1.5)
+    assert faster.num_frames == int((human.num_frames - 1) / 1.5) + 1
+    np.testing.assert_allclose(faster.joint_pos_w[::2], human.joint_pos_w[::3], atol=1e-12)
+    assert np.ptp(_bones(faster), axis=0).max() < 1e-9  # between frames as well
+    # an in-between frame lies between its neighbours: the root half way
+    np.testing.assert_allclose(
+        faster.joint_pos_w[1, 0], 0.5 * (human.joint_pos_w[1, 0] + human.joint_pos_w[2, 0])
+    )
+
+
+def test_reverse(human):
+    r = V.reverse(human)
+    assert np.array_equal(r.joint_pos_w[0], human.joint_pos_w[-1]) and r.name == "varied_rev"
+
+
+def test_glitches_are_seeded_and_only_touch_their_frames(human):
+    a, glitches = V.glitch(human, seed=5, count=4)
+    b, same = V.glitch(human, seed=5, count=4)
+    assert glitches == same and np.array_equal(a.joint_pos_w, b.joint_pos_w)
+    assert [g.kind for g in glitches] == ["flip", "jump", "flip", "jump"]
+    hit = np.zeros(human.num_frames, bool)
+    q0, _ = local_pose(human)
+    q1, _ = local_pose(a)
+    for g in glitches:
+        frames = np.arange(g.first, g.last + 1)
+        assert 1 <= len(frames) <= 3
+        hit[frames] = True
+        j = human.index(g.joint)
+        if g.kind == "flip":  # the joint's local rotation turned half a turn
+            angle = 2 * np.arccos(np.clip(np.abs(np.sum(q0[frames, j] * q1[frames, j], -1)), 0, 1))
+            np.testing.assert_allclose(angle, np.pi, atol=1e-6)
+        else:  # one joint thrown 0.3-0.6 m, nothing else on that frame
+            moved = np.linalg.norm(a.joint_pos_w[frames] - human.joint_pos_w[frames], axis=-1)
+            assert np.all((moved[:, j] >= 0.3) & (moved[:, j] <= 0.6))
+            assert np.all(np.delete(moved, j, axis=1) == 0)
+    assert np.array_equal(a.joint_pos_w[~hit], human.joint_pos_w[~hit])
+
+
+def test_variant_names_every_generator(human):
+    for v in V.VARIANTS:
+        assert V.variant(human, v).num_frames > 0
+    with pytest.raises(ValueError, match="unknown variant"):
+        V.variant(human, "sideways")
+
+
+@pytest.mark.skipif(
+    lafan1_folder() is None, reason="real LAFAN1 clips (../shared/lafan1) not present"
+)
+def test_mirror_of_a_real_clip_keeps_its_bones_and_comes_back():
+    human = read_motion(lafan1_folder() / "dance1_subject1.bvh", "dance1_subject1")
+    m = V.mirror(human)
+    assert np.ptp(_bones(m), axis=0).max() < 1e-6
+    assert calibrated_offsets(m, load_body_map("lafan1"))[1] == []
+    assert np.array_equal(V.mirror(m).joint_pos_w, human.joint_pos_w)

@@ -131,12 +131,12 @@ def variant_jobs(args: argparse.Namespace, files: list[Path]) -> tuple[list[Clip
     (the variant itself; for "glitch" the clip without the glitches)."""
     crop = SourceRange(args.start, args.end)
     jobs, reference = [], {}
-    for f in files:
+    for k, f in enumerate(files):
         human = crop.crop(read_motion(f, f.stem))
         for v in args.variants:
             name = f.stem if v == "original" else f"{f.stem}_{v}"
             if v == "glitch":
-                motion, glitches = glitch(human, args.seed)
+                motion, glitches = glitch(human, args.seed + k)  # other places in each clip
                 where = ", ".join(f"{g.kind} {g.joint} {g.first}-{g.last}" for g in glitches)
                 print(f"{name}: glitches injected (source frames): {where}")
             else:
@@ -144,6 +144,21 @@ def variant_jobs(args: argparse.Namespace, files: list[Path]) -> tuple[list[Clip
             jobs.append(ClipJob(f, name, motion=dataclasses.replace(motion, name=name)))
             reference[name] = human if v == "glitch" else motion
     return jobs, reference
+
+
+def print_glitch_cost(results: list, tol: float = 0.05) -> None:
+    """What the glitches cost: the frames (source rate) where the glitched clip's robot joints
+    differ from the original clip's by more than `tol` rad (both variants run)."""
+    by_name = {r.job.name: r.traj for r in results}
+    lines = []
+    for name, traj in by_name.items():
+        original = by_name.get(name.removesuffix("_glitch"))
+        if name.endswith("_glitch") and original is not None:
+            off = np.abs(traj.joint_pos - original.joint_pos).max(axis=1) > tol
+            lines.append(f"  {name}: {int(off.sum())} frames of {len(off)}")
+    if lines:
+        print(f"\nglitch cost (frames where a joint is > {tol} rad off the original's):")
+        print("\n".join(lines))
 
 
 def run(args: argparse.Namespace, files: list[Path], tmp: Path) -> None:
@@ -190,6 +205,7 @@ def run(args: argparse.Namespace, files: list[Path], tmp: Path) -> None:
     print(table(lib_rows, LIBRARY))
     print("\nself-collision pairs > 5 mm (frames at the source rate):")
     print("\n".join(notes))
+    print_glitch_cost(results)
     means = {k: np.mean([r[k] for _, r in rows]) for k, *_ in COLUMNS}
     print(
         "\nmean over clips: "

@@ -371,6 +371,7 @@ def test_every_output_constant_is_in_the_run_record(walk_human):
         and record["calibration"]["flip_below"] == -0.3
     )
     assert record["cleanup"]["replant"]["iterations"] == 3 and record["ik"]["backtracks"] == 4
+    assert record["source"]["max_angular_speed"] == 40.0 and record["source"]["repair"]
     flip_all = RetargetConfig(
         calibration=CalibrationParams(flip_below=2.0)
     )  # every cosine is below 2
@@ -407,6 +408,7 @@ def test_amass_files_go_through_the_same_pipeline(tmp_path):
         q = res.traj.quality
         assert res.traj.fps == 60.0  # decimated from 120 Hz before the IK
         assert q["twist_flips"] == 0 and q["joint_limit_violations"] == 0
+        assert q["source_repaired_frames"] == 0  # 120 Hz SMPL motion: nothing to repair
         assert q["floor_penetration_max_mm"] <= 5.0 and q["foot_slide_mean_cm_s"] <= 3.0
     np.testing.assert_allclose(
         results["CMU/01/01_01_poses"].traj.joint_pos, results["CMU/01/01_02_stageii"].traj.joint_pos

@@ -9,7 +9,7 @@ the cleanup's filters then smear it over a second. Found on the source's joint p
   leaves its track faster than `max_angular_speed` and comes back as fast within
   `max_glitch_s`, the frames on either side of the run being within `max_angular_speed` of each
   other. A fast real motion does not come back to where it was: it is left alone.
-- root translation spikes: the same for the root's world position and `max_speed`.
+- root translation spikes: the same for the root's world position and `max_root_speed`.
 - bone jumps: a joint whose offset in its parent's frame is more than `bone_tolerance` from its
   median over the clip (BVH and SMPL skeletons have rigid bones, fixed in their parent's
   frame): over the run of such frames, the one of the bone's two joints that leaves its path
@@ -47,7 +47,7 @@ class SourceCleanParams:
     max_angular_speed: float = 40.0
     # m/s of the root (pelvis): the fastest sprint on record peaks at 12.3 m/s (Bolt, Berlin
     # 2009; Graubner & Nixdorf 2011, New Studies in Athletics 26:19).
-    max_speed: float = 15.0
+    max_root_speed: float = 15.0
     # m: skin-marker soft-tissue artefacts move markers 1-3 cm against the bone (Leardini et al.
     # 2005, Gait & Posture 21:212); a solved skeleton's bones are rigid, so 5 cm is a jump.
     bone_tolerance: float = 0.05
@@ -123,7 +123,7 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return [(int(a), int(b) - 1) for a, b in edges.reshape(-1, 2)]
 
 
-def _bracket(first: int, last: int, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _bracket(first: int, last: int, T: int) -> tuple[np.ndarray, ...]:
     """Frames first..last (n,), the good frames before and after them (n,) each (the other one at
     a clip end), and the interpolation fraction (n,) between those two."""
     frames = np.arange(first, last + 1)
@@ -164,7 +164,7 @@ def clean_source(
         lambda k: np.linalg.norm(offset[k:, root] - offset[:-k, root], axis=-1),
         T,
         human.fps,
-        params.max_speed,
+        params.max_root_speed,
         max_run,
     )
     displaced = displaced_joints(human.joint_pos_w, offset, human.parents, params.bone_tolerance)

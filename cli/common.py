@@ -8,13 +8,24 @@ Output convention of every command:
 - tables fit the terminal; when stdout is not a terminal (a pipe, a log file), they are printed
   as plain aligned columns with no box and no wrapping, one line per row;
 - messages are never wrapped by Stubborn (soft wrap): a log keeps one line per message.
+
+Stopping: SIGTERM and SIGHUP (a scheduler ending a job, `timeout`, `docker stop`, a closed
+terminal) stop every command as Ctrl-C does, with a :class:`Stopped` (a KeyboardInterrupt):
+retarget commits the clips done, train saves a checkpoint, eval stops without a report. A second
+signal ends the process at once, its worker processes with it. The exit code is 128 + the
+signal's number (130 for Ctrl-C, 143 for SIGTERM).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
+import multiprocessing
+import os
+import signal
 import sys
+import threading
 
 import typer
 from rich.console import Console
@@ -28,18 +39,87 @@ EXIT_BAD_INPUT = 2
 
 
 def user_errors(fn):
-    """Turn the project's input errors (ValueError subclasses, missing files) into a one-line
-    message on stderr and exit code 2, instead of a traceback."""
+    """Turn the project's input errors (ValueError subclasses, missing files) and the machine's
+    (a full disk, a read-only folder: OSError, :class:`~..motionlib.files.WriteError` naming the
+    file and the space needed) into a one-line message on stderr and exit code 2, instead of a
+    traceback; SIGTERM and SIGHUP stop the command as Ctrl-C does (:func:`stop_signals`)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
-            return fn(*args, **kwargs)
-        except (ValueError, FileNotFoundError, KeyError) as exc:
-            err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            with stop_signals():
+                return fn(*args, **kwargs)
+        except (ValueError, KeyError, OSError) as exc:
+            err_console.print(
+                f"[bold red]error:[/] {_message(exc)}", highlight=False, soft_wrap=True
+            )
             raise typer.Exit(EXIT_BAD_INPUT) from None
 
     return wrapper
+
+
+def _message(exc: BaseException) -> str:
+    from ..motionlib.files import WriteError
+
+    if isinstance(exc, OSError) and not isinstance(exc, WriteError) and exc.strerror:
+        return f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
+    return str(exc)
+
+
+class Stopped(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised where the program was, as Ctrl-C raises KeyboardInterrupt."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+_stop_state = {"signum": None}  # the first stop signal of the running command
+
+
+@contextlib.contextmanager
+def stop_signals():
+    """SIGTERM and SIGHUP raise :class:`Stopped` (Ctrl-C its KeyboardInterrupt, as always); a
+    second stop signal kills the worker processes and ends the process at once, by that signal.
+    Only in the main thread (signal handlers live there); the previous handlers come back after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    _stop_state["signum"] = None
+
+    def handler(signum, frame):
+        if _stop_state["signum"] is not None:  # the second one: no more cleaning up
+            for child in multiprocessing.active_children():
+                child.kill()
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
+        _stop_state["signum"] = signum
+        raise KeyboardInterrupt if signum == signal.SIGINT else Stopped(signum)
+
+    previous = {s: signal.signal(s, handler) for s in _STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def stopped_by() -> int | None:
+    """The stop signal the running command got (None: none), e.g. after training returned."""
+    return _stop_state["signum"]
+
+
+def stop_exit() -> int:
+    """The exit code of a command a stop signal ended: 128 + the signal (130 for Ctrl-C)."""
+    return 128 + int(stopped_by() or signal.SIGINT)
+
+
+def signal_name() -> str:
+    """Who stopped the command, for its last message: "Ctrl-C" or the signal's name."""
+    signum = stopped_by() or signal.SIGINT
+    return "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
 
 
 def fail(message: str, code: int = EXIT_BAD_INPUT):

@@ -19,6 +19,8 @@ from .common import (
     human_console,
     print_json,
     print_table,
+    signal_name,
+    stop_exit,
     user_errors,
     verify_or_fail,
 )
@@ -221,6 +223,7 @@ def import_motion(
     writer = LibraryWriter(output, fps=library_fps, append=append, overwrite=overwrite)
     for note in writer.notes():
         err_console.print(note, highlight=False, soft_wrap=True)
+    writer.check_space()  # an append copies the library: refuse now if the copy cannot fit
     writer.record_run(
         "import-motion",
         {
@@ -248,6 +251,10 @@ def import_motion(
                 f"{t.source_file} ({t.source_format}): clip {info.name!r}, {info.length} frames",
                 highlight=False,
             )
+    except KeyboardInterrupt:  # Ctrl-C, SIGTERM: all or nothing, so nothing
+        writer.abort()
+        err_console.print(f"interrupted ({signal_name()}): {output} left as it was")
+        raise typer.Exit(stop_exit()) from None
     except BaseException:
         writer.abort()
         raise

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -28,6 +29,8 @@ from .common import (
     is_tty,
     print_json,
     print_table,
+    signal_name,
+    stop_exit,
     user_errors,
 )
 
@@ -87,10 +90,11 @@ def retarget(
     Every clip is solved by IK (mink, or placo), cleaned (contacts planted, filtered, limits held,
     nothing below the floor) and checked; its quality report is stored with it. A clip that fails
     is reported with its file, reason and frame and the others go on; the exit code is 1 if any
-    failed. Ctrl-C keeps the clips finished so far.
+    failed. Ctrl-C (or SIGTERM, SIGHUP) keeps the clips finished so far.
     """
     from dataclasses import replace
 
+    from ..motionlib.files import atomic_write_text
     from ..motionlib.library import LibraryWriter
     from ..motionlib.robot import data_path
     from ..retarget.batch import ClipJob
@@ -156,6 +160,8 @@ def retarget(
             dupes = sorted({n for n in names if names.count(n) > 1})
             if dupes:
                 fail(f"several files give the same clip name: {', '.join(dupes)}")
+            if todo:
+                writer.check_space()  # an append copies the library: refuse now if it cannot
             writer.record_run(
                 "retarget",
                 {
@@ -173,15 +179,16 @@ def retarget(
     except KeyboardInterrupt:
         done = sum(r.status == "ok" for r in results)
         err_console.print(
-            f"interrupted: {done} clip(s) written to {output}, the library is valid; "
-            "rerun with --resume to finish"
+            f"interrupted ({signal_name()}): {done} clip(s) written to {output}, the library is "
+            "valid; rerun with --resume to finish",
+            highlight=False,
         )
-        raise typer.Exit(130) from None
+        raise typer.Exit(stop_exit()) from None
     elapsed = time.perf_counter() - t_start
     _print_summary(results, frames_done, elapsed, workers, output, console)
     doc = _report(results, output, elapsed, workers)
     if report:
-        report.write_text(json.dumps(doc, indent=2))
+        atomic_write_text(report, json.dumps(doc, indent=2))
         console.print(f"report: {report}", highlight=False)
     if as_json:
         print_json(doc)
@@ -208,9 +215,9 @@ def _run(
         console=err_console,
         disable=not is_tty(),
     )
-    with progress:
+    with progress, contextlib.closing(retarget_jobs(todo, config, fps, workers)) as jobs:
         task = progress.add_task("retarget", total=len(todo), rate="")
-        for res in retarget_jobs(todo, config, fps, workers):
+        for res in jobs:  # closing(): the pool stops whatever ends the loop (a signal, a full disk)
             results.append(res)
             frames_done += res.source_frames
             if res.status == "ok":

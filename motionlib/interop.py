@@ -19,7 +19,6 @@ from __future__ import annotations
 import functools
 import os
 import pickle
-import tempfile
 import tomllib
 import zipfile
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from . import quat as Q
+from .files import atomic_write
 from .library.reader import MotionLibrary
 from .library.schema import LibraryError
 from .robot import data_path, load_robot_config
@@ -382,23 +382,8 @@ def export_motion(
         "joint_names": np.array(lay.joint_names),
         "body_names": np.array(lay.body_names),
     }
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".npz", dir=out.parent)
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, out)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-    return out
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+    size = sum(a.nbytes for a in arrays.values())
+    return atomic_write(out, lambda tmp: np.savez(tmp, **arrays), size=size)
 
 
 __all__ = [

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .files import atomic_write
 from .library.reader import MotionLibrary
 
 
@@ -48,10 +49,7 @@ def plot_clip(lib: MotionLibrary, clip: str, out: str | os.PathLike) -> Path:
     ax.legend(fontsize=8)
     fig.suptitle(f"{lib.path.name}: {clip} ({len(t)} frames, {t[-1]:.1f} s at {lib.fps:g} Hz)")
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, out)
-    return out
+    try:
+        return atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
+    finally:
+        plt.close(fig)

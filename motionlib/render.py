@@ -13,6 +13,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from .files import atomic_write
 from .robot import build_mj_spec
 
 
@@ -85,21 +86,18 @@ def render_qpos(
                 _see_through(model, renderer.scene)
                 _add_stick_figure(renderer.scene, skeleton[t], bones)
             frames_out.append(renderer.render().copy())
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
-    if out.suffix.lower() == ".gif":
-        iio.imwrite(tmp, np.stack(frames_out), duration=1000.0 / (fps / step), loop=0)
-    else:
-        # imageio's FFMPEG plugin (imageio-ffmpeg ships its own ffmpeg binary)
-        iio.imwrite(
-            tmp,
-            np.stack(frames_out),
-            fps=fps / step,
-            plugin="FFMPEG",
-            codec="libx264",
-            macro_block_size=8,
-        )
-    os.replace(tmp, out)
+    video = np.stack(frames_out)
+
+    def write(tmp: Path) -> None:
+        if out.suffix.lower() == ".gif":
+            iio.imwrite(tmp, video, duration=1000.0 / (fps / step), loop=0)
+        else:
+            # imageio's FFMPEG plugin (imageio-ffmpeg ships its own ffmpeg binary)
+            iio.imwrite(
+                tmp, video, fps=fps / step, plugin="FFMPEG", codec="libx264", macro_block_size=8
+            )
+
+    atomic_write(out, write)
     return out
 
 

@@ -4,11 +4,18 @@ Each worker builds one `Retargeter` and one `BatchedFK` and turns a file into th
 per-frame fields (`library_frames`: resampling, forward kinematics, velocities), so the parent
 only appends arrays. Results come back in job order (deterministic libraries); a failing file
 gives a result with its reason and frame instead of stopping the others.
+
+Stopping. Ctrl-C, SIGTERM and SIGHUP are the parent's to handle (it commits the clips done, then
+stops the pool), but they often reach the workers too: a terminal sends Ctrl-C and SIGHUP to the
+whole process group, Slurm signals every process of a job. A worker that died of one would leave
+its clip's result missing, and the pool waiting for it, so workers ignore SIGINT and SIGHUP, and
+SIGTERM until the parent is stopping the pool (which it does with SIGTERM) or is gone.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
 import time
 import traceback
@@ -93,12 +100,22 @@ class _Worker:
 
 
 _worker: _Worker | None = None
+_stopping = None  # the parent's Event, set before it terminates the pool
+_parent = 0  # the parent's pid
 
 
-def _init(config: RetargetConfig, library_fps: float) -> None:
-    global _worker
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it commits and stops us
+def _init(config: RetargetConfig, library_fps: float, stopping) -> None:
+    global _worker, _stopping, _parent
+    _stopping, _parent = stopping, os.getppid()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent's (module docstring)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _on_sigterm)
     _worker = _Worker(config, library_fps)
+
+
+def _on_sigterm(signum, frame) -> None:
+    if _stopping.is_set() or os.getppid() != _parent:
+        os._exit(128 + signum)
 
 
 def _run(job: ClipJob) -> RetargetResult:
@@ -115,10 +132,14 @@ def retarget_jobs(
             yield worker(job)
         return
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    pool = ctx.Pool(min(workers, len(jobs)), initializer=_init, initargs=(config, library_fps))
+    stopping = ctx.Event()
+    pool = ctx.Pool(
+        min(workers, len(jobs)), initializer=_init, initargs=(config, library_fps, stopping)
+    )
     try:
         yield from pool.imap(_run, jobs, chunksize=1)
         pool.close()
     finally:
+        stopping.set()
         pool.terminate()
         pool.join()

@@ -4,12 +4,21 @@ Writes are atomic: the writer works on a temporary file next to the target and r
 the target when it is committed, so a crash or an interrupted run never leaves a half-written
 library, and an existing library stays valid until the rename. One writer at a time holds the
 library's lock (:mod:`..lock`); a writer that adds nothing creates nothing.
+
+A write the machine refuses (disk full, quota, I/O error) aborts: the temporary file and the lock
+are removed, the library stays as it was, and the caller gets one :class:`~..files.WriteError`
+naming the file and the space needed. Free space is checked before each clip (the bytes its
+chunks take) and before the copy an append makes of the library, so a full disk is usually
+refused before anything is written. HDF5 must never be left with a file whose close failed: h5py
+then crashes the interpreter (a segfault) when it closes the file again at exit, so an aborted
+temporary file is closed with its descriptor pointed at /dev/null (:meth:`LibraryWriter.abort`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -20,6 +29,7 @@ import h5py
 import numpy as np
 
 from ... import __version__
+from ..files import fmt_bytes, fsync_file, require_space, umask, write_error
 from ..lock import LockHeld, WriterLock
 from ..robot import BatchedFK, RobotConfig, body_names, build_mj_model, load_robot_config
 from ..trajectory import FRAME_FIELDS, RobotTrajectory, library_frames, resample_box
@@ -37,6 +47,9 @@ from .schema import (
     frame_shapes,
 )
 from .support import init_support, support_frames, upgrade_to_v2, write_support
+
+# Room for what a clip adds besides its frame chunks (clip table rows, attributes, B-tree nodes).
+_METADATA_BYTES = 64 * 1024
 
 
 class LibraryWriter:
@@ -75,6 +88,7 @@ class LibraryWriter:
         self.fps = float(fps)
         self.checks = checks or ValueChecks()
         self._h5: h5py.File | None = None
+        self._vfd: int | None = None  # HDF5's descriptor of the temporary file (abort)
         self._tmp: Path | None = None
         self._runs: list[dict] = []
         self.clips_added = 0
@@ -117,7 +131,7 @@ class LibraryWriter:
                 self.path,
                 "exists; pass --append/--resume to add clips or --overwrite to replace it",
             )
-        self._mode = os.stat(self.path).st_mode & 0o7777 if exists else 0o666 & ~_umask()
+        self._mode = os.stat(self.path).st_mode & 0o7777 if exists else 0o666 & ~umask()
         self._existing: MotionLibrary | None = None
         self._rebuild = False
         self.dropped: list[str] = []
@@ -163,21 +177,70 @@ class LibraryWriter:
             out.append(f"{self.path}: written without checksums; rewriting it with them")
         return out
 
+    # -- free space --------------------------------------------------------------------------
+    def check_space(self) -> None:
+        """Refuse now, before any work, an append whose temporary copy of the library cannot fit
+        next to it (every append rewrites the library into a second file; the clips it adds need
+        room on top): abort and raise :class:`~..files.WriteError`."""
+        if self._existing is not None and self._h5 is None:
+            size = os.path.getsize(self.path)
+            with self._writing():  # refused: the writer aborts (the lock is released)
+                require_space(
+                    self.path,
+                    size + _METADATA_BYTES,
+                    f"the copy of the library ({fmt_bytes(size)}) that adding clips writes next to "
+                    "it before it replaces it (and the new clips on top)",
+                )
+
+    def _clip_bytes(self, frames: dict[str, np.ndarray]) -> int:
+        """Bytes appending ``frames`` adds to the temporary file: the new chunks of every frame
+        dataset (HDF5 allocates whole chunks), plus room for metadata."""
+        start, n = int(self._h5.attrs["num_frames"]), frames["root_pos"].shape[0]
+        group = self._h5["frames"]
+        shapes = {k: (ds.shape[1:], ds.dtype.itemsize, ds.chunks[0]) for k, ds in group.items()}
+        if "source_keypoints" in frames and "source_keypoints" not in group:  # created now
+            row = frames["source_keypoints"].shape[1:]
+            shapes["source_keypoints"] = (row, 4, max(1, CHUNK_VALUES // math.prod(row)))
+            start_chunks = {"source_keypoints": 0}
+        else:
+            start_chunks = {}
+        total = _METADATA_BYTES
+        for key, (row, itemsize, rows) in shapes.items():
+            old = start_chunks.get(key, math.ceil(start / rows))
+            total += (math.ceil((start + n) / rows) - old) * rows * math.prod(row) * itemsize
+        return total
+
+    @contextlib.contextmanager
+    def _writing(self, needed: int | None = None):
+        """Abort on a write the OS refuses and raise it as one WriteError (h5py raises OSError or,
+        for some failed writes, RuntimeError)."""
+        try:
+            yield
+        except (OSError, RuntimeError) as exc:
+            error = write_error(self.path, exc, needed)
+            self.abort()
+            raise error from None
+
     # -- file layout -------------------------------------------------------------------------
     def _open_temp(self) -> None:
         """Create the temporary file: a copy of the library being appended to, or a new one."""
+        self.check_space()
         fd, tmp = tempfile.mkstemp(
             prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent
         )
         os.close(fd)
         self._tmp = Path(tmp)
         os.chmod(self._tmp, self._mode)
-        if self._existing is not None and not self._rebuild:
+        copy = self._existing is not None and not self._rebuild
+        if copy:
             shutil.copyfile(self.path, self._tmp)
-            self._h5 = h5py.File(self._tmp, "r+")
+        # No chunk cache: a write the disk refuses fails in the call that makes it (a cache would
+        # write it later, when h5py drops a dataset object, where the error is only printed).
+        self._h5 = h5py.File(self._tmp, "r+" if copy else "w", rdcc_nbytes=0)
+        self._vfd = self._h5.id.get_vfd_handle()
+        if copy:
             upgrade_to_v2(self._h5)
             return
-        self._h5 = h5py.File(self._tmp, "w")
         self._init_file()
         if self._existing is not None:
             self._copy_good_clips(self._existing)
@@ -265,11 +328,30 @@ class LibraryWriter:
         )
         if problem:
             raise LibraryError(traj.source_file or self.path, problem[1], clip=traj.name)
-        if self._h5 is None:
-            self._open_temp()
-        info = self._append(info, frames, traj.source_keypoint_names)
+        with self._writing():
+            if self._h5 is None:
+                self._open_temp()
+        needed = self._clip_bytes(frames)
+        start, count = int(self._h5.attrs["num_frames"]), self._h5["clips/name"].shape[0]
+        with self._writing(needed):
+            require_space(self.path, needed, f"clip {traj.name!r}")
+            try:
+                info = self._append(info, frames, traj.source_keypoint_names)
+                self._h5.flush()  # a failure shows here, at the clip that caused it
+            except KeyboardInterrupt:  # Ctrl-C or SIGTERM mid-clip: commit the clips before it
+                self._truncate(start, count, traj.name)
+                raise
         self.clips_added += 1
         return info
+
+    def _truncate(self, frames: int, clips: int, name: str) -> None:
+        """Drop a half-appended clip: every dataset back to ``frames`` frames, ``clips`` clips."""
+        for ds in self._h5["frames"].values():
+            ds.resize(frames, axis=0)
+        for ds in self._h5["clips"].values():
+            ds.resize(clips, axis=0)
+        self._h5.attrs["num_frames"] = frames
+        self._names.discard(name)
 
     def _append(self, info: ClipInfo, frames: dict[str, np.ndarray], keypoint_names=()) -> ClipInfo:
         n = frames["root_pos"].shape[0]
@@ -316,24 +398,38 @@ class LibraryWriter:
 
     # -- commit / abort ------------------------------------------------------------------------
     def commit(self) -> None:
-        """Rename the temporary file over the target; with no clip added, leave the target as it
-        was (nothing is created)."""
+        """Rename the temporary file over the target; with no clip added (or an interrupted
+        set-up: the copy of the library), leave the target as it was (nothing is created)."""
+        if self.clips_added == 0:
+            self.abort()
+            return
         if self._h5 is not None:
             h = self._h5
-            runs = json.loads(h.attrs.get("runs", "[]")) + self._runs
-            h.attrs["runs"] = json.dumps(runs, default=str)
-            h.attrs["writer"] = f"stubborn {__version__}"
-            h.attrs["digest"] = digest(read_columns(h))
-            h.flush()
-            h.close()
+            with self._writing():
+                runs = json.loads(h.attrs.get("runs", "[]")) + self._runs
+                h.attrs["runs"] = json.dumps(runs, default=str)
+                h.attrs["writer"] = f"stubborn {__version__}"
+                h.attrs["digest"] = digest(read_columns(h))
+                h.flush()  # may fail (disk full) with the file still open: abort can discard it
+            h.close()  # writes nothing more after a flush, even on a full disk
             self._h5 = None
-            os.replace(self._tmp, self.path)
+            with self._writing():
+                fsync_file(self._tmp)
+                os.replace(self._tmp, self.path)
             self._tmp = None
         self._lock.release()
 
     def abort(self) -> None:
+        """Drop the temporary file and release the lock; the library stays as it was."""
         if self._h5 is not None:
-            self._h5.close()
+            # Close without writing: what HDF5 still holds goes to /dev/null (after a failed
+            # write a normal close fails too, and h5py then segfaults closing it again at exit).
+            null = os.open(os.devnull, os.O_RDWR)
+            with contextlib.suppress(OSError, TypeError):
+                os.dup2(null, self._vfd)
+            os.close(null)
+            with contextlib.suppress(Exception):
+                self._h5.close()
             self._h5 = None
         if self._tmp is not None:
             self._tmp.unlink(missing_ok=True)
@@ -354,9 +450,3 @@ class LibraryWriter:
     def __del__(self) -> None:  # an abandoned writer never leaves its temp file or lock behind
         with contextlib.suppress(Exception):
             self.abort()
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask

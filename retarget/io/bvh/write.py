@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import io
 import os
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
+from ....motionlib.files import atomic_write_text
 from .clip import BvhClip
 
 
@@ -85,12 +84,6 @@ def format_bvh(
     return "\n".join(out) + "\n" + rows.getvalue()
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def write_bvh(
     path: str | os.PathLike,
     joint_names: list[str],
@@ -106,16 +99,7 @@ def write_bvh(
     offsets: (J, 3) file units; motion: (T, C) raw channel values. ``format_options`` go to format_bvh.
     """
     text = format_bvh(joint_names, parents, offsets, channels, frame_time, motion, **format_options)
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    atomic_write_text(path, text)
 
 
 def write_clip(path: str | os.PathLike, clip: BvhClip, **format_options) -> None:

@@ -54,6 +54,9 @@ def user_errors(fn):
                 f"[bold red]error:[/] {_message(exc)}", highlight=False, soft_wrap=True
             )
             raise typer.Exit(EXIT_BAD_INPUT) from None
+        except KeyboardInterrupt:  # commands that save or commit on a stop catch it first
+            err_console.print(f"stopped ({signal_name()})", highlight=False)
+            raise typer.Exit(stop_exit()) from None
 
     return wrapper
 

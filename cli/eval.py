@@ -9,6 +9,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
+from ..motionlib.files import atomic_write_text
 from .common import (
     BACKEND_HELP,
     NO_VERIFY,
@@ -161,22 +162,15 @@ def evaluate(
         verify=not no_verify,
     )
     if json_out is not None:
-        _write_atomic(json_out, report.to_json())
+        atomic_write_text(json_out, report.to_json())
     if csv_out is not None and str(csv_out) != "-":
-        _write_atomic(csv_out, report.to_csv())
+        atomic_write_text(csv_out, report.to_csv())
     if json_stdout:
         sys.stdout.write(report.to_json() + "\n")
     elif csv_out is not None and str(csv_out) == "-":
         sys.stdout.write(report.to_csv())
     else:
         print_report(report)
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def _rate(r: dict) -> str:

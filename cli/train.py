@@ -8,7 +8,18 @@ from pathlib import Path
 
 import typer
 
-from .common import BACKEND_HELP, NO_VERIFY, check_backend, console, require_library, user_errors
+from .common import (
+    BACKEND_HELP,
+    NO_VERIFY,
+    check_backend,
+    console,
+    err_console,
+    require_library,
+    signal_name,
+    stop_exit,
+    stopped_by,
+    user_errors,
+)
 
 
 @user_errors
@@ -35,8 +46,8 @@ def train(
     resume: Path | None = typer.Option(
         None,
         "--resume",
-        help="Continue from this checkpoint: its "
-        "configuration, networks, optimizer, iteration and AdpS weights; "
+        help="Continue from this checkpoint, or from a run folder's newest checkpoint that "
+        "loads: its configuration, networks, optimizer, iteration and AdpS weights; "
         "options given here override its configuration",
     ),
     no_pt: bool = typer.Option(
@@ -80,6 +91,11 @@ def train(
     save_interval: int | None = typer.Option(
         None, "--save-interval", help="Iterations between checkpoints (default 500)"
     ),
+    save_minutes: float | None = typer.Option(
+        None,
+        "--save-minutes",
+        help="Minutes between checkpoints as well (default 10; 0: by iterations only)",
+    ),
     no_verify: bool = NO_VERIFY,
     actor_anchor_pos: bool = typer.Option(
         False,
@@ -101,14 +117,22 @@ def train(
         "--set env.termination.p_term=0.01 (repeatable; see config.yaml)",
     ),
 ) -> None:
-    """Train a tracking policy with probabilistic termination and adaptive sampling (rsl-rl PPO)."""
+    """Train a tracking policy with probabilistic termination and adaptive sampling (rsl-rl PPO).
+
+    Ctrl-C, SIGTERM and SIGHUP save a checkpoint and stop (a second one stops at once)."""
     from ..trainer.config import TrainCfg, apply_overrides, apply_preset
     from ..trainer.physics import resolve_backend
+    from ..trainer.rl.checkpoint import latest_checkpoint
     from ..trainer.train import config_from_checkpoint
     from ..trainer.train import train as run_training
 
     if resume is None and motions is None:
         raise ValueError("--motions LIB.h5 is required (unless --resume gives a checkpoint)")
+    if resume is not None and resume.is_dir():
+        resume, skipped = latest_checkpoint(resume)
+        for line in skipped:
+            err_console.print(f"warning: {line}", highlight=False, soft_wrap=True)
+        console.print(f"resuming from {resume}", highlight=False)
     cfg = config_from_checkpoint(resume) if resume is not None else TrainCfg()
     if preset is not None:
         cfg = apply_preset(cfg, preset)
@@ -132,6 +156,7 @@ def train(
         "runner.seed": seed,
         "runner.device": device,
         "runner.save_interval": save_interval,
+        "runner.save_minutes": save_minutes,
         "runner.max_minutes": max_minutes,
         "env.termination.probabilistic": False if no_pt else None,
         "env.termination.hard_warmup_iterations": hard_warmup,
@@ -162,6 +187,11 @@ def train(
     )
     with _progress_on_console():
         run_training(cfg, resume=resume)
+    if stopped_by() is not None:  # the checkpoint is saved: say so and exit as the signal asks
+        err_console.print(
+            f"stopped ({signal_name()}): resume with --resume {cfg.run_dir}", highlight=False
+        )
+        raise typer.Exit(stop_exit())
 
 
 class _ConsoleHandler(logging.Handler):

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import torch
 
+from ..motionlib.files import atomic_write_text
 from .env import TrackingEnv
 from .eval.probe import RecoveryProbe
 from .rl import checkpoint as ckpt
@@ -38,7 +39,7 @@ def train(
     run_dir = Path(cfg.run_dir) if rank.is_main else None
     if run_dir is not None:
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.yaml").write_text(dump_yaml(cfg))
+        atomic_write_text(run_dir / "config.yaml", dump_yaml(cfg))
     callbacks = list(callbacks or [])
     if cfg.recovery_probe.interval > 0:
         probe = RecoveryProbe(cfg.recovery_probe, cfg.env, cfg.motions, device=cfg.runner.device)

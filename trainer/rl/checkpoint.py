@@ -21,14 +21,19 @@ types (a CUDA generator's Philox state is 16 bytes, a CPU one's Mersenne Twister
 env's device type differs from the one that saved, :func:`restore_rng` seeds the env's generator
 from a hash of the saved state instead (deterministic, but another stream), and CUDA states are
 restored only where CUDA devices exist.
+
+A run folder holds ``model_<iter>.pt`` files: :func:`prune_checkpoints` keeps the last few and
+every N-th iteration's (``runner.keep_last``, ``runner.keep_every``), :func:`latest_checkpoint`
+finds the newest one that loads (``train --resume RUN_DIR``), skipping damaged ones.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import logging
 import os
-import tempfile
+import re
 from pathlib import Path
 
 import torch
@@ -36,6 +41,7 @@ from rsl_rl.models import MLPModel
 from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
+from ...motionlib.files import atomic_write_bytes
 from ...motionlib.robot import RobotConfig, load_robot_config
 from ..env.observations import Dims, obs_layout
 from .config import TrainCfg, from_dict, rsl_rl_config, to_dict
@@ -61,20 +67,48 @@ def rng_state(env_generator: torch.Generator) -> dict:
 
 
 def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
-    """Write ``state`` to ``path`` atomically (temp file + rename: a crash never leaves a
-    truncated file there); adds ``checkpoint_version``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {**state, "checkpoint_version": CHECKPOINT_VERSION}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    """Write ``state`` to ``path`` atomically (temp file + fsync + rename: a crash or a power cut
+    never leaves a truncated file there); adds ``checkpoint_version``. Serialized in memory
+    first, so its size is checked against the free space before anything is written; a full disk
+    raises :class:`~stubborn.motionlib.files.WriteError` naming the file and the size."""
+    buf = io.BytesIO()
+    torch.save({**state, "checkpoint_version": CHECKPOINT_VERSION}, buf)
+    return atomic_write_bytes(path, buf.getbuffer())
+
+
+_NUMBERED = re.compile(r"model_(\d+)\.pt")
+
+
+def numbered_checkpoints(folder: str | os.PathLike) -> list[tuple[int, Path]]:
+    """The run folder's ``model_<iter>.pt`` files, (iteration, path), oldest first."""
+    found = [(_NUMBERED.fullmatch(p.name), p) for p in Path(folder).glob("model_*.pt")]
+    return sorted((int(m.group(1)), p) for m, p in found if m and p.is_file())
+
+
+def prune_checkpoints(folder: str | os.PathLike, keep_last: int, keep_every: int) -> list[Path]:
+    """Delete the numbered checkpoints that are neither among the ``keep_last`` newest nor at a
+    multiple of ``keep_every`` iterations (0: none kept for that); returns the deleted ones."""
+    numbered = numbered_checkpoints(folder)
+    old = numbered[: max(0, len(numbered) - keep_last)]
+    gone = [p for it, p in old if not (keep_every > 0 and it % keep_every == 0)]
+    for p in gone:
+        p.unlink(missing_ok=True)
+    return gone
+
+
+def latest_checkpoint(folder: str | os.PathLike) -> tuple[Path, list[str]]:
+    """The newest numbered checkpoint of a run folder that loads, and a warning for each newer
+    one that does not (a run killed while the disk was full, a file damaged after)."""
+    skipped = []
+    for _, path in reversed(numbered_checkpoints(folder)):
+        try:
+            load_checkpoint(path)
+        except CheckpointMismatch as exc:
+            skipped.append(f"skipping {path}: {str(exc).removeprefix(f'{path}: ')}")
+            continue
+        return path, skipped
+    found = f"none of its {len(skipped)} checkpoints loads: {'; '.join(skipped)}"
+    raise FileNotFoundError(f"{folder}: {found if skipped else 'no checkpoint model_<iter>.pt'}")
 
 
 # -------------------------------------------------------------------------------------- read

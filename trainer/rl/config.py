@@ -56,7 +56,15 @@ class RunnerCfg:
     num_steps_per_env: int = 24
     max_iterations: int = 30000
     save_interval: int = 500
-    """Iterations between checkpoints (one is also written at the end and on Ctrl-C)."""
+    """Iterations between checkpoints (one is also written at the end, on Ctrl-C and SIGTERM)."""
+    save_minutes: float = 10.0
+    """Wall-clock minutes between checkpoints as well (a run killed by SIGKILL or a power cut loses
+    at most this much); 0 = by iterations only."""
+    keep_last: int = 5
+    """Numbered checkpoints kept: the newest ``keep_last`` ..."""
+    keep_every: int = 1000
+    """... and every one at a multiple of ``keep_every`` iterations (0: no more); the rest are
+    deleted as new ones are written, so a long run does not fill the disk."""
     max_minutes: float = 0.0
     """Wall-clock budget of one invocation (checkpoint and stop when spent); 0 = none."""
     seed: int = 1
@@ -90,6 +98,13 @@ class TrainCfg:
             )
         if self.runner.num_steps_per_env * env.num_envs < self.algorithm.num_mini_batches:
             raise ValueError("fewer samples per iteration than PPO mini-batches")
+        r = self.runner
+        if r.save_interval < 1 or r.save_minutes < 0 or r.keep_last < 1 or r.keep_every < 0:
+            raise ValueError(
+                "runner.save_interval and runner.keep_last must be >= 1, runner.save_minutes "
+                f"and runner.keep_every >= 0 (got {r.save_interval}, {r.keep_last}, "
+                f"{r.save_minutes}, {r.keep_every})"
+            )
         for name in (
             "friction",
             "action_delay_s",

@@ -34,8 +34,6 @@ from __future__ import annotations
 
 import copy
 import logging
-import os
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -43,6 +41,7 @@ import onnx
 import torch
 from rsl_rl.modules import EmpiricalNormalization
 
+from ...motionlib.files import atomic_write
 from ...motionlib.robot import RobotConfig, load_robot_config
 from ..env.observations import Dims, layout_kind
 from .checkpoint import checkpoint_config, inference_policy, read_checkpoint
@@ -129,17 +128,5 @@ def export_onnx(
     for key, value in metadata.items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=key, value=value))
     onnx.checker.check_model(model)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    try:
-        onnx.save(model, tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would hide the file from the robot's user
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write(out, lambda tmp: onnx.save(model, tmp))  # mode from the umask, as any file
     return metadata

@@ -10,16 +10,20 @@ through rsl-rl's own extension points:
   PT terminations per 1000 steps, episode length, diverged resets; PPO losses, learning rates,
   sampling entropy and the 10 hardest segments, env-steps/s), logs one progress line per
   iteration through :mod:`logging` (logger ``stubborn.trainer.rl.runner``), and runs the
-  end-of-iteration work: periodic checkpoints, the hard-termination warm-up
-  (``env.termination.hard_warmup_iterations``), the time budget and the :class:`Callback` list;
+  end-of-iteration work: checkpoints (every ``runner.save_interval`` iterations and every
+  ``runner.save_minutes``; old ones pruned by ``runner.keep_last`` / ``keep_every``), the
+  hard-termination warm-up (``env.termination.hard_warmup_iterations``), the time budget and the
+  :class:`Callback` list;
 - :class:`StubbornPPO`, rsl-rl's PPO with the update run on ``runner.torch_threads`` threads
   (collection on one: its tensors are small and torch's threads would spin against the physics
   threads) and the learning rate of every optimizer step recorded through torch's
   ``Optimizer.register_step_pre_hook`` (rsl-rl's adaptive schedule changes the rate before each
   mini-batch; the last value alone, which rsl-rl reports, says little).
 
-:meth:`StubbornRunner.learn` wraps rsl-rl's ``learn()`` (it does not copy it): Ctrl-C and a spent
-time budget end training with a checkpoint. ``current_learning_iteration`` counts completed
+:meth:`StubbornRunner.learn` wraps rsl-rl's ``learn()`` (it does not copy it): Ctrl-C (and SIGTERM,
+which the CLI raises as a KeyboardInterrupt) and a spent time budget end training with a
+checkpoint; a checkpoint or log the disk refuses ends it with a
+:class:`~stubborn.motionlib.files.WriteError`. ``current_learning_iteration`` counts completed
 iterations: a checkpoint written after iteration k (0-based) holds k + 1, and a resumed run starts
 there. rsl-rl's own console page and git-state files are not written (its logger has no writer).
 """
@@ -41,6 +45,7 @@ from rsl_rl.runners import OnPolicyRunner
 from rsl_rl.utils.logger import Logger
 from torch.utils.tensorboard import SummaryWriter
 
+from ...motionlib.files import WriteError, write_error
 from ..env import TrackingEnv
 from ..env.termination import termination_at
 from . import checkpoint as ckpt
@@ -222,7 +227,19 @@ class RunLogger(Logger):
 
     def close(self) -> None:
         if self.tb is not None:
-            self.tb.flush()
+            try:
+                self.tb.flush()
+            except OSError as exc:
+                raise self.failed(exc) from None
+
+    def failed(self, exc: OSError) -> OSError:
+        """A raw OSError in training is TensorBoard's writer thread failing (it re-raises a
+        failed write on the next call): as a WriteError naming the log, the dead writer dropped.
+        Others (a checkpoint's WriteError) as they are."""
+        if isinstance(exc, WriteError) or self.tb is None:
+            return exc
+        where, self.tb = Path(self.tb.get_logdir()) / "events.out.tfevents.*", None
+        return write_error(where, exc)
 
 
 class StubbornRunner(OnPolicyRunner):
@@ -255,6 +272,7 @@ class StubbornRunner(OnPolicyRunner):
         self.iteration_times: dict[str, float] = {}
         """Seconds of the last iteration: collect (env + policy), env (env.step only), update."""
         self._deadline = float("inf")
+        self._next_save = float("inf")  # time.monotonic() of the next checkpoint by time
 
     def _configure_multi_gpu(self) -> None:
         distributed.configure_runner(self)  # the process group is made by distributed.init
@@ -275,6 +293,7 @@ class StubbornRunner(OnPolicyRunner):
         self.logger.open(self.run_dir)
         budget = self.train_cfg.runner.max_minutes
         self._deadline = time.monotonic() + 60.0 * budget if budget > 0 else float("inf")
+        self._schedule_save()
         self.env.termination = termination_at(
             self.train_cfg.env.termination, self.current_learning_iteration
         )
@@ -295,6 +314,8 @@ class StubbornRunner(OnPolicyRunner):
                     "interrupted: saved %s (%d iterations)", path, self.current_learning_iteration
                 )
             return
+        except OSError as exc:
+            raise self.logger.failed(exc) from None
         finally:
             torch.set_num_threads(threads)
             self.logger.close()
@@ -302,7 +323,7 @@ class StubbornRunner(OnPolicyRunner):
 
     def end_iteration(self, done: int) -> None:
         """After ``done`` completed iterations: checkpoint, callbacks, warm-up, time budget."""
-        if done % self.cfg["save_interval"] == 0:
+        if done % self.cfg["save_interval"] == 0 or time.monotonic() >= self._next_save:
             self._save_numbered()
         due = [cb for cb in self.callbacks if done % cb.every == 0]
         if due:
@@ -332,7 +353,14 @@ class StubbornRunner(OnPolicyRunner):
             return None
         path = self.run_dir / f"model_{self.current_learning_iteration}.pt"
         self.save(path)
+        self._schedule_save()
+        r = self.train_cfg.runner
+        ckpt.prune_checkpoints(self.run_dir, r.keep_last, r.keep_every)
         return path
+
+    def _schedule_save(self) -> None:
+        minutes = self.train_cfg.runner.save_minutes
+        self._next_save = time.monotonic() + 60.0 * minutes if minutes > 0 else float("inf")
 
     # ---------------------------------------------------------------------------- checkpoints
     def checkpoint_dict(self) -> dict:

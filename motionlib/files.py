@@ -108,12 +108,10 @@ def fsync_file(path: str | os.PathLike) -> None:
         os.close(fd)
 
 
-def temp_path(path: Path) -> Path:
-    """A new empty temporary file next to ``path`` (same filesystem, so the rename is atomic),
-    ``.NAME.XXXX.tmp.SUFFIX`` (writers that pick a format by suffix still see it)."""
-    fd, tmp = tempfile.mkstemp(
-        prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent
-    )
+def temp_path(path: Path, suffix: str = ".tmp") -> Path:
+    """A new empty temporary file next to ``path`` (same filesystem, so the rename is atomic):
+    ``.NAME.XXXX`` + ``suffix`` (a writer that picks its format by the suffix needs its own)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     return Path(tmp)
 
@@ -124,10 +122,12 @@ def atomic_write(
     *,
     size: int | None = None,
     mode: int | None = None,
+    suffix: str = ".tmp",
 ) -> Path:
     """Write ``path`` atomically: ``write(tmp)`` fills a temporary file next to it, which is
     fsynced and renamed over ``path``. ``size`` (bytes, where known) is checked against the free
-    space first. ``mode``: the file's permissions (default: what the umask gives a new file).
+    space first. ``mode``: the file's permissions (default: what the umask gives a new file);
+    ``suffix``: the temporary file's (see :func:`temp_path`).
 
     Any failure removes the temporary file and leaves ``path`` as it was; an OS error (disk full,
     quota, read-only, I/O) becomes a :class:`WriteError`.
@@ -137,7 +137,7 @@ def atomic_write(
         path.parent.mkdir(parents=True, exist_ok=True)
         if size is not None:
             require_space(path, size)
-        tmp = temp_path(path)
+        tmp = temp_path(path, suffix)
     except OSError as exc:
         raise write_error(path, exc, size) from None
     try:

@@ -383,7 +383,7 @@ def export_motion(
         "body_names": np.array(lay.body_names),
     }
     size = sum(a.nbytes for a in arrays.values())
-    return atomic_write(out, lambda tmp: np.savez(tmp, **arrays), size=size)
+    return atomic_write(out, lambda tmp: np.savez(tmp, **arrays), size=size, suffix=".tmp.npz")
 
 
 __all__ = [

@@ -97,7 +97,7 @@ def render_qpos(
                 tmp, video, fps=fps / step, plugin="FFMPEG", codec="libx264", macro_block_size=8
             )
 
-    atomic_write(out, write)
+    atomic_write(out, write, suffix=".tmp" + out.suffix)  # imageio picks the format by it
     return out
 
 

@@ -592,3 +592,36 @@ def test_a_gpu_trained_policy_is_judged_with_the_physics_of_the_eval_device(
     assert seen == [MujocoCpuBackend] and [c.clip for c in report.clips] == ["short"]
     result = CliRunner().invoke(app, ["eval", str(ckpt), "--motions", lib, "--backend", "gpu"])
     assert result.exit_code == 2 and "--backend must be auto, cpu or warp" in result.output
+
+
+def test_cli_eval_on_a_full_disk_and_on_sigterm(ckpt, lib, tmp_path, monkeypatch):
+    """A report the disk refuses is one error (the old report stays); SIGTERM stops eval with
+    no report and exit code 143."""
+    import os
+    import signal
+
+    from stubborn.motionlib import files
+    from stubborn.trainer import evaluate
+
+    cli = CliRunner()
+    report = tmp_path / "report.json"
+    report.write_text("old")
+    args = ["eval", str(ckpt), "--motions", lib, "--clip", "short", "--json-out", str(report)]
+    monkeypatch.setattr(files, "free_bytes", lambda path: 0)
+    result = cli.invoke(app, args)
+    assert result.exit_code == 2, result.output
+    line = result.output.strip().splitlines()[-1]
+    assert line.startswith(f"error: {report}: no space left on the device: needs ")
+    assert report.read_text() == "old" and sorted(tmp_path.iterdir()) == [report]
+    monkeypatch.undo()
+
+    def terminated(*args, **kwargs):  # the scheduler's SIGTERM arrives mid-evaluation
+        os.kill(os.getpid(), signal.SIGTERM)
+        raise AssertionError("SIGTERM did not stop the evaluation")
+
+    monkeypatch.setattr(evaluate, "evaluate_checkpoint", terminated)
+    report.unlink()
+    result = cli.invoke(app, args)
+    assert result.exit_code == 128 + signal.SIGTERM, result.output
+    assert "stopped (SIGTERM)" in result.output and not report.exists()
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # the handler is gone again

@@ -107,7 +107,7 @@ def main() -> None:
     parser.add_argument("--solver", default="mink")
     parser.add_argument(
         "--variants",
-        nargs="*",
+        nargs="+",
         default=list(VARIANTS),
         choices=VARIANTS,
         help="which variants of every clip (default all)",

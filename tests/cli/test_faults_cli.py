@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -18,8 +17,9 @@ from typer.testing import CliRunner
 
 from stubborn.cli.main import app
 from stubborn.motionlib.library import LibraryWriter, MotionLibrary
-from stubborn.motionlib.robot import data_path
+from stubborn.retarget.io.bvh import write_clip
 from tests.fixtures.disk import enospc, fill, small_disk  # noqa: F401 (a fixture)
+from tests.fixtures.synthetic import make_lafan1_walk
 from tests.fixtures.trajectories import walk_trajectory
 
 runner = CliRunner()
@@ -88,12 +88,14 @@ def _wait_for(predicate, proc, timeout: float = 240.0) -> None:
 
 
 def test_sigterm_to_the_process_group_commits_the_clips_done(tmp_path):
-    """What Slurm does: SIGTERM to every process, the retarget workers too. The first clip's
-    temporary file shows a clip is done; the library then holds it, and no process is left."""
+    """What Slurm does: SIGTERM to every process, the retarget workers too. The temporary file
+    appears when the first clip is being written; a moment later that clip is in (a signal during
+    a clip's write drops that clip, so the test does not signal at once); the library then holds
+    the clips done, and no process is left."""
     src = tmp_path / "src"
     src.mkdir()
-    for i in range(4):
-        shutil.copy(data_path("sample_walk.bvh"), src / f"walk{i}.bvh")
+    for i in range(8):  # 12 s clips, seconds each: some are still undone when the signal comes
+        write_clip(src / f"walk{i}.bvh", make_lafan1_walk(12.0, 30.0, seed=i + 1))
     out = tmp_path / "lib.h5"
     cmd = [sys.executable, "-m", "stubborn.cli.main", "retarget", str(src), "-o", str(out)]
     proc = subprocess.Popen(
@@ -105,12 +107,13 @@ def test_sigterm_to_the_process_group_commits_the_clips_done(tmp_path):
         env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
     _wait_for(lambda: any(tmp_path.glob(".lib.h5.*.tmp")), proc)
+    time.sleep(1.5)  # the first clip's write (tens of ms) is over
     os.killpg(proc.pid, signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
     assert "interrupted (SIGTERM)" in err and "Traceback" not in err
     clips = [c.name for c in MotionLibrary.open(out).clips]
-    assert 1 <= len(clips) < 4 and set(clips) <= {f"walk{i}" for i in range(4)}
+    assert 1 <= len(clips) < 8 and set(clips) <= {f"walk{i}" for i in range(8)}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lib.h5", "src"]
     end = time.monotonic() + 60  # no process of the group outlives the command
     while True:

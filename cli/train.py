@@ -120,7 +120,7 @@ def train(
     """Train a tracking policy with probabilistic termination and adaptive sampling (rsl-rl PPO).
 
     Ctrl-C, SIGTERM and SIGHUP save a checkpoint and stop (a second one stops at once)."""
-    from ..trainer.config import TrainCfg, apply_overrides, apply_preset
+    from ..trainer.config import TrainCfg, apply_overrides, apply_preset, override_value
     from ..trainer.physics import resolve_backend
     from ..trainer.rl.checkpoint import latest_checkpoint
     from ..trainer.train import config_from_checkpoint
@@ -166,7 +166,7 @@ def train(
         "env.observations.anchor_pos.actor": True if actor_anchor_pos else None,
         "env.verify_library": False if no_verify else None,
     }
-    sets = [f"{k}={_yaml(v)}" for k, v in given.items() if v is not None]
+    sets = [f"{k}={override_value(v)}" for k, v in given.items() if v is not None]
     cfg = apply_overrides(cfg, sets + list(overrides or []))
     require_library(cfg.motions)
     term = cfg.env.termination
@@ -211,11 +211,3 @@ def _progress_on_console():
     finally:
         logger.removeHandler(handler)
         logger.setLevel(level)
-
-
-def _yaml(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    return str(value)

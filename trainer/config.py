@@ -20,6 +20,7 @@ from .rl.config import (
     apply_preset,
     dump_yaml,
     from_dict,
+    override_value,
     rsl_rl_config,
     to_dict,
 )
@@ -44,6 +45,7 @@ __all__ = [
     "apply_preset",
     "dump_yaml",
     "from_dict",
+    "override_value",
     "rsl_rl_config",
     "to_dict",
 ]

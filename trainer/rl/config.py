@@ -11,6 +11,7 @@ every checkpoint), and :func:`apply_overrides` sets any field from ``section.fie
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import types
 import typing
@@ -190,11 +191,13 @@ def apply_preset(cfg: TrainCfg, name: str) -> TrainCfg:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
     values = {"preset": name, **PRESETS[name]}
-    return apply_overrides(cfg, [f"{k}={_yaml_value(v)}" for k, v in values.items()])
+    return apply_overrides(cfg, [f"{k}={override_value(v)}" for k, v in values.items()])
 
 
-def _yaml_value(value) -> str:
-    return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+def override_value(value) -> str:
+    """``value`` written as the right-hand side of a ``section.field=value`` override (JSON, which
+    YAML reads back as the same bool, number, string or list)."""
+    return json.dumps(value)
 
 
 def to_dict(cfg) -> dict:

@@ -88,39 +88,58 @@ def _wait_for(predicate, proc, timeout: float = 240.0) -> None:
 
 
 def test_sigterm_to_the_process_group_commits_the_clips_done(tmp_path):
-    """What Slurm does: SIGTERM to every process, the retarget workers too. The temporary file
-    appears when the first clip is being written; a moment later that clip is in (a signal during
-    a clip's write drops that clip, so the test does not signal at once); the library then holds
-    the clips done, and no process is left."""
+    """What Slurm does: SIGTERM to every process, the retarget workers too: exit 128 + 15, the
+    clips done are in the library, no temporary file or lock and no process is left. The temporary
+    file appears when the first clip is being written, and a signal during a clip's write drops
+    that clip, so a signal that comes too early commits nothing (and leaves nothing): the test
+    then signals later, until one run is stopped with some clips done and some not."""
     src = tmp_path / "src"
     src.mkdir()
-    for i in range(8):  # 12 s clips, seconds each: some are still undone when the signal comes
-        write_clip(src / f"walk{i}.bvh", make_lafan1_walk(12.0, 30.0, seed=i + 1))
-    out = tmp_path / "lib.h5"
-    cmd = [sys.executable, "-m", "stubborn.cli.main", "retarget", str(src), "-o", str(out)]
-    proc = subprocess.Popen(
-        [*cmd, "--jobs", "2"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,  # its own process group, as a job's
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
-    _wait_for(lambda: any(tmp_path.glob(".lib.h5.*.tmp")), proc)
-    time.sleep(1.5)  # the first clip's write (tens of ms) is over
-    os.killpg(proc.pid, signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
-    assert "interrupted (SIGTERM)" in err and "Traceback" not in err
-    clips = [c.name for c in MotionLibrary.open(out).clips]
-    assert 1 <= len(clips) < 8 and set(clips) <= {f"walk{i}" for i in range(8)}
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["lib.h5", "src"]
-    end = time.monotonic() + 60  # no process of the group outlives the command
+    names = {f"walk{i}" for i in range(8)}
+    for i in range(8):  # 40 s clips, seconds of work each: most are undone when the signal comes
+        write_clip(src / f"walk{i}.bvh", make_lafan1_walk(40.0, 30.0, seed=i + 1))
+    done = []
+    for attempt, delay in enumerate((1.0, 4.0, 10.0)):
+        folder = tmp_path / f"run{attempt}"
+        folder.mkdir()
+        out = folder / "lib.h5"
+        cmd = [sys.executable, "-m", "stubborn.cli.main", "retarget", str(src), "-o", str(out)]
+        proc = subprocess.Popen(
+            [*cmd, "--jobs", "2"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,  # its own process group, as a job's
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )
+        _wait_for(lambda folder=folder: any(folder.glob(".lib.h5.*.tmp")), proc)
+        time.sleep(delay)
+        os.killpg(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 128 + signal.SIGTERM, err[-2000:]
+        assert "interrupted (SIGTERM)" in err and "Traceback" not in err
+        _assert_group_ends(proc.pid)
+        if not out.exists():  # signalled inside the first clip's write: nothing committed
+            assert list(folder.iterdir()) == []
+            done.append(0)
+            continue
+        assert [p.name for p in folder.iterdir()] == ["lib.h5"]
+        clips = [c.name for c in MotionLibrary.open(out).clips]
+        assert clips and set(clips) <= names
+        done.append(len(clips))
+        if len(clips) < 8:
+            break
+    assert 0 < done[-1] < 8, f"clips committed per run: {done}"
+
+
+def _assert_group_ends(pgid: int, timeout: float = 60.0) -> None:
+    """No process of the group outlives the command."""
+    end = time.monotonic() + timeout
     while True:
         try:
-            os.killpg(proc.pid, 0)
+            os.killpg(pgid, 0)
         except ProcessLookupError:
-            break
+            return
         assert time.monotonic() < end, "a worker process outlived the command"
         time.sleep(0.2)
 

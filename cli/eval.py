@@ -379,6 +379,7 @@ def play(
         width=width,
         height=height,
         max_seconds=max_seconds,
+        boxes=report.terrain.get(clip, []),  # the terrain the robot had in physics
     )
     print_report(report)
     console.print(f"wrote {path}", highlight=False)

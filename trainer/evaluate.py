@@ -89,6 +89,10 @@ def evaluate_checkpoint(
         fallen=fallen,
         trajectories=trajectories,
     )
+    terrain = evaluator.env.terrain
+    if terrain.enabled:
+        ids = range(len(header.clips)) if clip_ids is None else clip_ids
+        report.terrain = {header.clips[i].name: terrain.boxes(i) for i in ids}
     if push is not None:
         trials, skipped, traj, steps, secs = evaluator.run_push(
             policy, push, clip_ids, record=record

@@ -17,6 +17,7 @@ from .checks import ValueChecks, check_values
 from .integrity import Damage, find_damage
 from .reader import MotionLibrary
 from .schema import DEFAULT_FPS, READABLE_SCHEMAS, SCHEMA_VERSION, ClipInfo, LibraryError
+from .support import solid_boxes
 from .verify import VerifyReport, verify_library
 from .writer import LibraryWriter
 
@@ -33,5 +34,6 @@ __all__ = [
     "VerifyReport",
     "check_values",
     "find_damage",
+    "solid_boxes",
     "verify_library",
 ]

@@ -132,3 +132,21 @@ def read_support(
                 f"expected {(n, len(names), 3)}",
             )
     return flat, names
+
+
+def solid_boxes(boxes: list[dict], margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """World corners lo, hi (n, 3) m of a clip's support boxes as solids standing on the floor.
+
+    A stored box (``clips/support``: footprint lo, hi (2,) m, top m) has its footprint padded by
+    the retargeter's footprint margin around the foot points that touched it; the solid is the
+    footprint less ``margin`` (never below its midpoint), from z = 0 to the top: the body the
+    retargeter kept the robot's geoms out of, and what physics and rendering place.
+    """
+    lo = np.zeros((len(boxes), 3))
+    hi = np.zeros((len(boxes), 3))
+    for i, box in enumerate(boxes):
+        a, b = np.asarray(box["lo"], float), np.asarray(box["hi"], float)
+        mid = 0.5 * (a + b)
+        lo[i, :2], hi[i, :2] = np.minimum(a + margin, mid), np.maximum(b - margin, mid)
+        hi[i, 2] = float(box["top"])
+    return lo, hi

@@ -12,6 +12,7 @@ from .observations import ObservationsCfg
 from .rewards import RewardCfg
 from .sampling import AdaptiveSamplingCfg
 from .termination import TerminationCfg
+from .terrain import TerrainCfg
 
 ACTION_OFFSETS = ("default", "reference")
 
@@ -119,3 +120,4 @@ class EnvCfg:
     reset: ResetCfg = field(default_factory=ResetCfg)
     push: PushCfg = field(default_factory=PushCfg)
     domain_rand: DomainRandCfg = field(default_factory=DomainRandCfg)
+    terrain: TerrainCfg = field(default_factory=TerrainCfg)

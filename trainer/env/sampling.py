@@ -24,8 +24,9 @@ Decisions where the paper leaves a gap:
 - With several clips in one frame index, frames that cannot start an episode (e.g. the last frame
   of each clip) are excluded from p_t by ``valid_start_mask``; the paper has one trajectory.
 - Frames where the source stands on something above the floor (the library's ``flat_ground``
-  False: a box that the simulation does not have) are excluded too, by default
-  (``flat_ground_only``; not in the paper, whose trainer has the same flat world).
+  False) are excluded too when the simulation has no boxes (``flat_ground_only``, by default
+  whenever terrain is off, :mod:`.terrain`; not in the paper, whose trainer has one flat world):
+  such a start would put the robot in the air. With terrain on, every frame can start one.
 - Several processes (multi-GPU, :mod:`stubborn.trainer.rl.distributed`): with
   :attr:`AdaptiveSampler.reduce` set, :meth:`~AdaptiveSampler.update` only accumulates its
   increments; :meth:`~AdaptiveSampler.synchronize`, called once per env step by every process,
@@ -59,15 +60,20 @@ class AdaptiveSamplingCfg:
     w_max: float = 1.0
     t_max: int = 1000
     """Maximum episode length T_max, steps (only used to validate lengths)."""
-    flat_ground_only: bool = True
-    """Start episodes only on the library's flat-ground frames (False: every frame)."""
+    flat_ground_only: bool | None = None
+    """Start episodes only on the library's flat-ground frames (False: every frame); None: only
+    when the physics has no terrain boxes (``env.terrain``)."""
 
 
-def valid_starts(frames_left: torch.Tensor, flat_ground, cfg: AdaptiveSamplingCfg) -> torch.Tensor:
+def valid_starts(
+    frames_left: torch.Tensor, flat_ground, cfg: AdaptiveSamplingCfg, terrain: bool = False
+) -> torch.Tensor:
     """(N,) bool start frames: not a clip's last frame (frames_left (N,) > 0) and, with
-    ``cfg.flat_ground_only``, on flat ground (flat_ground (N,) bool, array or tensor)."""
+    ``cfg.flat_ground_only`` (None: ``not terrain``), on flat ground (flat_ground (N,) bool,
+    array or tensor)."""
     valid = frames_left > 0
-    if cfg.flat_ground_only:
+    flat_only = cfg.flat_ground_only if cfg.flat_ground_only is not None else not terrain
+    if flat_only:
         flat = torch.as_tensor(flat_ground, dtype=torch.bool, device=valid.device)
         if not bool((valid & flat).any()):
             raise ValueError(

@@ -25,7 +25,7 @@ positions at the frame the step moves to + action_scale * action (a residual),
 held for the 4 substeps of a policy step after the randomized action delay.
 
 Reset noise, domain randomization and pushes: :mod:`.randomization`; the precomputed reference:
-:mod:`.reference`.
+:mod:`.reference`; the boxes a clip's actor stood on, placed in its envs' physics: :mod:`.terrain`.
 
 Interface (rsl-rl ``VecEnv``; N = num_envs, J = 29 joints, D_a / D_c = actor / critic columns):
     get_observations() -> TensorDict {"actor": (N, D_a), "critic": (N, D_c)} float32
@@ -61,6 +61,7 @@ from .reference import Reference, ReferenceTable
 from .rewards import RewardInputs, TrackingState, compute_rewards
 from .sampling import AdaptiveSampler, EpisodeErrorTracker, keypoint_error, valid_starts
 from .termination import TerminationOut, probabilistic_termination
+from .terrain import ClipTerrain
 
 
 class TrackingEnv(VecEnv):
@@ -129,6 +130,7 @@ class TrackingEnv(VecEnv):
         self.clip_index = lib.clip_index.to(self.device)
         self.frames_left = lib.frames_left.to(self.device)
         self._reference = ReferenceTable(lib, robot.root_body, self.device)
+        self.terrain = ClipTerrain(lib.clips, cfg.terrain, self.device, self.library_path)
 
         self.backend = backend or make_backend(
             cfg.backend,
@@ -141,7 +143,13 @@ class TrackingEnv(VecEnv):
             nthread=cfg.nthread,
             nconmax=cfg.nconmax,
             njmax=cfg.njmax,
+            num_boxes=self.terrain.pool_size,
         )
+        if self.backend.num_boxes != self.terrain.pool_size:
+            raise ValueError(
+                f"the physics backend holds {self.backend.num_boxes} terrain boxes per env, the "
+                f"library's terrain needs {self.terrain.pool_size}"
+            )
         self.body_names = self.backend.body_names
         self.anchor = self.body_names.index(robot.anchor_body)
         undesired = [
@@ -162,8 +170,8 @@ class TrackingEnv(VecEnv):
         self.joint_limits = self.backend.joint_limits.to(self.device)
 
         # paper Algorithm 1: AdpS over all reference frames; a clip's last frame cannot start one,
-        # nor (by default) a frame whose source stands above the floor (library flat_ground).
-        starts = valid_starts(self.frames_left, lib.flat_ground, cfg.sampling)
+        # nor, on a flat floor (by default), a frame whose source stands above it (flat_ground).
+        starts = valid_starts(self.frames_left, lib.flat_ground, cfg.sampling, self.terrain.enabled)
         self.sampler = AdaptiveSampler(
             self.num_frames, cfg.sampling, self.device, valid_start_mask=starts
         )
@@ -389,6 +397,9 @@ class TrackingEnv(VecEnv):
             J, L = self.num_actions, len(self.backend.link_names)
             self.backend.set_params(env_ids, rnd.physics_params(dr, E, J, L, gen, dev))
             self.delay[env_ids] = rnd.action_delay(dr, E, self.backend.sim_dt, gen, dev)
+        if self.terrain.enabled:  # after set_params: the boxes take the floor's friction by default
+            lo, hi, friction = self.terrain.draw(self.clip_index[t0], gen)
+            self.backend.set_boxes(env_ids, lo, hi, friction)
         if not finished:
             robot = self.robot_tracking_state()
             ref = self.reference(self.frame)

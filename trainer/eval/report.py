@@ -102,6 +102,9 @@ class EvalReport:
     )
     """With ``record``: clip name -> (robot qpos (T, 7 + J), reference qpos (T, 7 + J)), world
     frame; of the first push trial when there was a push, else of the nominal rollout."""
+    terrain: dict[str, list[dict]] = field(default_factory=dict)
+    """Clip name -> the terrain boxes its rollouts had in physics (footprint lo, hi (2,) m, top
+    m; none on a flat floor), for drawing."""
 
     METRICS = ("mpbpe_mm", "mpjpe_mrad", "mpjve_mrad_s", "delta_acc_rad_s2")
 

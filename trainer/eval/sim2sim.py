@@ -10,6 +10,8 @@ the policy is read from the ONNX file's metadata (:mod:`stubborn.trainer.rl.expo
                          action, or (offset "reference") reference joint_pos of the next frame +
                          action_scale * action
     policy_dt            control period; physics substeps = policy_dt / the model's timestep
+    terrain, terrain_box_margin   "library": each clip's support boxes (``clips/support``, footprint
+                         less the margin) stand on the floor as box geoms, as in training
     observation_names/dims   the actor's terms and their order (trainer.env.observations)
     body_names, anchor_body_name, root_body_name   the tracked bodies, anchor and root
 
@@ -33,12 +35,14 @@ import numpy as np
 import onnx
 import torch
 
-from ...motionlib.library import MotionLibrary
-from ...motionlib.robot import RobotConfig, build_mj_model, load_robot_config
+from ...motionlib.library import MotionLibrary, solid_boxes
+from ...motionlib.robot import RobotConfig, build_mj_model, build_mj_spec, load_robot_config
+from ...motionlib.robot.collision import place_boxes
 from ...motionlib.trajectory import FRAME_FIELDS
 from ..env.observations import ObsInputs, term_functions
 from ..env.rewards import TrackingState
 from ..env.sampling import keypoint_error
+from ..physics.model import add_box_pool, box_geoms, unprune_world
 from .report import SUCCESS_HEIGHT, ClipResult
 
 
@@ -59,6 +63,8 @@ class PolicyMetadata:
     body_names: list[str]
     anchor_body: str
     root_body: str
+    terrain: str = "off"  # "off" or "library" (the clip's support boxes in the physics)
+    terrain_box_margin: float = 0.05  # m the stored footprints are shrunk by
 
     @classmethod
     def from_onnx(cls, path: str | Path) -> PolicyMetadata:
@@ -100,6 +106,9 @@ class PolicyMetadata:
             body_names=meta["body_names"].split(","),
             anchor_body=meta["anchor_body_name"],
             root_body=meta["root_body_name"],
+            # files exported before terrain existed were trained on a flat floor
+            terrain=meta.get("terrain", "off"),
+            terrain_box_margin=float(meta.get("terrain_box_margin", 0.05)),
         )
 
 
@@ -121,8 +130,8 @@ class Sim2Sim:
         self.meta = meta = PolicyMetadata.from_onnx(self.path)
         self.session = ort.InferenceSession(str(self.path), providers=["CPUExecutionProvider"])
         self.robot = robot or load_robot_config()
-        self.model = m = build_mj_model(self.robot)
-        self.data = mujoco.MjData(m)
+        self._build(0)
+        m = self.model
 
         functions = term_functions()
         unknown = [n for n in meta.observation_names if n not in functions or n == "contacts"]
@@ -144,10 +153,7 @@ class Sim2Sim:
         self.dof_adr = np.array([j.dofadr[0] for j in joints])
         by_joint = {int(m.actuator_trnid[i, 0]): i for i in range(m.nu)}
         self.actuators = np.array([by_joint[j.id] for j in joints])
-        # Position actuators: force = kp (target - q) - kd qdot.
-        m.actuator_gainprm[self.actuators, 0] = meta.stiffness
-        m.actuator_biasprm[self.actuators, 1] = -meta.stiffness
-        m.actuator_biasprm[self.actuators, 2] = -meta.damping
+        self._set_gains()
         self.decimation = round(meta.policy_dt / m.opt.timestep)
         if self.decimation < 1 or abs(self.decimation * m.opt.timestep - meta.policy_dt) > 1e-9:
             raise ValueError(
@@ -158,6 +164,37 @@ class Sim2Sim:
         self.root = meta.body_names.index(meta.root_body)
         self.obs_dim = sum(meta.observation_dims)
         self.num_joints = J
+
+    def _build(self, num_boxes: int) -> None:
+        """The robot model (:func:`build_mj_model`'s), with a pool of ``num_boxes`` parked terrain
+        boxes (:mod:`stubborn.trainer.physics.model`) when a clip has support boxes."""
+        if num_boxes == 0:
+            self.model = build_mj_model(self.robot)
+        else:
+            spec = build_mj_spec(self.robot)
+            add_box_pool(spec, num_boxes)
+            self.model = spec.compile()
+            unprune_world(self.model)
+        self.data = mujoco.MjData(self.model)
+
+    def _set_gains(self) -> None:
+        # Position actuators: force = kp (target - q) - kd qdot.
+        m, meta = self.model, self.meta
+        m.actuator_gainprm[self.actuators, 0] = meta.stiffness
+        m.actuator_biasprm[self.actuators, 1] = -meta.stiffness
+        m.actuator_biasprm[self.actuators, 2] = -meta.damping
+
+    def _place_terrain(self, boxes: list[dict]) -> None:
+        """The clip's support boxes in the model (terrain "library"), the pool grown as needed."""
+        if self.meta.terrain == "off":
+            return
+        pool = box_geoms(self.model)
+        if len(boxes) > len(pool):
+            self._build(len(boxes))
+            self._set_gains()
+            pool = box_geoms(self.model)
+        lo, hi = solid_boxes(boxes, self.meta.terrain_box_margin)
+        place_boxes(self.model, pool, lo, hi)
 
     # -------------------------------------------------------------------------------- state
     def _robot_state(self) -> tuple[TrackingState, np.ndarray, np.ndarray]:
@@ -222,7 +259,7 @@ class Sim2Sim:
     ) -> tuple[ClipResult, tuple[np.ndarray, np.ndarray] | None]:
         """Play clip ``name`` of ``lib`` (opened by :meth:`open_library`); returns its metrics
         and, with ``record``, (robot qpos, reference qpos) (T, nq), world frame."""
-        meta, m, d = self.meta, self.model, self.data
+        meta = self.meta
         clip = lib.clip(name)
         ref_all = lib.clip_fields(name)
         order = [lib.joint_names.index(n) for n in meta.joint_names]
@@ -241,6 +278,8 @@ class Sim2Sim:
                 r["joint_vel"][:, order],
             )
 
+        self._place_terrain(clip.support)
+        m, d = self.model, self.data
         r0 = ref_of(0)
         mujoco.mj_resetData(m, d)
         d.qpos[:3], d.qpos[3:7] = r0["root_pos"][0].numpy(), r0["root_quat"][0].numpy()

@@ -66,13 +66,20 @@ class PhysicsParams:
 
 
 class PhysicsBackend(ABC):
-    """Batched rigid-body physics of ``num_envs`` copies of the robot on a floor.
+    """Batched rigid-body physics of ``num_envs`` copies of the robot on a floor, each env with up
+    to ``num_boxes`` static boxes standing on it (terrain, :meth:`set_boxes`; none by default).
 
     Derived quantities (body poses/velocities, contact forces) are refreshed by :meth:`step` and
     :meth:`set_state`; :meth:`push` changes only the velocities the next step starts from.
     """
 
     num_envs: int
+    num_boxes: int = 0
+    """P, terrain boxes each env holds (parked far below the floor when unused)."""
+    box_lo_w: torch.Tensor
+    """(N, P, 3) m, world: lower corner of each env's boxes (as :meth:`set_boxes` placed them)."""
+    box_hi_w: torch.Tensor
+    """(N, P, 3) m, world: upper corner; a box with hi <= lo in any axis is parked."""
     num_joints: int
     device: torch.device
     body_names: tuple[str, ...]
@@ -100,6 +107,43 @@ class PhysicsBackend(ABC):
     @abstractmethod
     def set_params(self, env_ids: torch.Tensor, params: PhysicsParams) -> None:
         """Give envs ``env_ids`` (E,) the randomized parameters ``params`` (E rows)."""
+
+    def set_boxes(
+        self,
+        env_ids: torch.Tensor,
+        lo: torch.Tensor,
+        hi: torch.Tensor,
+        friction: torch.Tensor | None = None,
+    ) -> None:
+        """Place the terrain boxes of envs ``env_ids`` (E,): axis-aligned, world corners lo, hi
+        (E, P, 3) m; rows with hi <= lo in any axis are parked. ``friction`` (E, P): their
+        friction coefficient (default: unchanged; :meth:`set_params` gives them the floor's)."""
+        if self.num_boxes == 0 and lo.shape[1] == 0:
+            return
+        if lo.shape[1:] != (self.num_boxes, 3) or hi.shape != lo.shape:
+            raise ValueError(
+                f"set_boxes: box corners of shape {tuple(lo.shape)} / {tuple(hi.shape)} for a "
+                f"pool of {self.num_boxes} boxes per env: expected (E, {self.num_boxes}, 3)"
+            )
+        ids = env_ids.to(self.device)
+        self.box_lo_w[ids] = lo.to(self.device, torch.float32)
+        self.box_hi_w[ids] = hi.to(self.device, torch.float32)
+        self._place_boxes(ids, friction)
+
+    def _place_boxes(self, env_ids: torch.Tensor, friction: torch.Tensor | None) -> None:
+        """Write ``box_lo_w`` / ``box_hi_w`` rows ``env_ids`` into the physics model."""
+        raise NotImplementedError(f"{type(self).__name__} has no terrain boxes")
+
+    def ground_height(self, xy: torch.Tensor) -> torch.Tensor:
+        """(N, K) m: the height of the ground under points xy (N, K, 2) m, world: the top of the
+        highest box of the env whose footprint holds the point, 0 (the floor) elsewhere."""
+        if self.num_boxes == 0:
+            return torch.zeros(xy.shape[:2], device=xy.device)
+        lo, hi = self.box_lo_w.unsqueeze(1), self.box_hi_w.unsqueeze(1)  # (N, 1, P, 3)
+        p = xy.unsqueeze(2)  # (N, K, 1, 2)
+        solid = (hi > lo).all(-1)
+        inside = ((p >= lo[..., :2]) & (p <= hi[..., :2])).all(-1) & solid
+        return torch.where(inside, hi[..., 2], 0.0).amax(-1).clamp_min(0.0)
 
     @property
     @abstractmethod

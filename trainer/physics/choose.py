@@ -46,10 +46,12 @@ def make_backend(
     nthread: int = 0,
     nconmax: int = 48,
     njmax: int = 320,
+    num_boxes: int = 0,
 ) -> PhysicsBackend:
     """The physics backend ``name`` (see :func:`resolve_backend`) for ``num_envs`` envs.
 
-    ``nthread`` only applies to the CPU backend, ``nconmax`` / ``njmax`` only to MuJoCo Warp."""
+    ``nthread`` only applies to the CPU backend, ``nconmax`` / ``njmax`` only to MuJoCo Warp;
+    ``num_boxes`` is the terrain pool of each env (:meth:`PhysicsBackend.set_boxes`)."""
     if resolve_backend(name, device) == "cpu":
         return MujocoCpuBackend(
             robot,
@@ -59,6 +61,7 @@ def make_backend(
             nthread=nthread,
             max_qvel=max_qvel,
             device=device,
+            num_boxes=num_boxes,
         )
     from .warp import MujocoWarpBackend
 
@@ -71,4 +74,5 @@ def make_backend(
         device=device,
         nconmax=nconmax,
         njmax=njmax,
+        num_boxes=num_boxes,
     )

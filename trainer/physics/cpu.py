@@ -16,7 +16,9 @@ figures in the README).
 - The first substep of every control step starts MuJoCo's solver without a warm start (rollout
   zeroes ``qacc_warmstart`` and cannot return it); the solver converges within its iterations anyway.
 - Domain randomization writes the per-env model arrays at reset and calls ``mj_setConst``: the
-  only per-env Python work, and only on resets.
+  only per-env Python work, and only on resets. Terrain boxes (``num_boxes``) are per-env model
+  fields too: the pool geoms' position, half sizes and bounding sphere/box, written when an env
+  starts on a clip (:mod:`.model`: the world's midphase tree is unbounded so they are seen).
 """
 
 from __future__ import annotations
@@ -31,9 +33,17 @@ import torch
 from mujoco import rollout
 
 from ...motionlib.robot import RobotConfig
+from ...motionlib.robot.collision import place_boxes
 from ..torch_math import quat_rotate_inverse
 from .backend import PhysicsParams, StoredStateBackend
-from .model import add_contact_sensors, build_training_spec, collision_bodies
+from .model import (
+    add_box_pool,
+    add_contact_sensors,
+    box_geoms,
+    build_training_spec,
+    collision_bodies,
+    unprune_world,
+)
 
 _FRAME_SENSORS = (
     (mujoco.mjtSensor.mjSENS_FRAMEPOS, 3),
@@ -57,6 +67,7 @@ class MujocoCpuBackend(StoredStateBackend):
         nthread: rollout threads (1: the calling thread; 0: the cores this process may use).
         max_qvel: |qvel| above this (rad/s or m/s) counts as exploded physics.
         device: where the returned tensors live.
+        num_boxes: terrain boxes per env (P, :meth:`set_boxes`); 0: the floor alone.
     """
 
     def __init__(
@@ -69,6 +80,7 @@ class MujocoCpuBackend(StoredStateBackend):
         nthread: int = 2,
         max_qvel: float = 1000.0,
         device: torch.device | str = "cpu",
+        num_boxes: int = 0,
     ):
         self.robot = robot
         self.num_envs = num_envs
@@ -91,9 +103,16 @@ class MujocoCpuBackend(StoredStateBackend):
         for body in self.body_names:
             for kind, _ in _FRAME_SENSORS:
                 kin_spec.add_sensor(type=kind, objtype=mujoco.mjtObj.mjOBJ_XBODY, objname=body)
-        add_contact_sensors(spec, self.contact_body_names)
+        add_box_pool(spec, num_boxes)
+        add_contact_sensors(spec, self.contact_body_names, terrain=num_boxes > 0)
         self.model = spec.compile()
         self.kin_model = kin_spec.compile()
+        self.num_boxes = num_boxes
+        self._boxes = box_geoms(self.model)
+        if num_boxes:
+            unprune_world(self.model)  # before the per-env copies, which share it
+        self.box_lo_w = torch.zeros(num_envs, num_boxes, 3, device=self.device)
+        self.box_hi_w = torch.zeros(num_envs, num_boxes, 3, device=self.device)
         # Kinematics-only pass: dt = 0 leaves the state as it is; disabling the costly stages keeps
         # position/velocity stages (where frame sensors are computed) and skips collision.
         # Euler integration skips implicitfast's extra factorization (40% of this pass).
@@ -262,6 +281,7 @@ class MujocoCpuBackend(StoredStateBackend):
         for row, i in enumerate(env_ids.cpu().tolist()):
             m = self.models[i]
             m.geom_friction[self._floor, 0] = p["friction"][row]
+            m.geom_friction[self._boxes, 0] = p["friction"][row]
             kp = nom["gain"] * p["kp_scale"][row]
             m.actuator_gainprm[:, 0] = kp  # position actuator: force = kp (ctrl - q) - kd qdot
             m.actuator_biasprm[:, 1] = -kp
@@ -278,6 +298,18 @@ class MujocoCpuBackend(StoredStateBackend):
             m.body_ipos[self._base] = self._base_ipos + p["base_com_add"][row]
             # Mass and armature enter constants MuJoCo derives at compile time (invweight0, acc0, ...).
             mujoco.mj_setConst(m, self._datas[0])
+
+    def _place_boxes(self, env_ids: torch.Tensor, friction: torch.Tensor | None) -> None:
+        lo = self.box_lo_w[env_ids].double().cpu().numpy()  # (E, P, 3)
+        hi = self.box_hi_w[env_ids].double().cpu().numpy()
+        solid = (hi > lo).all(-1)
+        mu = None if friction is None else friction.double().cpu().numpy()
+        for row, i in enumerate(env_ids.cpu().tolist()):
+            keep = solid[row]
+            # the solid boxes fill the pool's first geoms, the rest is parked (order is free)
+            place_boxes(self.models[i], self._boxes, lo[row][keep], hi[row][keep])
+            if mu is not None:
+                self.models[i].geom_friction[self._boxes[: keep.sum()], 0] = mu[row][keep]
 
 
 def available_cores() -> int:

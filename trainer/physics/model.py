@@ -5,6 +5,12 @@ The training model has no visual geoms, meshes or textures: the URDF's collision
 replaced by the capsules MuJoCo's compiler fits to them (what :func:`build_mj_spec` asks for),
 written out as plain capsules. That shrinks a model copy from tens of MB (the meshes) to tens of
 KB with bit-identical dynamics, so thousands of per-env copies fit in memory.
+
+Terrain (the support boxes a clip's actor stood on, ``clips/support``) is a pool of ``terrain_box_<i>``
+box geoms on the world body with the floor's contact properties, parked far below the floor where
+they touch nothing; a backend moves them into place per env when an episode starts on a clip
+(:meth:`~stubborn.trainer.physics.backend.PhysicsBackend.set_boxes`). A model without terrain has
+no pool at all and is the model it was before terrain existed.
 """
 
 from __future__ import annotations
@@ -13,6 +19,9 @@ import mujoco
 import numpy as np
 
 from ...motionlib.robot import RobotConfig, build_mj_model, build_mj_spec
+from ...motionlib.robot.collision import BOX_PARK_Z
+
+BOX_PREFIX = "terrain_box_"
 
 
 def build_training_spec(robot: RobotConfig) -> mujoco.MjSpec:
@@ -54,15 +63,61 @@ def collision_bodies(model: mujoco.MjModel) -> tuple[str, ...]:
     return tuple(model.body(int(b)).name for b in ids if b != 0)
 
 
-def add_contact_sensors(spec: mujoco.MjSpec, bodies: tuple[str, ...]) -> None:
-    """One MuJoCo ``contact`` sensor per body: net floor contact force (3,) N, world frame."""
+def add_box_pool(spec: mujoco.MjSpec, n: int) -> None:
+    """``n`` parked ``terrain_box_<i>`` box geoms on the world body that touch the robot as the
+    floor does (same contact bits, friction, solver parameters and priority)."""
+    floor = spec.geom("floor")
+    for i in range(n):
+        spec.worldbody.add_geom(
+            name=f"{BOX_PREFIX}{i}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.01, 0.01, 0.01],
+            pos=[0.0, 0.0, BOX_PARK_Z],
+            contype=floor.contype,
+            conaffinity=floor.conaffinity,
+            condim=floor.condim,
+            priority=floor.priority,
+            friction=floor.friction,
+            solref=floor.solref,
+            solimp=floor.solimp,
+        )
+
+
+def box_geoms(model: mujoco.MjModel) -> np.ndarray:
+    """Geom ids (P,) of the terrain pool of :func:`add_box_pool`, in order."""
+    names = [model.geom(g).name for g in range(model.ngeom)]
+    return np.array([g for g, s in enumerate(names) if s.startswith(BOX_PREFIX)], dtype=int)
+
+
+def unprune_world(model: mujoco.MjModel) -> None:
+    """Let MuJoCo's midphase see world geoms that move after compiling (the terrain pool).
+
+    The compiler builds each body's bounding-volume tree from its geoms' compiled positions, and
+    the midphase skips geom pairs outside it; a pool box moved later would never collide. The
+    world's tree (its plane already makes the root unbounded) gets unbounded nodes, so every
+    world geom reaches the per-geom bounding tests, which read the updated ``geom_aabb`` /
+    ``geom_rbound``; every other body keeps its tree.
+    """
+    adr, num = model.body_bvhadr[0], model.body_bvhnum[0]
+    if adr >= 0:
+        model.bvh_aabb[adr : adr + num, :3] = 0.0
+        model.bvh_aabb[adr : adr + num, 3:] = 1e10
+
+
+def add_contact_sensors(
+    spec: mujoco.MjSpec, bodies: tuple[str, ...], terrain: bool = False
+) -> None:
+    """One MuJoCo ``contact`` sensor per body: net ground contact force (3,) N, world frame.
+
+    The ground is the floor geom, or with ``terrain`` every world geom (floor and terrain boxes).
+    """
     for body in bodies:
         # data = force (bit 1 of "found force torque ..."), reduce = netforce (3), num = 1.
         spec.add_sensor(
             type=mujoco.mjtSensor.mjSENS_CONTACT,
             objtype=mujoco.mjtObj.mjOBJ_BODY,
             objname=body,
-            reftype=mujoco.mjtObj.mjOBJ_GEOM,
-            refname="floor",
+            reftype=mujoco.mjtObj.mjOBJ_BODY if terrain else mujoco.mjtObj.mjOBJ_GEOM,
+            refname="world" if terrain else "floor",
             intprm=[2, 3, 1],
         )

@@ -15,7 +15,8 @@ def drop_and_settle(
     a recovery test starts from, batched, through the interface only (any backend can do it).
 
     Each root is first raised so that its lowest body origin (of ``backend.body_names``) sits
-    ``clearance`` m above the floor (z = 0), released at rest, then simulated for ``steps`` x
+    ``clearance`` m above the ground under it (the floor, z = 0, or a terrain box's top:
+    :meth:`PhysicsBackend.ground_height`), released at rest, then simulated for ``steps`` x
     ``substeps`` substeps with the joints' position targets held at the drop pose (the motors
     keep the pose while the robot lands). Returns the settled qpos (N, 7 + J), qvel (N, 6 + J)
     and a (N,) bool flag of envs whose physics diverged on the way (rolled back by the backend:
@@ -26,7 +27,9 @@ def drop_and_settle(
     qpos = qpos.to(backend.device, torch.float32).clone()
     qvel = torch.zeros(N, qpos.shape[1] - 1, device=backend.device)
     backend.set_state(ids, qpos, qvel)
-    qpos[:, 2] += clearance - backend.body_pos_w[..., 2].min(dim=1).values
+    pos = backend.body_pos_w  # (N, B, 3) m
+    above = pos[..., 2] - backend.ground_height(pos[..., :2])
+    qpos[:, 2] += clearance - above.min(dim=1).values
     backend.set_state(ids, qpos, qvel)
     targets = qpos[:, 7:].unsqueeze(1).expand(N, substeps, qpos.shape[1] - 7).contiguous()
     diverged = torch.zeros(N, dtype=torch.bool, device=backend.device)

@@ -30,6 +30,11 @@ Design (same model and interface as :class:`~stubborn.trainer.physics.cpu.Mujoco
   ``mujoco_warp.set_const`` recomputes the mass-dependent constants (all worlds at once, the
   analogue of ``mj_setConst``), also replayed from a graph: it is about a thousand small kernel
   launches (one solve per dof and per body Jacobian row).
+- Terrain boxes (``num_boxes``): a fixed pool of box geoms (:mod:`.model`) whose position, half
+  sizes and bounding sphere/box are per-world fields, written in torch when a world starts on a
+  clip; MuJoCo Warp's broadphase reads those per world (it has no midphase tree to update). A
+  world-body geom is static to MuJoCo Warp (its ``geom_xpos`` is computed once, in ``make_data``),
+  so the pool's world positions are written into the data too.
 - Precision: float32 (Warp), where the CPU backend steps in float64.
 """
 
@@ -49,9 +54,16 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
     ) from exc
 
 from ...motionlib.robot import RobotConfig
+from ...motionlib.robot.collision import BOX_PARK_Z
 from ..torch_math import quat_rotate_inverse
 from .backend import PhysicsParams, StoredStateBackend
-from .model import add_contact_sensors, build_training_spec, collision_bodies
+from .model import (
+    add_box_pool,
+    add_contact_sensors,
+    box_geoms,
+    build_training_spec,
+    collision_bodies,
+)
 
 # Model fields randomized per world, and the set_const outputs that depend on them.
 _BATCHED_FIELDS = (
@@ -67,6 +79,8 @@ _BATCHED_FIELDS = (
     "dof_invweight0",
     "actuator_acc0",
 )
+_TERRAIN_FIELDS = ("geom_pos", "geom_size", "geom_rbound", "geom_aabb")
+"""Also per world when the model has terrain boxes."""
 
 
 def warp_device(device: torch.device | str) -> str:
@@ -96,6 +110,7 @@ class MujocoWarpBackend(StoredStateBackend):
             plus joint limits).
         graph: replay the substeps and ``set_const`` from captured graphs (False: launch every
             kernel from Python each time; same results).
+        num_boxes: terrain boxes per world (P, :meth:`set_boxes`); 0: the floor alone.
     """
 
     def __init__(
@@ -110,6 +125,7 @@ class MujocoWarpBackend(StoredStateBackend):
         nconmax: int = 48,
         njmax: int = 320,
         graph: bool = True,
+        num_boxes: int = 0,
     ):
         self.robot = robot
         self.num_envs = N = num_envs
@@ -128,7 +144,8 @@ class MujocoWarpBackend(StoredStateBackend):
         probe = spec.compile()
         self.contact_body_names = tuple(contact_body_names or collision_bodies(probe))
         self.link_names = tuple(probe.body(i).name for i in range(1, probe.nbody))
-        add_contact_sensors(spec, self.contact_body_names)
+        add_box_pool(spec, num_boxes)
+        add_contact_sensors(spec, self.contact_body_names, terrain=num_boxes > 0)
         self.mj_model = mjm = spec.compile()
         names = robot.joint_names
         if [mjm.joint(n).qposadr[0] for n in names] != list(range(7, 7 + len(names))) or [
@@ -144,9 +161,14 @@ class MujocoWarpBackend(StoredStateBackend):
         self._root_ids = torch.as_tensor(mjm.body_rootid, device=self.device)[self._body_ids]
         self._floor = mjm.geom("floor").id
         self._base = mjm.body(base_body).id
+        self.num_boxes = num_boxes
+        self._boxes = torch.as_tensor(box_geoms(mjm), dtype=torch.long, device=self.device)
+        self.box_lo_w = torch.zeros(N, num_boxes, 3, device=self.device)
+        self.box_hi_w = torch.zeros(N, num_boxes, 3, device=self.device)
+        batched = _BATCHED_FIELDS + (_TERRAIN_FIELDS if num_boxes else ())
 
         with wp.ScopedDevice(self.wp_device):
-            self.model = mjw.put_model(mjm, batch_sizes=dict.fromkeys(_BATCHED_FIELDS, N))
+            self.model = mjw.put_model(mjm, batch_sizes=dict.fromkeys(batched, N))
             self.data = mjw.make_data(mjm, nworld=N, nconmax=nconmax, njmax=njmax)
         self._stream = self.wp_device.stream if self.wp_device.is_cuda else None
         self._use_graph = graph
@@ -158,6 +180,7 @@ class MujocoWarpBackend(StoredStateBackend):
         t = wp.to_torch
         self._qpos, self._qvel = t(d.qpos), t(d.qvel)  # (N, 7 + J), (N, 6 + J) views
         self._warmstart = t(d.qacc_warmstart)
+        self._geom_xpos = t(d.geom_xpos)  # (N, ngeom, 3) m
         self._overflow = t(d.overflow)  # (N,) int bitmask of the allocations a world overflowed
         self._xpos, self._xquat = t(d.xpos), t(d.xquat)  # (N, nbody, 3), (N, nbody, 4) wxyz
         self._cvel, self._subtree_com = t(d.cvel), t(d.subtree_com)  # (N, nbody, 6) [ang, lin]
@@ -166,7 +189,7 @@ class MujocoWarpBackend(StoredStateBackend):
         self._start_qpos = torch.empty_like(self._qpos)
         self._start_qvel = torch.empty_like(self._qvel)
         self._targets: torch.Tensor | None = None  # (S, N, nu) rad, read by the substeps
-        self._fields = {f: t(getattr(m, f)) for f in _BATCHED_FIELDS}  # (N, ...) model views
+        self._fields = {f: t(getattr(m, f)) for f in batched}  # (N, ...) model views
         self._nominal = {k: v[0].clone() for k, v in self._fields.items()}
         self._diverged = torch.zeros(N, dtype=torch.bool, device=self.device)
         self._run(self._kinematics)
@@ -297,6 +320,9 @@ class MujocoWarpBackend(StoredStateBackend):
         p = {k: v.to(self.device, torch.float32) for k, v in vars(params).items()}
         f, nom = self._fields, self._nominal
         f["geom_friction"][ids, self._floor, 0] = p["friction"]
+        if self.num_boxes:
+            rows, cols = ids[:, None], self._boxes[None, :]
+            f["geom_friction"][rows, cols, 0] = p["friction"][:, None]
         kp = nom["actuator_gainprm"][:, 0] * p["kp_scale"]  # (E, nu)
         # Position actuator: force = kp (ctrl - q) - kd qdot.
         f["actuator_gainprm"][ids, :, 0] = kp
@@ -315,3 +341,20 @@ class MujocoWarpBackend(StoredStateBackend):
         f["body_ipos"][ids, self._base] = nom["body_ipos"][self._base] + p["base_com_add"]
         # Mass and armature enter constants MuJoCo derives at compile time (invweight0, acc0, ...).
         self._run(self._replay, "set_const", mjw.set_const, self.model, self.data)
+
+    def _place_boxes(self, env_ids: torch.Tensor, friction: torch.Tensor | None) -> None:
+        lo, hi = self.box_lo_w[env_ids], self.box_hi_w[env_ids]  # (E, P, 3)
+        parked = ~(hi > lo).all(-1, keepdim=True)
+        park = torch.tensor([0.0, 0.0, BOX_PARK_Z], device=self.device)
+        centre = torch.where(parked, park, 0.5 * (hi + lo))
+        half = torch.where(parked, 0.01, 0.5 * (hi - lo))
+        f, rows, cols = self._fields, env_ids[:, None], self._boxes[None, :]
+        f["geom_pos"][rows, cols] = centre
+        self._geom_xpos[rows, cols] = centre  # static geoms: kinematics never recomputes these
+        f["geom_size"][rows, cols] = half
+        # Broadphase bounds: sphere radius and (centre, half sizes) in the geom frame.
+        f["geom_rbound"][rows, cols] = half.norm(dim=-1)
+        f["geom_aabb"][rows, cols, 0] = 0.0
+        f["geom_aabb"][rows, cols, 1] = half
+        if friction is not None:
+            f["geom_friction"][rows, cols, 0] = friction.to(self.device, torch.float32)

@@ -238,7 +238,10 @@ def _coerce(tp, value, where: str):
             raise ValueError(f"{where}: expected a list, got {value!r}")
         return [_coerce(arg, v, where) for v in value]
     if origin in (typing.Union, types.UnionType):
-        raise TypeError(f"{where}: union types are not supported in configs")
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) != 1 or len(typing.get_args(tp)) != 2:
+            raise TypeError(f"{where}: only X | None unions are supported in configs")
+        return None if value is None else _coerce(args[0], value, where)
     if tp is bool:
         if not isinstance(value, bool):
             raise ValueError(f"{where}: expected true/false, got {value!r}")

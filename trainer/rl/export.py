@@ -19,7 +19,10 @@ Metadata (``metadata_props``; lists are comma-separated, as mjlab writes them):
     the actor reads joint encoders, IMU, last action and the reference only; "privileged": it also
     reads observation_privileged_terms, which need a state estimator, e.g. anchor_pos and the
     world root height), root_body_name, robot_fingerprint, policy_dt (s), iteration (PPO
-    iterations of the checkpoint), action_offset ("default" or "reference", above).
+    iterations of the checkpoint), action_offset ("default" or "reference", above), terrain
+    ("off": trained on a flat floor; "library": with each clip's support boxes from the library
+    in its physics, :mod:`stubborn.trainer.env.terrain`) and terrain_box_margin (m the stored
+    box footprints were shrunk by).
 
 That is everything a deployment stack needs besides the robot model: :mod:`stubborn.trainer.eval.sim2sim`
 runs a policy from this file and its metadata alone.
@@ -70,15 +73,18 @@ def fold_normalizer(onnx_module: torch.nn.Module) -> torch.nn.Module:
 def policy_metadata(state: dict, checkpoint: str | Path, robot: RobotConfig) -> dict[str, str]:
     """The ``metadata_props`` of the exported model (module docstring)."""
     layout = state["obs_layout"]["actor"]
+    env = checkpoint_config(state).env
     dims = Dims(robot.num_joints, len(robot.tracked_bodies), 0)
-    kind, privileged = layout_kind(checkpoint_config(state).env.observations, dims)
+    kind, privileged = layout_kind(env.observations, dims)
     return {
         "joint_names": _csv(robot.joint_names),
         "joint_stiffness": _csv(robot.kp),
         "joint_damping": _csv(robot.kd),
         "default_joint_pos": _csv(robot.default_joint_pos),
         "action_scale": _csv(robot.action_scale),
-        "action_offset": checkpoint_config(state).env.action_offset,
+        "action_offset": env.action_offset,
+        "terrain": "off" if env.terrain.enabled is False else "library",
+        "terrain_box_margin": f"{env.terrain.box_margin:g}",
         "observation_names": _csv(name for name, _ in layout),
         "observation_dims": _csv(int(n) for _, n in layout),
         "observation_layout": kind,

@@ -172,6 +172,14 @@ def test_sampler_never_starts_on_a_box_by_default(library):
     assert not lib.flat_ground[t0.numpy()].all()
     with pytest.raises(ValueError, match="flat_ground_only=false"):
         valid_starts(frames_left, np.zeros(lib.num_frames, bool), AdaptiveSamplingCfg())
+    # With the boxes in the physics (terrain), every frame can start an episode by default ...
+    on_boxes = valid_starts(frames_left, lib.flat_ground, AdaptiveSamplingCfg(), terrain=True)
+    assert torch.equal(on_boxes, frames_left > 0)
+    # ... unless asked for the old behaviour.
+    flat = valid_starts(
+        frames_left, lib.flat_ground, AdaptiveSamplingCfg(flat_ground_only=True), terrain=True
+    )
+    assert not bool(flat[torch.as_tensor(~lib.flat_ground)].any())
 
 
 def _as_schema_1(src: Path, dst: Path) -> None:

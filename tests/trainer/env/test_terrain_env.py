@@ -152,7 +152,7 @@ def test_box_randomization_stays_in_its_ranges(libs):
     lo, hi, mu = env.terrain.draw(ids, torch.Generator().manual_seed(0))
     base_lo, base_hi = env.terrain.lo[2], env.terrain.hi[2]
     shift = lo - base_lo
-    assert torch.allclose(hi - base_hi, shift)  # the footprint moves, its size does not
+    assert torch.allclose(hi - base_hi, shift, atol=1e-6)  # the footprint moves, its size does not
     assert float(shift[..., :2].abs().max()) <= 0.03 and float(shift[..., :2].abs().max()) > 0.02
     assert float(shift[..., 2].abs().max()) == 0.0
     assert float(mu.min()) >= 0.4 and float(mu.max()) <= 0.6

@@ -220,6 +220,12 @@ def check_backend(backend: str | None) -> None:
         raise ValueError(f"--backend must be {names}, got {backend!r}")
 
 
+TERRAIN = typer.Option(
+    None,
+    "--terrain/--flat-floor",
+    help="Put each clip's support boxes in the physics, or not (default: as the policy was "
+    "trained); compares a flat-floor policy on the terrain its motion was recorded on",
+)
 NO_VERIFY = typer.Option(
     False,
     "--no-verify",

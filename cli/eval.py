@@ -13,6 +13,7 @@ from ..motionlib.files import atomic_write_text
 from .common import (
     BACKEND_HELP,
     NO_VERIFY,
+    TERRAIN,
     check_backend,
     console,
     print_table,
@@ -66,6 +67,7 @@ def evaluate(
     ),
     num_envs: int = typer.Option(256, "--num-envs", help="Trials simulated in parallel"),
     no_verify: bool = NO_VERIFY,
+    terrain: bool | None = TERRAIN,
     threads: int | None = typer.Option(
         None, "--threads", help="Physics threads (default the training run's)"
     ),
@@ -160,6 +162,7 @@ def evaluate(
         backend=backend,
         success_height=success_height,
         verify=not no_verify,
+        terrain=terrain,
     )
     if json_out is not None:
         atomic_write_text(json_out, report.to_json())
@@ -342,6 +345,7 @@ def play(
     width: int = typer.Option(640, "--width"),
     height: int = typer.Option(480, "--height"),
     no_verify: bool = NO_VERIFY,
+    terrain: bool | None = TERRAIN,
     max_seconds: float | None = typer.Option(
         None, "--max-seconds", help="Render at most this much of the clip"
     ),
@@ -368,6 +372,7 @@ def play(
         num_envs=1,
         record=True,
         verify=not no_verify,
+        terrain=terrain,
     )
     robot_q, ref_q = report.trajectories[clip]
     ghost = ghost_qpos(robot_q, ref_q, ghost_offset)

@@ -35,13 +35,15 @@ def evaluate_checkpoint(
     success_height: float = SUCCESS_HEIGHT,
     record: bool = False,
     verify: bool = True,
+    terrain: bool | None = None,
 ) -> EvalReport:
     """Evaluate a checkpoint's deterministic policy on a library (default the one it was trained
     on), all clips or the named ones: the nominal rollouts and, if asked, the push and fallen-start
     tests; see the module docstring for what is measured. ``backend`` is the physics (``auto``:
     MuJoCo Warp on a CUDA ``device``, MuJoCo on the CPU otherwise), whatever the policy was trained
     with: a policy trained on the GPU is judged on a CPU-only machine with CPU MuJoCo, not with
-    Warp's slow CPU device."""
+    Warp's slow CPU device. ``terrain`` True / False puts each clip's support boxes in the physics
+    or not (``env.terrain.enabled``); None: as the policy was trained."""
     robot = load_robot_config()
     state = read_checkpoint(checkpoint, robot)
     if motions is None:
@@ -65,6 +67,8 @@ def evaluate_checkpoint(
     cfg = from_dict(TrainCfg, state["config"])
     cfg.env.verify_library = verify
     cfg.env.backend = backend
+    if terrain is not None:
+        cfg.env.terrain.enabled = terrain
     evaluator = Evaluator(
         cfg.env,
         str(motions),

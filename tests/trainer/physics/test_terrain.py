@@ -119,3 +119,22 @@ def test_warp_agrees_with_cpu_on_terrain(cpu_result):
     z_cpu, contact_cpu = cpu_result
     assert torch.allclose(z.cpu(), z_cpu, atol=0.01), (z, z_cpu)
     assert abs(float(contact[0, :, 2].sum()) - float(contact_cpu[0, :, 2].sum())) < 60.0
+
+
+def test_warp_places_boxes_per_world():
+    """Placing boxes in one world leaves the others' boxes where they were."""
+    pytest.importorskip("mujoco_warp", reason="MuJoCo Warp is the optional gpu extra")
+    from stubborn.trainer.physics.warp import MujocoWarpBackend
+
+    device = os.environ.get("STUBBORN_WARP_DEVICE", "cpu")
+    be = MujocoWarpBackend(ROBOT, N, ROBOT.tracked_bodies, device=device, num_boxes=P)
+    lo, hi = boxes()
+    be.set_boxes(torch.arange(N), lo, hi)
+    pool = be._boxes
+    before = be._fields["geom_pos"][:, pool].clone()
+    be.set_boxes(torch.tensor([2]), lo[:1], hi[:1])  # world 2 gets world 0's box
+    after = be._fields["geom_pos"][:, pool]
+    assert torch.equal(after[:2], before[:2])
+    assert torch.allclose(after[2, 0].cpu(), 0.5 * (lo[0, 0] + hi[0, 0]))
+    assert torch.allclose(be._geom_xpos[2, pool[0]].cpu(), 0.5 * (lo[0, 0] + hi[0, 0]))
+    assert float(after[2, 1, 2]) < -10  # its second box parked

@@ -39,7 +39,13 @@ def train(
     run_dir = Path(cfg.run_dir) if rank.is_main else None
     if run_dir is not None:
         run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(run_dir / "config.yaml", dump_yaml(cfg))
+        # what "auto" settings became for this library, as a comment YAML readers skip
+        t = env.terrain
+        resolved = (
+            f"# resolved for {cfg.motions}: env.terrain.enabled={str(t.enabled).lower()}, "
+            f"env.terrain.pool_size={t.pool_size}\n"
+        )
+        atomic_write_text(run_dir / "config.yaml", dump_yaml(cfg) + resolved)
     callbacks = list(callbacks or [])
     if cfg.recovery_probe.interval > 0:
         probe = RecoveryProbe(cfg.recovery_probe, cfg.env, cfg.motions, device=cfg.runner.device)

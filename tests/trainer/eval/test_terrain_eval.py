@@ -7,6 +7,7 @@ from __future__ import annotations
 import onnx
 import pytest
 import torch
+import yaml
 from typer.testing import CliRunner
 
 from stubborn.cli.main import app
@@ -17,7 +18,7 @@ from stubborn.trainer.evaluate import evaluate_checkpoint
 from stubborn.trainer.rl.export import export_onnx
 from stubborn.trainer.rl.runner import StubbornRunner
 from tests.fixtures.libraries import ROBOT, write_library
-from tests.fixtures.training import small_video_args
+from tests.fixtures.training import small_video_args, tiny_train_args
 
 TOP = 0.3  # m
 UNDER = {"lo": [-0.6, -0.6], "hi": [0.6, 0.6], "top": TOP}
@@ -96,3 +97,14 @@ def test_play_renders_the_box(policy, tmp_path):
     )
     assert result.exit_code == 0, result.output
     assert video.stat().st_size > 0
+
+
+def test_train_on_a_box_library_records_the_resolved_terrain(policy, tmp_path):
+    _, _, lib = policy
+    run = tmp_path / "run"
+    result = CliRunner().invoke(app, tiny_train_args(lib, run))
+    assert result.exit_code == 0, result.output
+    text = (run / "config.yaml").read_text()
+    assert "env.terrain.enabled=true, env.terrain.pool_size=1" in text
+    assert yaml.safe_load(text)["env"]["terrain"]["enabled"] is None  # the setting itself: auto
+    assert (run / "model_2.pt").is_file()

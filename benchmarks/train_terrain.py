@@ -31,7 +31,6 @@ import sys
 import time
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import torch
 
@@ -65,6 +64,8 @@ def latest_checkpoint(run_dir: Path) -> Path:
 
 def foot_positions(qpos: np.ndarray) -> np.ndarray:
     """(T, 2, 3) m, world: the ankle-roll body origins of qpos (T, nq)."""
+    import mujoco  # after stubborn: its __init__ picks MuJoCo's headless GL backend
+
     model = build_mj_model()
     data = mujoco.MjData(model)
     ids = [model.body(f).id for f in FEET]

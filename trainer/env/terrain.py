@@ -3,7 +3,7 @@
 The retargeter finds the boxes an actor stands or climbs on (LAFAN1's obstacle clips) and the
 library stores them per clip (``clips/support``: footprint and top). With terrain on, an env that
 starts an episode on a clip gets that clip's boxes placed in its physics (solids from the floor
-to the top over the stored footprint less ``box_margin``,
+to the top over the stored footprint, less ``box_margin`` if set,
 :func:`~stubborn.motionlib.library.solid_boxes`), and every other box of its pool parked far
 below the floor; the boxes stay for the episode, so contacts, rewards, termination and the
 fallen-start drop see them. The paper, BeyondMimic and mjlab train on a flat floor only; this is
@@ -31,9 +31,13 @@ class TerrainCfg:
     pool_size: int | None = None
     """Boxes each env's physics holds; None: the most boxes any clip of the library has. A clip
     with more boxes than this is refused when the env is built."""
-    box_margin: float = 0.05
-    """m the stored footprints are shrunk by on every side: the retargeter pads them by its
-    footprint margin (0.05 m) around the foot points that touched the box."""
+    box_margin: float = 0.0
+    """m the stored footprints are shrunk by on every side. The retargeter pads the foot points
+    (ankle and toe joints) that touched a box by 0.05 m, about the sole's reach beyond them, and
+    keeps the robot out of the footprint less that pad; the padded footprint is the area the
+    actor's soles stood on, so the box was at least that large: the physics uses it whole. On
+    obstacles1_subject1 161-169 s and 79-87 s the reference goes at most 5 and 10 mm into it
+    (the soles on its top), as into the shrunk one; 0.05 gives the retargeter's obstacle."""
     pos_xy: float = 0.0
     """Domain randomization: m, each box's footprint shifted by U(-a, a) per horizontal axis."""
     friction: tuple[float, float] | None = None

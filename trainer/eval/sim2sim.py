@@ -64,7 +64,7 @@ class PolicyMetadata:
     anchor_body: str
     root_body: str
     terrain: str = "off"  # "off" or "library" (the clip's support boxes in the physics)
-    terrain_box_margin: float = 0.05  # m the stored footprints are shrunk by
+    terrain_box_margin: float = 0.0  # m the stored footprints are shrunk by
 
     @classmethod
     def from_onnx(cls, path: str | Path) -> PolicyMetadata:
@@ -108,7 +108,7 @@ class PolicyMetadata:
             root_body=meta["root_body_name"],
             # files exported before terrain existed were trained on a flat floor
             terrain=meta.get("terrain", "off"),
-            terrain_box_margin=float(meta.get("terrain_box_margin", 0.05)),
+            terrain_box_margin=float(meta.get("terrain_box_margin", 0.0)),
         )
 
 

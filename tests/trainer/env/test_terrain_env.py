@@ -22,7 +22,7 @@ from tests.fixtures.libraries import ROBOT, write_library
 TOP = 0.3  # m
 UNDER = {"lo": [-0.6, -0.6], "hi": [0.6, 0.6], "top": TOP}  # under a robot swaying in place
 BESIDE = {"lo": [1.5, -0.5], "hi": [2.5, 0.5], "top": 0.2}
-MARGIN = 0.05  # TerrainCfg.box_margin's default
+MARGIN = 0.0  # TerrainCfg.box_margin's default
 
 
 @pytest.fixture(scope="module")

@@ -59,12 +59,12 @@ def test_eval_and_sim2sim_stand_on_the_box(policy):
     assert by_clip["box"].success and by_clip["flat"].success
     # the box clip is tracked as well as the flat one: the box holds the robot TOP m up
     assert abs(by_clip["box"].mpbpe_mm - by_clip["flat"].mpbpe_mm) < 10.0
-    (placed,) = report.terrain["box"]  # the stored footprint less the 0.05 m margin
-    assert placed["lo"] == pytest.approx([-0.55, -0.55]) and placed["top"] == pytest.approx(TOP)
+    (placed,) = report.terrain["box"]  # the stored footprint (box_margin 0)
+    assert placed["lo"] == pytest.approx([-0.6, -0.6]) and placed["top"] == pytest.approx(TOP)
     assert report.terrain["flat"] == []
 
     meta = {p.key: p.value for p in onnx.load(str(onnx_path)).metadata_props}
-    assert meta["terrain"] == "library" and float(meta["terrain_box_margin"]) == 0.05
+    assert meta["terrain"] == "library" and float(meta["terrain_box_margin"]) == 0.0
     sim = Sim2Sim(onnx_path)
     library = sim.open_library(lib)
     box, _ = sim.run_clip(library, "box")

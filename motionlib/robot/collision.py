@@ -34,18 +34,23 @@ BOX_POOL = 8  # world boxes in the model
 BOX_PARK_Z = -100.0  # m, where an unused pool box waits: far from every robot geom
 
 
-@functools.lru_cache(maxsize=2)
-def _urdf_model(cfg: RobotConfig) -> mujoco.MjModel:
-    spec = build_mj_spec(dataclasses.replace(cfg, mesh_to="mesh", self_pairs=()))
-    for i in range(BOX_POOL):
+def add_parked_boxes(spec: mujoco.MjSpec, n: int, prefix: str, **geom) -> None:
+    """``n`` box geoms ``<prefix><i>`` on the world body, parked at BOX_PARK_Z (`place_boxes`
+    moves them); ``geom``: their other MjsGeom attributes (contact bits, friction, ...)."""
+    for i in range(n):
         spec.worldbody.add_geom(
-            name=f"support_box_{i}",
+            name=f"{prefix}{i}",
             type=mujoco.mjtGeom.mjGEOM_BOX,
             size=[0.01, 0.01, 0.01],
             pos=[0.0, 0.0, BOX_PARK_Z],
-            contype=1,
-            conaffinity=1,
+            **geom,
         )
+
+
+@functools.lru_cache(maxsize=2)
+def _urdf_model(cfg: RobotConfig) -> mujoco.MjModel:
+    spec = build_mj_spec(dataclasses.replace(cfg, mesh_to="mesh", self_pairs=()))
+    add_parked_boxes(spec, BOX_POOL, "support_box_", contype=1, conaffinity=1)
     # The exclusions are decided here; MuJoCo's parent filter would also drop a body against a
     # parent that has no geometry of its own.
     spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_FILTERPARENT

@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from ...motionlib.robot import RobotConfig, build_mj_model, build_mj_spec
-from ...motionlib.robot.collision import BOX_PARK_Z
+from ...motionlib.robot.collision import add_parked_boxes
 
 BOX_PREFIX = "terrain_box_"
 
@@ -67,20 +67,8 @@ def add_box_pool(spec: mujoco.MjSpec, n: int) -> None:
     """``n`` parked ``terrain_box_<i>`` box geoms on the world body that touch the robot as the
     floor does (same contact bits, friction, solver parameters and priority)."""
     floor = spec.geom("floor")
-    for i in range(n):
-        spec.worldbody.add_geom(
-            name=f"{BOX_PREFIX}{i}",
-            type=mujoco.mjtGeom.mjGEOM_BOX,
-            size=[0.01, 0.01, 0.01],
-            pos=[0.0, 0.0, BOX_PARK_Z],
-            contype=floor.contype,
-            conaffinity=floor.conaffinity,
-            condim=floor.condim,
-            priority=floor.priority,
-            friction=floor.friction,
-            solref=floor.solref,
-            solimp=floor.solimp,
-        )
+    props = ("contype", "conaffinity", "condim", "priority", "friction", "solref", "solimp")
+    add_parked_boxes(spec, n, BOX_PREFIX, **{k: getattr(floor, k) for k in props})
 
 
 def box_geoms(model: mujoco.MjModel) -> np.ndarray:

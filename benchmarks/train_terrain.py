@@ -10,8 +10,10 @@ could start on 25 frames only). Then each is evaluated with ``stubborn eval --te
 segment (nominal playback: MPBPE, MPJPE, success) and, from the recorded rollout, the
 **feet-on-box-top error**: on the frames where a reference foot stands on a box (its sole within
 ``--on-box`` m of the top, its ankle over the footprint), |z_robot_foot - z_ref_foot| (m,
-ankle-roll body origins, world frame), mean and max, and how many of those frames the robot's
-foot is itself over the box footprint. A frame of each rollout, where the reference stands on the
+ankle-roll body origins, world frame), mean and max, the same on those frames before the robot
+first goes down (pelvis more than 0.25 m off the reference height, the success rule: "upright
+s" says how long that is), and how many of those frames the robot's foot is itself over the box
+footprint. A frame of each rollout, where the reference stands on the
 box, is rendered to PNG (robot opaque, reference ghost, the box).
 
 LAFAN1 is CC BY-NC-ND: nothing this script writes may be committed.
@@ -92,11 +94,16 @@ def on_box_frames(feet: np.ndarray, boxes: list[dict], ankle_height: float, tol:
 
 
 def feet_on_box(robot_q: np.ndarray, ref_q: np.ndarray, boxes: list[dict], tol: float) -> dict:
+    """The feet-on-box-top figures of a rollout, robot and reference qpos (T, nq) (docstring)."""
     ref_f, rob_f = foot_positions(ref_q), foot_positions(robot_q)
     # the ankle origin's height when the sole is on the floor: the reference's lowest ankle height
     ankle = float(np.percentile(ref_f[..., 2], 2))
     on, _ = on_box_frames(ref_f, boxes, ankle, tol)
-    err = np.abs(rob_f[..., 2] - ref_f[..., 2])[on]
+    gap = np.abs(rob_f[..., 2] - ref_f[..., 2])  # (T, 2) m
+    err = gap[on]
+    # the same on the frames before the robot is down (pelvis within the success rule's 0.25 m)
+    upright = np.minimum.accumulate(np.abs(robot_q[:, 2] - ref_q[:, 2]) < 0.25)
+    up = on & upright[:, None]
     robot_over = np.zeros_like(on)
     for b in boxes:
         lo, hi = np.asarray(b["lo"]), np.asarray(b["hi"])
@@ -106,6 +113,9 @@ def feet_on_box(robot_q: np.ndarray, ref_q: np.ndarray, boxes: list[dict], tol: 
         "feet_on_box_err_mean_mm": float(1000 * err.mean()) if err.size else float("nan"),
         "feet_on_box_err_max_mm": float(1000 * err.max()) if err.size else float("nan"),
         "robot_foot_over_box_pct": float(100 * robot_over[on].mean()) if err.size else float("nan"),
+        "upright_s": float(upright.sum() / 50.0),
+        "foot_frames_on_box_upright": int(up.sum()),
+        "feet_on_box_err_upright_mm": float(1000 * gap[up].mean()) if up.any() else float("nan"),
         "first_on_box_frame": int(np.flatnonzero(on.any(1))[0]) if on.any() else -1,
     }
 
@@ -189,16 +199,17 @@ def main() -> None:
     boxes_txt = ", ".join(f"top {b['top']:.2f} m" for b in boxes)
     print(f"\n{clip.name} ({args.start:g}-{args.end:g} s, boxes: {boxes_txt}); eval with the boxes")
     print(
-        "| policy | iterations | MPBPE mm | MPJPE mrad | success | feet-on-box err mean / max mm |"
-        " robot foot over the box % |"
+        "| policy | iterations | MPBPE mm | MPJPE mrad | success | upright s | feet-on-box err "
+        "mean / max mm | same, while upright | robot foot over the box % |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, r in results.items():
         print(
             f"| {name} | {r['iterations']} | {r['mpbpe_mm']:.1f} | {r['mpjpe_mrad']:.1f} | "
-            f"{'yes' if r['success'] else 'no'} | {r['feet_on_box_err_mean_mm']:.0f} / "
-            f"{r['feet_on_box_err_max_mm']:.0f} ({r['foot_frames_on_box']} foot-frames) | "
-            f"{r['robot_foot_over_box_pct']:.0f} |"
+            f"{'yes' if r['success'] else 'no'} | {r['upright_s']:.1f} | "
+            f"{r['feet_on_box_err_mean_mm']:.0f} / {r['feet_on_box_err_max_mm']:.0f} "
+            f"({r['foot_frames_on_box']} foot-frames) | {r['feet_on_box_err_upright_mm']:.0f} "
+            f"({r['foot_frames_on_box_upright']}) | {r['robot_foot_over_box_pct']:.0f} |"
         )
     print(f"frames: {work}/frame_run_*.png; load average {os.getloadavg()[0]:.1f}")
 

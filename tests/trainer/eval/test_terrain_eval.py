@@ -4,6 +4,8 @@ box is judged standing on it; the video draws the boxes."""
 
 from __future__ import annotations
 
+import json
+
 import onnx
 import pytest
 import torch
@@ -108,3 +110,31 @@ def test_train_on_a_box_library_records_the_resolved_terrain(policy, tmp_path):
     assert "env.terrain.enabled=true, env.terrain.pool_size=1" in text
     assert yaml.safe_load(text)["env"]["terrain"]["enabled"] is None  # the setting itself: auto
     assert (run / "model_2.pt").is_file()
+
+
+def test_cli_eval_judges_with_or_without_the_boxes(policy):
+    """`stubborn eval --flat-floor` takes the box away from the terrain-trained policy: the robot
+    that stood on it now falls TOP m short and fails the success rule."""
+    ckpt, _, lib = policy
+    cli = CliRunner()
+    success = {}
+    for flag in ("--terrain", "--flat-floor"):
+        result = cli.invoke(
+            app,
+            [
+                "eval",
+                str(ckpt),
+                "--motions",
+                lib,
+                "--clip",
+                "box",
+                "--num-envs",
+                "1",
+                "--json",
+                flag,
+            ],
+        )
+        assert result.exit_code == 0, result.output
+        (clip,) = json.loads(result.stdout)["clips"]
+        success[flag] = clip["success"]
+    assert success == {"--terrain": True, "--flat-floor": False}

@@ -21,6 +21,7 @@ import yaml
 
 from ..env.config import ACTION_OFFSETS, EnvCfg
 from ..eval.recovery import RecoveryProbeCfg
+from ..physics.choose import BACKENDS
 
 
 @dataclass
@@ -122,8 +123,10 @@ class TrainCfg:
             lo, hi = getattr(env.domain_rand, name)
             if not lo <= hi:
                 raise ValueError(f"env.domain_rand.{name}: low {lo} > high {hi}")
-        if env.backend not in ("auto", "cpu", "warp"):
-            raise ValueError(f"env.backend must be auto, cpu or warp, got {env.backend!r}")
+        if env.backend not in BACKENDS:
+            raise ValueError(
+                f"env.backend must be one of {', '.join(BACKENDS)}, got {env.backend!r}"
+            )
         if env.nthread < 0 or env.nconmax < 1 or env.njmax < 1:
             raise ValueError("env.nthread must be >= 0, env.nconmax and env.njmax >= 1")
         if env.termination.hard_warmup_iterations < 0:

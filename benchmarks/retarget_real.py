@@ -20,7 +20,7 @@ compare). One row per clip and variant, `<clip>` for the original, `<clip>_<vari
 
 Usage: OMP_NUM_THREADS=1 nice -n 10 python benchmarks/retarget_real.py [--data DIR] [--jobs 2]
        [--clips walk4_subject1 ...] [--solver mink|placo] [--variants original mirror ...]
-       [--start S] [--end E] [--seed 0] [--no-clean]
+       [--start S] [--end E] [--seed 0] [--no-clean] [--library OUT.h5]
 """
 
 from __future__ import annotations
@@ -51,6 +51,8 @@ from tests.fixtures.source_variants import VARIANTS, glitch, variant
 COLUMNS = (
     ("keypoint_err_mean_mm", "kp mean", "{:.1f}"),
     ("keypoint_err_p95_mm", "kp p95", "{:.0f}"),
+    ("keypoint_lag_s", "lag s", "{:.1f}"),
+    ("keypoint_lag_start_s", "lag at s", "{:.1f}"),
     ("self_collision_pct", "self %", "{:.1f}"),
     ("floor_penetration_max_mm", "floor mm", "{:.1f}"),
     ("box_penetration_max_mm", "box mm", "{:.1f}"),
@@ -69,6 +71,15 @@ SEGMENTS = (
     ("keypoint_err_upright_p95_mm", "upright p95", "{:.0f}"),
     ("keypoint_err_low_mean_mm", "low mean", "{:.1f}"),
     ("keypoint_err_low_p95_mm", "low p95", "{:.0f}"),
+)
+ORIENTATION = (  # whole-body orientation against the human's, deg (world angles, keypoints only)
+    ("trunk_up_err_upright_mean_deg", "up trunk", "{:.1f}"),
+    ("pelvis_axis_err_upright_mean_deg", "up pelvis", "{:.1f}"),
+    ("trunk_up_err_low_mean_deg", "low trunk", "{:.1f}"),
+    ("trunk_up_err_low_p95_deg", "low trunk p95", "{:.0f}"),
+    ("pelvis_axis_err_low_mean_deg", "low pelvis", "{:.1f}"),
+    ("pelvis_axis_err_low_p95_deg", "low pelv p95", "{:.0f}"),
+    ("shoulder_axis_err_low_mean_deg", "low shoulder", "{:.1f}"),
 )
 LIBRARY = (  # what the library's own per-clip report says, for comparison
     ("self_collision_pct", "self %"),
@@ -116,6 +127,9 @@ def main() -> None:
     parser.add_argument("--end", type=float, default=None, help="crop every file to (s)")
     parser.add_argument("--seed", type=int, default=0, help="where the glitches go")
     parser.add_argument("--no-clean", action="store_true", help="no source cleaning")
+    parser.add_argument(
+        "--library", type=Path, help="keep the library written here (default: a temporary one)"
+    )
     args = parser.parse_args()
     files = sorted(args.data.glob("*.bvh"))
     if args.clips:
@@ -123,7 +137,7 @@ def main() -> None:
     if not files:
         raise SystemExit(f"{args.data}: no .bvh files (pass --data DIR)")
     with tempfile.TemporaryDirectory() as tmp:
-        run(args, files, Path(tmp))
+        run(args, files, args.library or Path(tmp) / "lib.h5")
 
 
 def variant_jobs(args: argparse.Namespace, files: list[Path]) -> tuple[list[ClipJob], dict]:
@@ -161,12 +175,12 @@ def print_glitch_cost(results: list, tol: float = 0.05) -> None:
         print("\n".join(lines))
 
 
-def run(args: argparse.Namespace, files: list[Path], tmp: Path) -> None:
+def run(args: argparse.Namespace, files: list[Path], library: Path) -> None:
     config = RetargetConfig(solver=args.solver, source=SourceCleanParams(repair=not args.no_clean))
     jobs, reference = variant_jobs(args, files)
     results = []
     t0 = time.perf_counter()
-    with LibraryWriter(tmp / "lib.h5", fps=50.0, overwrite=True) as writer:
+    with LibraryWriter(library, fps=50.0, overwrite=True) as writer:
         for res in retarget_jobs(jobs, config, 50.0, args.jobs):
             if res.status != "ok":
                 raise SystemExit(f"{res.job.name}: {res.error}")
@@ -201,6 +215,11 @@ def run(args: argparse.Namespace, files: list[Path], tmp: Path) -> None:
     print(table(rows, (*COLUMNS, ("speed", "frames/s", "{:,.0f}"))))
     print("\nper segment (keypoint error, mm; low: hip midpoint below 0.75 leg length):")
     print(table(seg_rows, SEGMENTS))
+    print(
+        "\nwhole-body orientation (deg, world angle to the human's trunk hip->shoulder direction,"
+        " pelvis and shoulder axes; upright and low frames):"
+    )
+    print(table(seg_rows, ORIENTATION))
     print("\nthe library's own per-clip report:")
     print(table(lib_rows, LIBRARY))
     print("\nself-collision pairs > 5 mm (frames at the source rate):")

@@ -1,8 +1,13 @@
-"""A clip's worst windows of a per-frame figure, and how its stored quality report holds them.
+"""A clip's worst windows of a per-frame figure, its longest stretch above a multiple of its
+median, and how its stored quality report holds them.
 
 Worst windows: the `count` non-overlapping windows of `n` frames with the largest mean of a
 per-frame figure (frames without a value left out of the mean), found greedily, worst first; a
 window whose mean is not above 0 is none (a clip that never penetrates has no penetration window).
+
+Longest stretch: the longest run of consecutive frames whose figure is above `factor` x the
+clip's median of it (frames without a value end a run): how long the robot stays off the human
+before it rejoins, where a mean or a percentile says only how far.
 
 Storage: `clips/quality` is one JSON object of floats per clip, read as `{name: float}` and
 written as `{k: float(v)}` by every version of the library code. The windows go into it as
@@ -45,6 +50,28 @@ def worst_windows(x: np.ndarray, n: int, count: int) -> list[tuple[int, int, flo
         out.append((s, s + n, float(mean[s])))
         mean[max(0, s - n + 1) : s + n] = -np.inf  # no overlap with the chosen window
     return out
+
+
+def longest_run(mask: np.ndarray) -> tuple[int, int]:
+    """(first frame, length) of the longest run of True in mask (T,) bool, the first of equal
+    ones; (0, 0) when there is none."""
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
+    edges = np.flatnonzero(m[1:] != m[:-1])  # alternating run starts and stops
+    if not len(edges):
+        return 0, 0
+    starts, stops = edges[::2], edges[1::2]
+    k = int(np.argmax(stops - starts))
+    return int(starts[k]), int(stops[k] - starts[k])
+
+
+def longest_stretch(x: np.ndarray, factor: float) -> tuple[int, int]:
+    """(first frame, length) of the longest stretch of x (T,) (NaN: no value) above factor x its
+    median (module docstring); (0, 0) for a clip without values."""
+    valid = np.isfinite(x)
+    if not valid.any():
+        return 0, 0
+    median = float(np.median(x[valid]))
+    return longest_run(valid & (np.where(valid, x, -np.inf) > factor * median))
 
 
 def window_keys(figure: str, windows: list[tuple[float, float, float]]) -> dict[str, float]:

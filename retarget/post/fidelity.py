@@ -36,14 +36,22 @@ linear interpolation. All figures are then computed frame by frame:
   `box_near_time` of a foot standing on it where no joint of the stored scaled source skeleton
   is more than `box_human_inside` inside it.
 - per segment: keypoint error on upright and on low frames, low meaning the human hip midpoint
-  is less than `low_fraction` x the rest leg length (hip to ankle) above the floor level.
+  is less than `low_fraction` x the rest leg length (hip to ankle) above the floor level; and
+  on each, the whole-body orientation (mean, p95, deg): the world angle between the human's and
+  the robot's trunk direction (hip midpoint to shoulder midpoint), pelvis axis (right to left
+  hip) and shoulder axis (right to left shoulder), from the keypoints only (torso tilted
+  sideways, pelvis rolled or turned away from the human's).
+- keypoint lag (s, and where it starts, s): the longest stretch of frames whose keypoint error
+  (mean over the keypoints) stays above `lag_factor` x the clip's median of it
+  (`motionlib.windows.longest_stretch`): how long the robot stays off the human before it
+  rejoins.
 - worst windows: the `windows` worst non-overlapping windows of `window_s` seconds
   (`motionlib.windows`, stored there as flat keys) of three per-frame figures: keypoint error
   (mm, mean over the keypoints), planted-foot slide (cm/s, the faster planted foot, 0 when
   none is) and penetration (mm, the deeper of floor and support boxes).
 
 All the definitions are in this one module, so that a checker reads them in one place; hence
-its length (a little over 500 lines).
+its length (about 570 lines).
 """
 
 from __future__ import annotations
@@ -64,7 +72,7 @@ from ...motionlib.robot import (
     urdf_collision_model,
 )
 from ...motionlib.trajectory import RobotTrajectory, resample
-from ...motionlib.windows import window_keys, worst_windows
+from ...motionlib.windows import longest_run, longest_stretch, window_keys, worst_windows
 from ..io import HumanMotion
 from ..mapping.support import SupportBox, box_near, human_clear
 from .collisions import deepest_contacts
@@ -88,6 +96,9 @@ class FidelityParams:
     box_human_inside: float = 0.03  # m: ... unless a source joint is this deep inside it
     box_margin: float = 0.05  # m the stored footprints are padded by around the feet that stood
     # there (the retargeter's default); the solid box is the footprint less this margin
+    # keypoint lag: the longest stretch of frames whose keypoint error is above this multiple of
+    # the clip's median (the robot held back by a speed budget or a constraint, not rejoining)
+    lag_factor: float = 2.0
     window_s: float = 5.0  # s, length of a worst window
     windows: int = 3  # worst windows per figure
 
@@ -314,18 +325,34 @@ def keypoint_errors(human: np.ndarray, robot: np.ndarray) -> tuple[np.ndarray, f
     return np.linalg.norm(scale * h - r, axis=-1), scale
 
 
+def direction_errors(human: np.ndarray, robot: np.ndarray, shoulders: tuple[int, int]) -> dict:
+    """Per frame (T,) rad, the angle between the human's and the robot's world directions of the
+    trunk (hip midpoint to shoulder midpoint: its tilt), the pelvis (right to left hip) and the
+    shoulders (right to left shoulder), from keypoints (T, K, 3) whose first two are the left and
+    right hips; `shoulders` the indices of the left and right shoulder."""
+    left, right = shoulders
+
+    def axes(p: np.ndarray) -> dict:
+        hips, arms = 0.5 * (p[:, 0] + p[:, 1]), 0.5 * (p[:, left] + p[:, right])
+        return {
+            "trunk_up": arms - hips,
+            "pelvis_axis": p[:, 0] - p[:, 1],
+            "shoulder_axis": p[:, left] - p[:, right],
+        }
+
+    h_axes, r_axes = axes(human), axes(robot)
+    out = {}
+    for name, h in h_axes.items():
+        r = r_axes[name]
+        norms = np.linalg.norm(h, axis=-1) * np.linalg.norm(r, axis=-1)
+        cos = np.sum(h * r, axis=-1) / np.maximum(norms, 1e-12)
+        out[name] = np.arccos(np.clip(cos, -1.0, 1.0))
+    return out
+
+
 def planted_height(z: np.ndarray, slow: np.ndarray, percentile: float) -> float:
     """Height (m) of a joint when planted: the percentile of its heights z (T,) while slow (T,)."""
     return float(np.percentile(z[slow] if slow.any() else z, percentile))
-
-
-def runs(mask: np.ndarray) -> int:
-    """Length of the longest run of True in mask (T,)."""
-    best = cur = 0
-    for v in mask.tolist():
-        cur = cur + 1 if v else 0
-        best = max(best, cur)
-    return best
 
 
 def jerk_mean(joint_pos: np.ndarray, fps: float) -> float:
@@ -349,7 +376,7 @@ def speed_figures(joint_pos: np.ndarray, fps: float, limit: np.ndarray, fraction
     over = (ratio > fraction).any(axis=1)
     return {
         "joint_speed_over_pct": 100 * float(over.mean()),
-        "joint_speed_over_run": float(runs(over)),
+        "joint_speed_over_run": float(longest_run(over)[1]),
         "joint_speed_ratio_max": float(ratio.max()),
     }
 
@@ -461,10 +488,21 @@ def fidelity_report(
 
     def seg(mask: np.ndarray, key: str) -> dict:
         e = err[mask]
-        return {
+        out = {
             f"keypoint_err_{key}_mean_mm": 1e3 * float(e.mean()) if e.size else 0.0,
             f"keypoint_err_{key}_p95_mm": 1e3 * float(np.percentile(e, 95)) if e.size else 0.0,
         }
+        for name, a in angles.items():
+            a = np.degrees(a[mask])
+            out[f"{name}_err_{key}_mean_deg"] = float(a.mean()) if a.size else 0.0
+            out[f"{name}_err_{key}_p95_deg"] = float(np.percentile(a, 95)) if a.size else 0.0
+        return out
+
+    shoulders = (
+        kp.robot.index("left_shoulder_roll_link"),
+        kp.robot.index("right_shoulder_roll_link"),
+    )
+    angles = direction_errors(src[:, idx], scan.body_pos, shoulders)
 
     over = scan.self_depth > p.self_depth
     box = scanner.box_depth(
@@ -493,6 +531,8 @@ def fidelity_report(
         "foot_slide_cm_s": 100 * slide_frames,
         "penetration_mm": 1e3 * np.maximum(np.maximum(scan.floor_depth, box), 0.0),
     }
+    lag_start, lag = longest_stretch(per_frame["keypoint_err_mm"], p.lag_factor)
+    report.update(keypoint_lag_s=lag / p.fps, keypoint_lag_start_s=lag_start / p.fps)
     n = int(round(p.window_s * p.fps))
     for figure, x in per_frame.items():
         windows = worst_windows(x, n, p.windows)

@@ -6,7 +6,14 @@ import json
 
 import numpy as np
 
-from stubborn.motionlib.windows import is_window_key, stored_windows, window_keys, worst_windows
+from stubborn.motionlib.windows import (
+    is_window_key,
+    longest_run,
+    longest_stretch,
+    stored_windows,
+    window_keys,
+    worst_windows,
+)
 
 
 def test_worst_windows_are_the_largest_non_overlapping_means():
@@ -34,3 +41,22 @@ def test_window_keys_are_floats_that_read_back():
     assert stored_windows(quality) == {"keypoint_err_mm": windows}
     assert not is_window_key("keypoint_err_mean_mm")
     assert stored_windows({"keypoint_err_mean_mm": 41.0}) == {}  # a library stored before
+
+
+def test_longest_run_is_the_first_of_the_longest():
+    assert longest_run(np.array([1, 1, 0, 1, 1, 1, 0, 1, 1, 1], bool)) == (3, 3)
+    assert longest_run(np.ones(4, bool)) == (0, 4)
+    assert longest_run(np.zeros(4, bool)) == (0, 0) and longest_run(np.zeros(0, bool)) == (0, 0)
+
+
+def test_longest_stretch_above_a_multiple_of_the_median():
+    x = np.full(100, 50.0)  # median 50 mm: above 2x means above 100
+    x[10:15] = 150.0  # a short excursion
+    x[40:60] = 120.0  # the robot lagging for 20 frames ...
+    x[50] = np.nan  # ... a frame without a value splits it
+    x[70:78] = 100.0  # exactly 2x is not above
+    assert longest_stretch(x, 2.0) == (40, 10)
+    x[50] = 101.0
+    assert longest_stretch(x, 2.0) == (40, 20)
+    assert longest_stretch(x, 3.0) == (0, 0)  # nothing above 150
+    assert longest_stretch(np.full(5, np.nan), 2.0) == (0, 0)

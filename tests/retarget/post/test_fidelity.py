@@ -42,10 +42,30 @@ def test_keypoint_error_fits_one_scale_and_ignores_heading():
     assert err[:, 5].mean() == pytest.approx(0.1, rel=0.1)
 
 
-def test_planted_height_runs_jerk_and_speed():
+def test_direction_errors_are_world_angles_of_trunk_pelvis_and_shoulders():
+    # hips at +-y, shoulders 0.5 m above them: a square, upright body
+    body = np.zeros((1, 12, 3))
+    body[0, 0], body[0, 1] = [0.0, 0.1, 0.0], [0.0, -0.1, 0.0]
+    body[0, 4], body[0, 9] = [0.0, 0.2, 0.5], [0.0, -0.2, 0.5]
+    # the robot: the same body 2x larger, shifted (neither changes a direction), rolled
+    # 30 deg about the heading x from the hips' midpoint, as a torso tilted sideways
+    c, s = np.cos(np.pi / 6), np.sin(np.pi / 6)
+    roll = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    robot = 2.0 * body @ roll.T + [1.0, 2.0, 0.3]
+    angles = F.direction_errors(body, robot, (4, 9))
+    assert set(angles) == {"trunk_up", "pelvis_axis", "shoulder_axis"}
+    for a in angles.values():
+        assert np.degrees(a[0]) == pytest.approx(30.0)
+    # a turn about the trunk's own axis tilts nothing: only the two lateral axes
+    yaw = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    angles = F.direction_errors(body, body @ yaw.T, (4, 9))
+    assert angles["trunk_up"][0] == pytest.approx(0.0, abs=1e-7)
+    assert np.degrees(angles["pelvis_axis"][0]) == pytest.approx(30.0)
+
+
+def test_planted_height_jerk_and_speed():
     z = np.array([0.1, 0.2, 0.05, 0.3, 0.05])
     assert F.planted_height(z, np.array([1, 0, 1, 0, 1], bool), 5.0) == pytest.approx(0.05)
-    assert F.runs(np.array([1, 1, 0, 1, 1, 1, 0], bool)) == 3
     t = np.arange(40)[:, None] / 30.0
     assert F.jerk_mean(np.hstack([t**3, -2 * t**3]), 30.0) == pytest.approx(1.5 * 6.0)
     q = np.zeros((10, 2))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -114,3 +116,37 @@ def test_mirror_of_a_real_clip_keeps_its_bones_and_comes_back():
     assert np.ptp(_bones(m), axis=0).max() < 1e-6
     assert calibrated_offsets(m, load_body_map("lafan1"))[1] == []
     assert np.array_equal(V.mirror(m).joint_pos_w, human.joint_pos_w)
+
+
+def test_spin_turns_the_whole_body_once_at_the_peak_rate(human):
+    h = dataclasses.replace(
+        human,
+        joint_pos_w=np.tile(human.joint_pos_w[:1], (300, 1, 1)),
+        joint_quat_w=np.tile(human.joint_quat_w[:1], (300, 1, 1)),
+    )
+    s = V.spin(h, rate=10.0, every=5.0)  # 10 s at 30 fps: turns starting at 2.5 s and 7.5 s
+    assert np.ptp(_bones(s), axis=0).max() < 1e-9  # a rigid turn of the whole body
+    root = int(np.flatnonzero(h.parents < 0)[0])
+    np.testing.assert_allclose(s.joint_pos_w[:, root], h.joint_pos_w[:, root], atol=1e-12)
+    yaw = np.unwrap(Q.yaw(s.joint_quat_w[:, root]))
+    rate = np.diff(yaw) * h.fps
+    assert np.abs(rate).max() == pytest.approx(10.0, rel=0.02)
+    assert rate[75:80].min() > 0.0 and rate[225:230].max() < 0.0  # left, then right
+    # a whole turn leaves the pose as it was: before, between and after the turns
+    n = int(round(4.0 * np.pi / 10.0 * h.fps))
+    for t in (0, 75 + n + 5, 299):
+        np.testing.assert_allclose(s.joint_pos_w[t], h.joint_pos_w[t], atol=1e-9)
+
+
+def test_overhead_raises_both_upper_arms_to_the_vertical():
+    h = to_human_motion(make_varied_clip(12.0, 30.0, seed=2), name="varied")
+    o = V.overhead(h, hold=2.0, fade=0.5, every=10.0)  # one event: 5 s to 8 s
+    assert np.ptp(_bones(o), axis=0).max() < 1e-9
+    for arm, elbow in (("LeftArm", "LeftForeArm"), ("RightArm", "RightForeArm")):
+        a, e = h.index(arm), h.index(elbow)
+        bone = o.joint_pos_w[:, e] - o.joint_pos_w[:, a]
+        up = bone[:, 2] / np.linalg.norm(bone, axis=-1)
+        assert up[165:225].min() > 1.0 - 1e-9  # held straight up from 5.5 s to 7.5 s
+        np.testing.assert_allclose(o.joint_pos_w[:140], h.joint_pos_w[:140], atol=1e-9)
+    legs = [h.index(j) for j in ("LeftFoot", "RightFoot", "Hips")]
+    np.testing.assert_allclose(o.joint_pos_w[:, legs], h.joint_pos_w[:, legs], atol=1e-9)

@@ -63,6 +63,7 @@ from ..mapping import IKTargets
 from .base import IKFailed, IKParams, IKSolution, extrapolate_root
 from .mink_boxes import BoxLimit
 from .mink_limits import ContactGapLimit
+from .mink_rejoin import Rejoin
 from .mink_tasks import BodyPosesTask
 
 
@@ -139,6 +140,11 @@ class MinkIK:
         self._mesh = urdf_collision_model(robot.cfg)
         self._mesh_data = mujoco.MjData(self._mesh)
         self._hinges = np.stack([_chain_dofs(model, b) for b in range(model.nbody)])
+        self.rejoin = (
+            Rejoin(model, self.bodies.body_ids, robot.default_qpos, params)
+            if params.rejoin
+            else None
+        )
 
     def _place_boxes(self, targets: IKTargets, t: int) -> None:
         """The support boxes that constrain frame t into the IK model's pool (the nearest to
@@ -217,6 +223,50 @@ class MinkIK:
         bodies = bodies[inside & ~self.collision_limit.static[bodies].any(axis=1)]
         return self._hinges[bodies].any(axis=(0, 1)) if len(bodies) else None
 
+    def _watch(self, targets: IKTargets, t: int) -> int:
+        """After frame t's step: re-seed the limbs `Rejoin` finds off for long, and give the ones
+        whose re-seed fits better a goal (mink_rejoin.py). Returns the QP steps taken."""
+        data = self.configuration.data
+        error = np.linalg.norm(data.xpos[self.bodies.body_ids] - self.bodies.target_pos, axis=1)
+        error[targets.position_weight[t] <= 0.0] = 0.0
+        steps = 0
+        for limb in self.rejoin.due(t, error):
+            goal, n = self._reseed(limb)
+            steps += n
+            if goal is not None:
+                self.rejoin.start(limb, goal, t)
+        return steps
+
+    def _limb_cost(self, limb: int) -> float:
+        """The body task's cost (sum of squared weighted residuals) of one limb's bodies."""
+        residual = (self.bodies.cost * self.bodies.compute_error(self.configuration)).reshape(-1, 6)
+        return float(np.sum(residual[self.rejoin.bodies[limb]] ** 2))
+
+    def _reseed(self, limb: int) -> tuple[np.ndarray | None, int]:
+        """The limb's joints (qpos) solved for this frame from the best of its seeds, if they fit
+        the limb's targets better by `rejoin_gain` (else None), and the QP steps taken; the
+        configuration and the posture task are left as they were."""
+        p, conf = self.params, self.configuration
+        q = conf.q.copy()
+        best = p.rejoin_gain * self._limb_cost(limb)
+        adr = self.rejoin.qpos[limb]
+        cost, target = self.posture.cost.copy(), self.posture.target_q.copy()
+        self.posture.set_cost(self._posture_cost)
+        self.posture.set_target(self.robot.default_qpos)
+        goal, steps = None, 0
+        for values in self.rejoin.seeds[limb]:
+            seed = q.copy()
+            seed[adr] = values
+            conf.update(seed)
+            steps += self._iterate(p.first_dt, p.rejoin_iters, p.first_tol, self.limits)
+            fit = self._limb_cost(limb)
+            if fit < best:
+                best, goal = fit, conf.q[adr].copy()
+        conf.update(q)
+        self.posture.set_cost(cost)
+        self.posture.set_target(target)
+        return goal, steps
+
     def solve(self, targets: IKTargets, fps: float) -> IKSolution:
         T = targets.num_frames
         p = self.params
@@ -241,6 +291,10 @@ class MinkIK:
                 joints = self.robot.joint_qpos
                 q0 = self.robot.default_qpos[joints]
             target = self.robot.default_qpos.copy()
+            rejoin = self.rejoin
+            if rejoin is not None:
+                rejoin.reset(fps)
+            pulled = False  # the posture cost holds a limb's rejoin goal (mink_rejoin.py)
             for t in range(1, T):
                 guess = out[t - 1].copy()
                 if t >= 2:
@@ -249,10 +303,21 @@ class MinkIK:
                 self.configuration.update(guess)
                 if prev:
                     target[joints] = q0 + self._previous_share * (out[t - 1, joints] - q0)
+                if rejoin is not None and (pulled or rejoin.active()):
+                    if prev:
+                        cost = self._combined_cost.copy()
+                    else:
+                        cost, target[:] = self._posture_cost.copy(), self.robot.default_qpos
+                    rejoin.pull(guess, t, target, cost)
+                    self.posture.set_cost(cost)
+                    pulled = rejoin.active()
+                if prev or pulled:
                     self.posture.set_target(target)
                 self._set_targets(targets, t)
                 iterations += self._iterate(dt, p.max_iters, p.tol, self.limits)
                 out[t] = self.configuration.q
+                if rejoin is not None:
+                    iterations += self._watch(targets, t)
         except Exception as exc:  # a QP failure names the frame it happened on
             raise IKFailed(t, exc) from exc
         finally:

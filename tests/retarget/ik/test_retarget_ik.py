@@ -224,7 +224,8 @@ def test_an_arm_that_comes_down_leaves_the_shoulder_roll_limit():
     """Without the shoulder twist cost, the previous-frame cost and the shoulder pitch cap the
     shoulder slides onto the Euler-equivalent branch over the head (pitch + pi, roll pi - roll,
     yaw + pi) and is still pinned at its roll limit when the arm hangs again (measured on this
-    clip); with the defaults it ends back near its default pose."""
+    clip) unless the IK rejoins (re-seeds the limb caught off its targets: ik/mink_rejoin.py);
+    with the defaults it ends back near its default pose."""
     robot = robot_geometry()
     bmap = load_body_map("lafan1")
     human = _arm_over_the_head_and_down()
@@ -233,15 +234,17 @@ def test_an_arm_that_comes_down_leaves_the_shoulder_roll_limit():
     roll = robot.joint_qpos[names.index("left_shoulder_roll_joint")]
     pitch = robot.joint_qpos[names.index("left_shoulder_pitch_joint")]
     bodies = tuple(b.robot for b in bmap.bodies)
-    loose = dataclasses.replace(
+    rejoins = dataclasses.replace(
         IKParams(), posture_joints=(), previous_weight=0.0, shoulder_pitch_max=np.inf
     )
+    loose = dataclasses.replace(rejoins, rejoin=False)
     qpos = {
         key: MinkIK(robot, bodies, params).solve(targets, human.fps).qpos
-        for key, params in (("loose", loose), ("default", IKParams()))
+        for key, params in (("loose", loose), ("rejoins", rejoins), ("default", IKParams()))
     }
     end = {key: q[-1, [pitch, roll]] for key, q in qpos.items()}
     assert qpos["default"][:, pitch].max() <= IKParams().shoulder_pitch_max + 1e-6
     top = robot.joint_range[names.index("left_shoulder_roll_joint"), 1]
     assert end["loose"][1] > top - 0.05, end  # stuck at the roll limit
     assert np.all(np.abs(end["default"]) < 0.5), end  # the arm hangs: shoulder near zero
+    assert np.all(np.abs(end["rejoins"]) < 0.5), end  # re-seeded off the roll limit

@@ -25,6 +25,7 @@ from .mapping import (
     BodyMap,
     CalibrationParams,
     ContactParams,
+    LowTrunkParams,
     SupportParams,
     blend_frames,
     body_map_for,
@@ -60,6 +61,7 @@ class RetargetConfig:
     contact: ContactParams = field(default_factory=ContactParams)
     calibration: CalibrationParams = field(default_factory=CalibrationParams)
     support: SupportParams = field(default_factory=SupportParams)  # boxes the human stands on
+    low_trunk: LowTrunkParams = field(default_factory=LowTrunkParams)  # trunk weight when low
     cleanup: CleanupParams = field(default_factory=CleanupParams)
     fidelity: FidelityParams = field(default_factory=FidelityParams)
 
@@ -130,7 +132,9 @@ class Retargeter:
         source_range_s = (start_s, start_s + (human.num_frames - 1) / human.fps)
         bmap = self.body_map(human)
         cfg = self.config
-        targets = build_targets(human, bmap, self.robot, cfg.contact, cfg.calibration, cfg.support)
+        targets = build_targets(
+            human, bmap, self.robot, cfg.contact, cfg.calibration, cfg.support, cfg.low_trunk
+        )
         t1 = time.perf_counter()
         try:
             qpos = self._solver(bmap).solve(targets, human.fps).qpos

@@ -71,23 +71,19 @@ class IKParams:
     # figures as 0.15 for less than half the IK time
     collision_detect: float = 0.06
     backtracks: int = 4  # step halvings allowed where a step sinks a self-collision pair
-    # Rejoining a limb caught on another branch (mink only, ik/mink_rejoin.py): re-seed a limb
-    # whose tracked bodies stay farther than rejoin_error (m) from their targets for
-    # rejoin_after (s) (on the shared LAFAN1 clips no arm body is ever 0.15 m off; one caught
-    # overhead is 0.25-0.5 m off), again every rejoin_retry (s) while it stays off, from each
-    # of rejoin_seeds in rejoin_iters first-frame steps; the best re-seed wins where the limb's task cost drops below
-    # rejoin_gain x its current one, and a posture cost rejoin_weight (per rad, above the
-    # bodies' 5 per m) pulls the limb there until it is within rejoin_reach (rad), at most
-    # rejoin_max (s)
-    rejoin: bool = True
+    # Rejoining a limb caught on another branch (mink only, ik/mink_rejoin.py):
+    rejoin: bool = True  # False: never re-seed
+    # m: a limb whose tracked bodies stay farther than this from their targets is off (on the
+    # shared LAFAN1 clips no arm body is ever 0.15 m off; one caught overhead is 0.25-0.5 m off)
     rejoin_error: float = 0.18
-    rejoin_after: float = 0.2
-    rejoin_retry: float = 0.5
-    rejoin_iters: int = 40
-    rejoin_gain: float = 0.5
+    rejoin_after: float = 0.2  # s off before the limb is re-seeded ...
+    rejoin_retry: float = 0.5  # ... and again every so many s while it stays off
+    rejoin_iters: int = 40  # first-frame QP steps from each seed
+    rejoin_gain: float = 0.5  # the best re-seed wins below this fraction of the limb's cost
+    # posture cost (per rad; the bodies' are 5 per m) that pulls the limb to the re-seed ...
     rejoin_weight: float = 10.0
-    rejoin_reach: float = 0.2
-    rejoin_max: float = 0.5
+    rejoin_reach: float = 0.2  # rad: ... until every joint is this close ...
+    rejoin_max: float = 0.5  # s: ... or for at most this long
     # the seeds: the default pose with joints (names ending so) changed: none, and the arms
     # raised forward to 160 deg (shoulder pitch -2.8 rad), the branch that reaches overhead
     rejoin_seeds: tuple[tuple[tuple[str, float], ...], ...] = (

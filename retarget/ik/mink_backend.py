@@ -167,7 +167,7 @@ class MinkIK:
 
     def _set_targets(self, targets: IKTargets, t: int) -> None:
         self.bodies.set_targets(targets.pos[t], targets.quat[t])
-        self.bodies.set_costs(targets.position_weight[t], targets.orientation_weight)
+        self.bodies.set_costs(targets.position_weight[t], targets.orientation_weight[t])
 
     def _iterate(self, dt: float, iters: int, tol: float, limits) -> int:
         conf = self.configuration

@@ -85,7 +85,7 @@ class PlacoIK:
             T[:3, 3] = targets.pos[t, k]
             task.T_world_frame = T
             task.position().weight = float(targets.position_weight[t, k])
-            task.orientation().weight = float(targets.orientation_weight[k])
+            task.orientation().weight = float(targets.orientation_weight[t, k])
 
     def _set_q(self, qpos: np.ndarray) -> None:
         q = self.wrapper.state.q

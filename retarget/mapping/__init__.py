@@ -5,7 +5,7 @@ from .calibration import CalibrationParams
 from .contacts import ANCHOR, FLAT, HEEL, NONE, TOE, ContactParams
 from .planting import blend_frames, fade_weights
 from .support import Support, SupportBox, SupportParams, estimate_support
-from .targets import IKTargets, build_targets
+from .targets import IKTargets, LowTrunkParams, build_targets
 
 __all__ = [
     "ANCHOR",
@@ -17,6 +17,7 @@ __all__ = [
     "CalibrationParams",
     "ContactParams",
     "IKTargets",
+    "LowTrunkParams",
     "Support",
     "SupportBox",
     "SupportParams",

@@ -6,7 +6,8 @@ each mapped joint into a target pose of its robot body, then plant the feet duri
 (`contacts.py`, `planting.py`) and keep every foot target above the floor. Where the human
 stands on something above the floor (a box that is not in the data, `support.py`) the feet are
 planted on that surface instead: the per-frame, per-foot ground height `IKTargets.support.ground`
-replaces z = 0 for the feet.
+replaces z = 0 for the feet. Where the body is low (crawling, on hands and knees, rolling), the
+trunk's orientation weighs more (`LowTrunkParams`).
 """
 
 from __future__ import annotations
@@ -26,12 +27,29 @@ from .scaling import chain_scales, scale_positions
 from .support import Support, SupportParams, estimate_support, human_clear
 
 
+@dataclass(frozen=True)
+class LowTrunkParams:
+    """The trunk bodies' orientation weight where the body is low. On hands and knees the held
+    hands, knees and feet of a human scaled to the G1's proportions do not all fit a trunk
+    turned as the human's, and at the body map's weights the IK tilts the trunk to reach them
+    (the human square on hands and feet, the robot's torso far to one side); there, a limb
+    should give instead. A frame is low where the scaled human's root is below `height` x the
+    G1's standing hip height above the ground; the weights of `bodies` are multiplied by `gain`
+    there, faded in over `fade` x that height above it."""
+
+    bodies: tuple[str, ...] = ("pelvis", "torso_link")
+    height: float = 0.75  # the fidelity's low frames (FidelityParams.low_fraction)
+    fade: float = 0.15
+    gain: float = 1.0
+
+
 @dataclass
 class IKTargets:
     """Targets of K robot bodies over T frames, and what the cleanup and quality report need.
 
     bodies: (K,) robot body names; pos (T, K, 3) m body-origin targets; quat (T, K, 4) wxyz;
-    position_weight (T, K) (feet weigh more while in contact), orientation_weight (K,);
+    position_weight (T, K) (feet weigh more while in contact), orientation_weight (T, K) (the
+    trunk's more where the body is low);
     keypoints (T, K, 3) m: the scaled human points the
     bodies' matched points (local_points (K, 3) m in body frames) should reach; contact: foot ->
     (T,) bool; anchor_state: foot -> (T,) int (contacts.NONE/FLAT/TOE/HEEL); ground (m, human z
@@ -67,6 +85,23 @@ class IKTargets:
         return int(self.pos.shape[0])
 
 
+def _orientation_weights(
+    bmap: BodyMap, robot: RobotGeometry, root: np.ndarray, params: LowTrunkParams
+) -> np.ndarray:
+    """(T, K) orientation weights: the body map's, the trunk's times `params.gain` where the
+    scaled root track root (T, 3) m (the floor at z = 0) is low (`LowTrunkParams`)."""
+    base = np.array([b.orientation_weight for b in bmap.bodies])
+    sole = robot.soles["left"]
+    standing = (
+        robot.point("left_hip_roll_link+right_hip_roll_link")[2]
+        - robot.point(sole.body)[2]
+        + sole.height
+    )
+    low = np.clip((params.height * standing - root[:, 2]) / (params.fade * standing) + 1.0, 0, 1)
+    trunk = np.array([b.robot in params.bodies for b in bmap.bodies])
+    return base * (1.0 + (params.gain - 1.0) * low[:, None] * trunk)
+
+
 def build_targets(
     human: HumanMotion,
     bmap: BodyMap,
@@ -74,11 +109,13 @@ def build_targets(
     params: C.ContactParams | None = None,
     calibration: CalibrationParams | None = None,
     support_params: SupportParams | None = None,
+    low_trunk: LowTrunkParams | None = None,
 ) -> IKTargets:
     """All IK targets of a clip (see the module docstring); params default to their dataclasses'."""
     params = params if params is not None else C.ContactParams()
     calibration = calibration if calibration is not None else CalibrationParams()
     support_params = support_params if support_params is not None else SupportParams()
+    low_trunk = low_trunk if low_trunk is not None else LowTrunkParams()
     bmap.check(human)
     fps = human.fps
     offsets, flipped = calibrated_offsets(human, bmap, calibration)
@@ -182,7 +219,9 @@ def build_targets(
         pos=pos,
         quat=quat,
         position_weight=weights,
-        orientation_weight=np.array([b.orientation_weight for b in bmap.bodies]),
+        orientation_weight=_orientation_weights(
+            bmap, robot, scaled[:, human.index(bmap.root)], low_trunk
+        ),
         keypoints=keypoints,
         local_points=local,
         contact=contact,

@@ -43,6 +43,14 @@ class CleanupParams:
     # pose did (the IK holds a leg off a hanging arm; the re-solve only knows the foot target),
     # the legs keep the IK's pose there, faded in and out over the floor_window envelope
     self_tolerance: float = 0.002
+    # fraction of the robot's joint velocity limits the final trajectory keeps to: the filter
+    # and the re-solved legs may add speed to a leg the IK held at its budget (85 %); a
+    # reference asking for the motors' full speed is one a tracking policy cannot follow
+    speed_fraction: float = 0.88
+    # poses checked against the floor between two frames (linear in the joints, as the
+    # library resamples): at 1.5-2x speed a foot rolling off its toe passes 5-10 mm below the
+    # floor between two frames that are both above it; 0: the frames only
+    floor_between: int = 1
     replant: ReplantParams = field(default_factory=ReplantParams)  # the planted legs' re-solve
 
 
@@ -97,11 +105,34 @@ def envelope(need: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:
     )  # the envelope covers the need by construction; this guards rounding
 
 
+def between_frames(qpos: np.ndarray, n: int) -> np.ndarray:
+    """(T - 1, n, nq) poses at fractions 1 / (n + 1) .. n / (n + 1) between consecutive frames
+    of qpos (T, nq): root position and joints linear, root rotation slerped (as `resample`)."""
+    a = (np.arange(1, n + 1) / (n + 1))[None, :, None]  # (1, n, 1)
+    q0, q1 = qpos[:-1, None], qpos[1:, None]
+    out = q0 + a * (q1 - q0)
+    shape = (len(qpos) - 1, n)
+    out[..., 3:7] = Q.slerp(
+        np.broadcast_to(q0[..., 3:7], (*shape, 4)),
+        np.broadcast_to(q1[..., 3:7], (*shape, 4)),
+        np.broadcast_to(a[..., 0], shape),
+    )
+    return out
+
+
 def lift_off_floor(
     qpos: np.ndarray, scanner: CollisionScanner, fps: float, params: CleanupParams
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Raise the root wherever a body is below the floor; returns (qpos, lift (T,) m)."""
+    """Raise the root wherever a body is below the floor, on the frames or between two of them
+    (`floor_between`: a between pose below the floor raises both frames by its depth, which
+    raises the pose by as much); returns (qpos, lift (T,) m)."""
     depth = scanner(qpos).floor_depth
+    n = params.floor_between
+    if n > 0 and len(qpos) > 1:
+        between = between_frames(qpos, n)
+        gap = scanner(between.reshape(-1, qpos.shape[1])).floor_depth.reshape(-1, n).max(axis=1)
+        depth[:-1] = np.maximum(depth[:-1], gap)
+        depth[1:] = np.maximum(depth[1:], gap)
     if not depth.any():
         return qpos, depth
     lift = envelope(depth, fps, params)
@@ -196,7 +227,8 @@ def cleanup(
     out = lower_to_reach(out, targets, replant, scanner, fps, params, blend_frames)
     out = keep_self_clearance(out, smoothed, replant.leg_qpos, self_scanner, fps, params)
     adr = robot.joint_qpos
+    vmax = params.speed_fraction * robot.cfg.velocity_limit
     out[:, adr] = enforce_joint_limits(
-        out[:, adr], robot.joint_range[:, 0], robot.joint_range[:, 1], robot.cfg.velocity_limit, fps
+        out[:, adr], robot.joint_range[:, 0], robot.joint_range[:, 1], vmax, fps
     )
     return lift_off_floor(out, scanner, fps, params)

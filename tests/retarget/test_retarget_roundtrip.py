@@ -94,7 +94,7 @@ def known_g1_motion() -> np.ndarray:
         pos=np.stack([np.tile(pos[0, names.index(b)], (T, 1)) for b in feet], axis=1),
         quat=np.stack([np.tile(quat[0, names.index(b)], (T, 1)) for b in feet], axis=1),
         position_weight=np.ones((T, 2)),
-        orientation_weight=np.ones(2),
+        orientation_weight=np.ones((T, 2)),
         keypoints=np.zeros((T, 2, 3)),
         local_points=np.zeros((2, 3)),
         contact={"left": np.ones(T, bool), "right": np.ones(T, bool)},

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from stubborn.motionlib.robot import robot_geometry, urdf_collision_model
 from stubborn.retarget.post import CleanupParams
-from stubborn.retarget.post.cleanup import keep_self_clearance
+from stubborn.retarget.post.cleanup import between_frames, keep_self_clearance, lift_off_floor
 from stubborn.retarget.post.collisions import CollisionScanner
 
 
@@ -37,3 +39,32 @@ def test_legs_keep_the_ik_pose_where_the_re_solve_sinks_them_into_another_body()
     ramp = kept[40 - 2 * r : 40]
     assert np.all(np.diff(ramp) <= 1e-12) and ramp.min() > 0.0 and ramp.max() < 1.0
     np.testing.assert_array_equal(out[85:95], resolved[85:95])  # no contact: the re-solve stays
+
+
+def test_the_floor_lift_covers_the_poses_between_two_frames():
+    """Both legs swung forward (hip pitch 0.5 rad below the default pose's) on one frame and
+    back (0.5 above) on the next, the root as low as both frames allow: the pose between them
+    (the default pose, legs down) is below the floor, and the lift with `floor_between` raises
+    both frames so that it is not."""
+    robot = robot_geometry()
+    names = list(robot.cfg.joint_names)
+    pitches = robot.joint_qpos[[names.index(f"{s}_hip_pitch_joint") for s in ("left", "right")]]
+    q = np.tile(robot.default_qpos, (2, 1))
+    q[0, pitches] -= 0.5
+    q[1, pitches] += 0.5
+    scanner = CollisionScanner(robot, urdf_collision_model(robot.cfg))
+    while not scanner(q).floor_depth.any():  # lower the root until a frame touches ...
+        q[:, 2] -= 0.002
+    q[:, 2] += 0.002  # ... and back to just above
+    between = between_frames(q, 1)  # (1, 1, nq)
+    np.testing.assert_allclose(between[0, 0, 7:], robot.default_qpos[7:])
+    assert scanner(q).floor_depth.max() == 0.0
+    assert scanner(between[:, 0]).floor_depth[0] > 0.005
+    frames_only = dataclasses.replace(CleanupParams(), floor_between=0)
+    assert not lift_off_floor(q, scanner, 30.0, frames_only)[1].any()
+    out, lift = lift_off_floor(q, scanner, 30.0, CleanupParams())  # the midpoint checked
+    assert lift.min() > 0.005 and scanner(between_frames(out, 1)[0]).floor_depth.max() < 1e-9
+    # the midpoint is not the deepest between pose here: three checked poses lift it more
+    quarters = dataclasses.replace(CleanupParams(), floor_between=3)
+    out, deeper = lift_off_floor(q, scanner, 30.0, quarters)
+    assert deeper.min() > lift.max() and scanner(between_frames(out, 3)[0]).floor_depth.max() < 1e-9

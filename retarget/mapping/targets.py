@@ -39,8 +39,10 @@ class LowTrunkParams:
 
     bodies: tuple[str, ...] = ("pelvis", "torso_link")
     height: float = 0.75  # the fidelity's low frames (FidelityParams.low_fraction)
-    fade: float = 0.15
-    gain: float = 1.0
+    fade: float = 0.15  # of the standing hip height
+    # on the shared ground1_subject4 (90 % low): trunk tilt 3.7 -> 2.9 deg, pelvis axis 4.6 ->
+    # 3.6 deg (mean on low frames), keypoint error +0.2 mm; 5 gains no more
+    gain: float = 3.0
 
 
 @dataclass

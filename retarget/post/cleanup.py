@@ -47,10 +47,12 @@ class CleanupParams:
     # and the re-solved legs may add speed to a leg the IK held at its budget (85 %); a
     # reference asking for the motors' full speed is one a tracking policy cannot follow
     speed_fraction: float = 0.88
-    # poses checked against the floor between two frames (linear in the joints, as the
-    # library resamples): at 1.5-2x speed a foot rolling off its toe passes 5-10 mm below the
-    # floor between two frames that are both above it; 0: the frames only
-    floor_between: int = 1
+    # rad: the floor lift also checks poses between two frames (linear in the joints, as the
+    # library resamples), as many as keep the joints' step between checked poses below this
+    # (none where a frame's step is below it): at 1.5-2x speed a foot rolling off its toe, an
+    # arm swung at full speed, pass 5-15 mm below the floor between two frames above it;
+    # 0: the frames only
+    floor_step: float = 0.1
     replant: ReplantParams = field(default_factory=ReplantParams)  # the planted legs' re-solve
 
 
@@ -105,32 +107,36 @@ def envelope(need: np.ndarray, fps: float, params: CleanupParams) -> np.ndarray:
     )  # the envelope covers the need by construction; this guards rounding
 
 
-def between_frames(qpos: np.ndarray, n: int) -> np.ndarray:
-    """(T - 1, n, nq) poses at fractions 1 / (n + 1) .. n / (n + 1) between consecutive frames
-    of qpos (T, nq): root position and joints linear, root rotation slerped (as `resample`)."""
-    a = (np.arange(1, n + 1) / (n + 1))[None, :, None]  # (1, n, 1)
-    q0, q1 = qpos[:-1, None], qpos[1:, None]
-    out = q0 + a * (q1 - q0)
-    shape = (len(qpos) - 1, n)
-    out[..., 3:7] = Q.slerp(
-        np.broadcast_to(q0[..., 3:7], (*shape, 4)),
-        np.broadcast_to(q1[..., 3:7], (*shape, 4)),
-        np.broadcast_to(a[..., 0], shape),
-    )
-    return out
+def between_frames(qpos: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (N, nq) between consecutive frames of qpos (T, nq) and the frame t (N,) each
+    follows: n_t = ceil(s_t / step) - 1 of them at fractions k / (n_t + 1) between frames t and
+    t + 1, s_t the largest joint step or root turn (rad) between them; root position and joints
+    linear, root rotation slerped (as `resample`)."""
+    q0, q1 = qpos[:-1], qpos[1:]
+    turn = 2.0 * np.arccos(np.clip(np.abs(np.sum(q0[:, 3:7] * q1[:, 3:7], axis=1)), 0.0, 1.0))
+    largest = np.maximum(np.abs(q1[:, 7:] - q0[:, 7:]).max(axis=1, initial=0.0), turn)
+    n = np.ceil(largest / step - 1e-9).astype(int) - 1  # (T - 1,)
+    n = np.maximum(n, 0)
+    seg = np.repeat(np.arange(len(n)), n)  # (N,)
+    k = np.arange(len(seg)) - np.repeat(np.cumsum(n) - n, n) + 1  # 1 .. n_t within a segment
+    a = (k / (n[seg] + 1))[:, None]
+    out = q0[seg] + a * (q1[seg] - q0[seg])
+    out[:, 3:7] = Q.slerp(q0[seg, 3:7], q1[seg, 3:7], a[:, 0])
+    return out, seg
 
 
 def lift_off_floor(
     qpos: np.ndarray, scanner: CollisionScanner, fps: float, params: CleanupParams
 ) -> tuple[np.ndarray, np.ndarray]:
     """Raise the root wherever a body is below the floor, on the frames or between two of them
-    (`floor_between`: a between pose below the floor raises both frames by its depth, which
-    raises the pose by as much); returns (qpos, lift (T,) m)."""
+    (`floor_step`: a between pose below the floor raises both frames by its depth, which raises
+    the pose by as much); returns (qpos, lift (T,) m)."""
     depth = scanner(qpos).floor_depth
-    n = params.floor_between
-    if n > 0 and len(qpos) > 1:
-        between = between_frames(qpos, n)
-        gap = scanner(between.reshape(-1, qpos.shape[1])).floor_depth.reshape(-1, n).max(axis=1)
+    if params.floor_step > 0 and len(qpos) > 1:
+        between, seg = between_frames(qpos, params.floor_step)
+        gap = np.zeros(len(qpos) - 1)
+        if len(seg):
+            np.maximum.at(gap, seg, scanner(between).floor_depth)
         depth[:-1] = np.maximum(depth[:-1], gap)
         depth[1:] = np.maximum(depth[1:], gap)
     if not depth.any():

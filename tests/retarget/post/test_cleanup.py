@@ -41,11 +41,22 @@ def test_legs_keep_the_ik_pose_where_the_re_solve_sinks_them_into_another_body()
     np.testing.assert_array_equal(out[85:95], resolved[85:95])  # no contact: the re-solve stays
 
 
+def test_between_frames_are_as_many_as_the_largest_step_needs():
+    robot = robot_geometry()
+    q = np.tile(robot.default_qpos, (4, 1))
+    q[1, 10] += 0.05  # below the step: no pose between frames 0 and 1 (nor 1 and 2)
+    q[2, 10] += 0.05
+    q[3, 12] += 0.35  # 0.35 rad from frame 2: three poses at 1/4, 2/4, 3/4
+    poses, seg = between_frames(q, 0.1)
+    assert seg.tolist() == [2, 2, 2]
+    np.testing.assert_allclose(poses[:, 12], q[2, 12] + 0.35 * np.array([0.25, 0.5, 0.75]))
+    np.testing.assert_allclose(poses[:, 3:7], np.tile(q[0, 3:7], (3, 1)))
+
+
 def test_the_floor_lift_covers_the_poses_between_two_frames():
     """Both legs swung forward (hip pitch 0.5 rad below the default pose's) on one frame and
-    back (0.5 above) on the next, the root as low as both frames allow: the pose between them
-    (the default pose, legs down) is below the floor, and the lift with `floor_between` raises
-    both frames so that it is not."""
+    back (0.5 above) on the next, the root as low as both frames allow: poses between them are
+    below the floor, and the lift with `floor_step` raises both frames so that none is."""
     robot = robot_geometry()
     names = list(robot.cfg.joint_names)
     pitches = robot.joint_qpos[[names.index(f"{s}_hip_pitch_joint") for s in ("left", "right")]]
@@ -56,15 +67,10 @@ def test_the_floor_lift_covers_the_poses_between_two_frames():
     while not scanner(q).floor_depth.any():  # lower the root until a frame touches ...
         q[:, 2] -= 0.002
     q[:, 2] += 0.002  # ... and back to just above
-    between = between_frames(q, 1)  # (1, 1, nq)
-    np.testing.assert_allclose(between[0, 0, 7:], robot.default_qpos[7:])
     assert scanner(q).floor_depth.max() == 0.0
-    assert scanner(between[:, 0]).floor_depth[0] > 0.005
-    frames_only = dataclasses.replace(CleanupParams(), floor_between=0)
+    between, _ = between_frames(q, 0.1)  # 9 poses, 0.1 rad apart
+    assert len(between) == 9 and scanner(between).floor_depth.max() > 0.02
+    frames_only = dataclasses.replace(CleanupParams(), floor_step=0.0)
     assert not lift_off_floor(q, scanner, 30.0, frames_only)[1].any()
-    out, lift = lift_off_floor(q, scanner, 30.0, CleanupParams())  # the midpoint checked
-    assert lift.min() > 0.005 and scanner(between_frames(out, 1)[0]).floor_depth.max() < 1e-9
-    # the midpoint is not the deepest between pose here: three checked poses lift it more
-    quarters = dataclasses.replace(CleanupParams(), floor_between=3)
-    out, deeper = lift_off_floor(q, scanner, 30.0, quarters)
-    assert deeper.min() > lift.max() and scanner(between_frames(out, 3)[0]).floor_depth.max() < 1e-9
+    out, lift = lift_off_floor(q, scanner, 30.0, CleanupParams())
+    assert lift.min() > 0.02 and scanner(between_frames(out, 0.02)[0]).floor_depth.max() < 2e-3

@@ -52,17 +52,25 @@ def test_arms_overhead_stay_below_the_speed_limits(retargeter, tmp_path, name):
 
 def test_without_the_fix_the_shoulders_hit_their_limits_and_get_trapped(tmp_path):
     """The jumping jacks with the upper arms turning inwards, with the previous-frame and twist
-    costs off, the full speed budget and the URDF's shoulder pitch range: the shoulders change
-    branch at the velocity limit and end up in the backward pitch branch, far from the keypoints."""
+    costs off, the full speed budget (in the IK and the cleanup), the URDF's shoulder pitch range
+    and no rejoining: the shoulders change branch at the velocity limit and end up in the
+    backward pitch branch, far from the keypoints."""
     config = RetargetConfig()
     old = {
         "previous_weight": 0.0,
         "speed_fraction": 1.0,
         "shoulder_pitch_max": np.pi,
         "posture_joints": (),
+        "rejoin": False,
     }
     traj = _retarget(
-        Retargeter(replace(config, ik=replace(config.ik, **old))),
+        Retargeter(
+            replace(
+                config,
+                ik=replace(config.ik, **old),
+                cleanup=replace(config.cleanup, speed_fraction=1.0),
+            )
+        ),
         tmp_path,
         "jumping_jacks_palms_back",
     )

@@ -79,7 +79,10 @@ class IKParams:
     rejoin_after: float = 0.2  # s off before the limb is re-seeded ...
     rejoin_retry: float = 0.5  # ... and again every so many s while it stays off
     rejoin_iters: int = 40  # first-frame QP steps from each seed
-    rejoin_gain: float = 0.5  # the best re-seed wins below this fraction of the limb's cost
+    rejoin_gain: float = 0.5  # the best re-seed wins below this fraction of the limb's cost,
+    # and only on another branch: some joint this far (rad) from the limb's (an arm caught
+    # overhead is about pi off; one that lags behind a fast human arm is near and catches up)
+    rejoin_branch: float = 1.0
     # posture cost (per rad; the bodies' are 5 per m) that pulls the limb to the re-seed ...
     rejoin_weight: float = 10.0
     rejoin_reach: float = 0.2  # rad: ... until every joint is this close ...

@@ -244,7 +244,8 @@ class MinkIK:
 
     def _reseed(self, limb: int) -> tuple[np.ndarray | None, int]:
         """The limb's joints (qpos) solved for this frame from the best of its seeds, if they fit
-        the limb's targets better by `rejoin_gain` (else None), and the QP steps taken; the
+        the limb's targets better by `rejoin_gain` on another branch (some joint more than
+        `rejoin_branch` away; else None), and the QP steps taken; the
         configuration and the posture task are left as they were."""
         p, conf = self.params, self.configuration
         q = conf.q.copy()
@@ -260,7 +261,9 @@ class MinkIK:
             conf.update(seed)
             steps += self._iterate(p.first_dt, p.rejoin_iters, p.first_tol, self.limits)
             fit = self._limb_cost(limb)
-            if fit < best:
+            # a re-seed near the limb's joints is the same branch: the limb catches up by itself
+            far = np.abs(conf.q[adr] - q[adr]).max() > p.rejoin_branch
+            if fit < best and far:
                 best, goal = fit, conf.q[adr].copy()
         conf.update(q)
         self.posture.set_cost(cost)

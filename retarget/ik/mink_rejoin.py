@@ -14,7 +14,9 @@ limb's joints at each seed of `rejoin_seeds` (the default pose, and the default 
 listed joints changed: an arm raised forward to overhead, the one branch on which the G1's arm
 reaches straight up, its shoulder roll stopping at 129 deg sideways), in the first frame's
 small steps (`MinkIK._reseed`). If the limb's task cost at the best is below `rejoin_gain` x
-the current one, its joints become a goal: a posture cost `rejoin_weight` per rad pulls the
+the current one and the best is on another branch (a joint more than `rejoin_branch` rad from
+the limb's: a limb that only lags behind a fast human one is near its re-seed, and catches up
+by itself), its joints become a goal: a posture cost `rejoin_weight` per rad pulls the
 limb's joints toward them, at the IK's speed budget and inside its collision constraints, until
 every one is within `rejoin_reach` rad of it (or `rejoin_max` seconds have passed), and
 ordinary tracking takes over on the right branch. A limb that stays off is re-seeded again every `rejoin_retry` seconds.

@@ -73,6 +73,9 @@ class IKParams:
     backtracks: int = 4  # step halvings allowed where a step sinks a self-collision pair
     # Rejoining a limb caught on another branch (mink only, ik/mink_rejoin.py):
     rejoin: bool = True  # False: never re-seed
+    # the legs too: their feet's targets hold them on their branch, and on the shared clips a
+    # knee is up to 0.19 m off its target on the right one (its re-seeds cost IK time only)
+    rejoin_legs: bool = False
     # m: a limb whose tracked bodies stay farther than this from their targets is off (on the
     # shared LAFAN1 clips no arm body is ever 0.15 m off; one caught overhead is 0.25-0.5 m off)
     rejoin_error: float = 0.18

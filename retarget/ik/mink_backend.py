@@ -229,6 +229,8 @@ class MinkIK:
         data = self.configuration.data
         error = np.linalg.norm(data.xpos[self.bodies.body_ids] - self.bodies.target_pos, axis=1)
         error[targets.position_weight[t] <= 0.0] = 0.0
+        if error.max() <= self.params.rejoin_error and not self.rejoin.off.any():
+            return 0  # nothing off, nothing was: the common frame, checked in one comparison
         steps = 0
         for limb in self.rejoin.due(t, error):
             goal, n = self._reseed(limb)

@@ -6,8 +6,8 @@ same upper arm) stays there for as long as the human's arm stays near it, and mo
 costs the targets more before it costs less, so no step takes it. It then stays off the human
 for seconds after the motion that put it there is over.
 
-Per limb (each arm from the shoulder, each leg from the hip: the hinges between the limb's end
-and the trunk), `Rejoin` watches the IK's own position error of the limb's tracked bodies after
+Per limb (each arm from the shoulder, and with `rejoin_legs` each leg from the hip: the hinges
+between the limb's end and the trunk), `Rejoin` watches the IK's own position error of the limb's tracked bodies after
 each frame's step. Where the largest stays above `IKParams.rejoin_error` for `rejoin_after`
 seconds, the backend re-seeds the limb: the frame solved again from the same pose with that
 limb's joints at each seed of `rejoin_seeds` (the default pose, and the default pose with the
@@ -49,7 +49,7 @@ class Rejoin:
         self.params = params
         arms = limb_joints(model, ("left_wrist_yaw_link", "right_wrist_yaw_link"), "torso_link")
         legs = limb_joints(model, ("left_ankle_roll_link", "right_ankle_roll_link"), "pelvis")
-        self.joints = arms + legs  # (L,) arrays of hinge joint ids
+        self.joints = arms + (legs if params.rejoin_legs else [])  # (L,) hinge joint ids
         self.qpos = [model.jnt_qposadr[j] for j in self.joints]
         # per limb, the seeds' values (S, n) of its joints: the default pose, changed per seed
         # where a joint's name ends with a listed name (a seed that changes none is left out)
@@ -68,8 +68,13 @@ class Rejoin:
         # the task's bodies that each limb moves: its joints are on their chains
         chains = [set(chain_hinges(model, int(b))) for b in body_ids]
         self.bodies = [
-            np.array([k for k, c in enumerate(chains) if c & set(j.tolist())]) for j in self.joints
+            np.array([k for k, c in enumerate(chains) if c & set(j.tolist())], dtype=int)
+            for j in self.joints
         ]
+        # (L, K) 1 where a limb moves a body: every limb's largest error in one product
+        self.member = np.zeros((len(self.joints), len(body_ids)))
+        for limb, bodies in enumerate(self.bodies):
+            self.member[limb, bodies] = 1.0
         self.reset(30.0)
 
     def reset(self, fps: float) -> None:
@@ -86,18 +91,12 @@ class Rejoin:
 
     def due(self, t: int, error: np.ndarray) -> list[int]:
         """Limbs to re-seed at frame t, from the tracked bodies' position errors (K,) m."""
-        due = []
-        for limb, bodies in enumerate(self.bodies):
-            off = bool(len(bodies)) and error[bodies].max() > self.params.rejoin_error
-            self.off[limb] = self.off[limb] + 1 if off else 0
-            if (
-                self.off[limb] >= self.after
-                and t >= self.next_try[limb]
-                and self.goal[limb] is None
-            ):
-                self.next_try[limb] = t + self.retry
-                due.append(limb)
-        return due
+        off = (self.member * error).max(axis=1, initial=0.0) > self.params.rejoin_error
+        self.off = np.where(off, self.off + 1, 0)
+        free = np.array([g is None for g in self.goal])
+        due = np.flatnonzero((self.off >= self.after) & (t >= self.next_try) & free)
+        self.next_try[due] = t + self.retry
+        return due.tolist()
 
     def start(self, limb: int, goal: np.ndarray, t: int) -> None:
         self.goal[limb] = goal

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from stubborn.motionlib.robot import robot_geometry
@@ -15,7 +17,8 @@ def _rejoin() -> tuple[Rejoin, object]:
     robot = robot_geometry()
     model = robot.model
     ids = np.array([model.body(b).id for b in BODIES])
-    return Rejoin(model, ids, robot.default_qpos, IKParams()), robot
+    params = dataclasses.replace(IKParams(), rejoin_legs=True)
+    return Rejoin(model, ids, robot.default_qpos, params), robot
 
 
 def test_limbs_their_bodies_and_seeds():
@@ -34,6 +37,12 @@ def test_limbs_their_bodies_and_seeds():
     np.testing.assert_array_equal(rejoin.seeds[0][0], default)
     assert rejoin.seeds[0][1][pitch] == -2.8
     np.testing.assert_array_equal(np.delete(rejoin.seeds[0][1], pitch), np.delete(default, pitch))
+
+
+def test_the_legs_are_left_out_by_default():
+    robot = robot_geometry()
+    ids = np.array([robot.model.body(b).id for b in BODIES])
+    assert len(Rejoin(robot.model, ids, robot.default_qpos, IKParams()).joints) == 2
 
 
 def test_a_limb_off_for_long_is_due_once_per_retry_and_pulled_until_reached():

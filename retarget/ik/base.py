@@ -71,6 +71,31 @@ class IKParams:
     # figures as 0.15 for less than half the IK time
     collision_detect: float = 0.06
     backtracks: int = 4  # step halvings allowed where a step sinks a self-collision pair
+    # Rejoining a limb caught on another branch (mink only, ik/mink_rejoin.py):
+    rejoin: bool = True  # False: never re-seed
+    # the legs too: their feet's targets hold them on their branch, and on the shared clips a
+    # knee is up to 0.19 m off its target on the right one (its re-seeds cost IK time only)
+    rejoin_legs: bool = False
+    # m: a limb whose tracked bodies stay farther than this from their targets is off (on the
+    # shared LAFAN1 clips no arm body is ever 0.15 m off; one caught overhead is 0.25-0.5 m off)
+    rejoin_error: float = 0.18
+    rejoin_after: float = 0.2  # s off before the limb is re-seeded ...
+    rejoin_retry: float = 0.5  # ... and again every so many s while it stays off
+    rejoin_iters: int = 40  # first-frame QP steps from each seed
+    rejoin_gain: float = 0.5  # the best re-seed wins below this fraction of the limb's cost,
+    # and only on another branch: some joint this far (rad) from the limb's (an arm caught
+    # overhead is about pi off; one that lags behind a fast human arm is near and catches up)
+    rejoin_branch: float = 1.0
+    # posture cost (per rad; the bodies' are 5 per m) that pulls the limb to the re-seed ...
+    rejoin_weight: float = 10.0
+    rejoin_reach: float = 0.2  # rad: ... until every joint is this close ...
+    rejoin_max: float = 0.5  # s: ... or for at most this long
+    # the seeds: the default pose with joints (names ending so) changed: none, and the arms
+    # raised forward to 160 deg (shoulder pitch -2.8 rad), the branch that reaches overhead
+    rejoin_seeds: tuple[tuple[tuple[str, float], ...], ...] = (
+        (),
+        (("shoulder_pitch_joint", -2.8),),
+    )
 
     def upper_ranges(self) -> dict[str, float]:
         """Joint -> the IK's upper range (rad), where it is narrower than the URDF's."""

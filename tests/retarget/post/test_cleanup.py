@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from stubborn.motionlib.robot import robot_geometry, urdf_collision_model
 from stubborn.retarget.post import CleanupParams
-from stubborn.retarget.post.cleanup import keep_self_clearance
+from stubborn.retarget.post.cleanup import between_frames, keep_self_clearance, lift_off_floor
 from stubborn.retarget.post.collisions import CollisionScanner
 
 
@@ -37,3 +39,38 @@ def test_legs_keep_the_ik_pose_where_the_re_solve_sinks_them_into_another_body()
     ramp = kept[40 - 2 * r : 40]
     assert np.all(np.diff(ramp) <= 1e-12) and ramp.min() > 0.0 and ramp.max() < 1.0
     np.testing.assert_array_equal(out[85:95], resolved[85:95])  # no contact: the re-solve stays
+
+
+def test_between_frames_are_as_many_as_the_largest_step_needs():
+    robot = robot_geometry()
+    q = np.tile(robot.default_qpos, (4, 1))
+    q[1, 10] += 0.05  # below the step: no pose between frames 0 and 1 (nor 1 and 2)
+    q[2, 10] += 0.05
+    q[3, 12] += 0.35  # 0.35 rad from frame 2: three poses at 1/4, 2/4, 3/4
+    poses, seg = between_frames(q, 0.1)
+    assert seg.tolist() == [2, 2, 2]
+    np.testing.assert_allclose(poses[:, 12], q[2, 12] + 0.35 * np.array([0.25, 0.5, 0.75]))
+    np.testing.assert_allclose(poses[:, 3:7], np.tile(q[0, 3:7], (3, 1)))
+
+
+def test_the_floor_lift_covers_the_poses_between_two_frames():
+    """Both legs swung forward (hip pitch 0.5 rad below the default pose's) on one frame and
+    back (0.5 above) on the next, the root as low as both frames allow: poses between them are
+    below the floor, and the lift with `floor_step` raises both frames so that none is."""
+    robot = robot_geometry()
+    names = list(robot.cfg.joint_names)
+    pitches = robot.joint_qpos[[names.index(f"{s}_hip_pitch_joint") for s in ("left", "right")]]
+    q = np.tile(robot.default_qpos, (2, 1))
+    q[0, pitches] -= 0.5
+    q[1, pitches] += 0.5
+    scanner = CollisionScanner(robot, urdf_collision_model(robot.cfg))
+    while not scanner(q).floor_depth.any():  # lower the root until a frame touches ...
+        q[:, 2] -= 0.002
+    q[:, 2] += 0.002  # ... and back to just above
+    assert scanner(q).floor_depth.max() == 0.0
+    between, _ = between_frames(q, 0.1)  # 9 poses, 0.1 rad apart
+    assert len(between) == 9 and scanner(between).floor_depth.max() > 0.02
+    frames_only = dataclasses.replace(CleanupParams(), floor_step=0.0)
+    assert not lift_off_floor(q, scanner, 30.0, frames_only)[1].any()
+    out, lift = lift_off_floor(q, scanner, 30.0, CleanupParams())
+    assert lift.min() > 0.02 and scanner(between_frames(out, 0.02)[0]).floor_depth.max() < 2e-3

@@ -119,21 +119,8 @@ def test_cli_eval_judges_with_or_without_the_boxes(policy):
     cli = CliRunner()
     success = {}
     for flag in ("--terrain", "--flat-floor"):
-        result = cli.invoke(
-            app,
-            [
-                "eval",
-                str(ckpt),
-                "--motions",
-                lib,
-                "--clip",
-                "box",
-                "--num-envs",
-                "1",
-                "--json",
-                flag,
-            ],
-        )
+        args = f"--motions {lib} --clip box --num-envs 1 --json {flag}".split()
+        result = cli.invoke(app, ["eval", str(ckpt), *args])
         assert result.exit_code == 0, result.output
         (clip,) = json.loads(result.stdout)["clips"]
         success[flag] = clip["success"]

@@ -10,6 +10,12 @@ stops the pool), but they often reach the workers too: a terminal sends Ctrl-C a
 whole process group, Slurm signals every process of a job. A worker that died of one would leave
 its clip's result missing, and the pool waiting for it, so workers ignore SIGINT and SIGHUP, and
 SIGTERM until the parent is stopping the pool (which it does with SIGTERM) or is gone.
+
+A worker that dies anyway (killed for memory, a crash in a native library) loses the clip it was
+on, and `multiprocessing.Pool` would wait for that result forever (the pool replaces the worker,
+not its task). So each worker writes its pid into a shared slot of the job before starting it,
+and the parent, while it waits for a result, checks that the process on it is still there: if
+not, that clip is reported failed ("the worker process died") and the others go on.
 """
 
 from __future__ import annotations
@@ -109,11 +115,13 @@ class _Worker:
 _worker: _Worker | None = None
 _stopping = None  # the parent's Event, set before it terminates the pool
 _parent = 0  # the parent's pid
+_started = None  # shared (jobs,) int array: pid of the worker that took each job, 0: none yet
+POLL_S = 0.5  # s between checks that the worker on the awaited clip is alive
 
 
-def _init(config: RetargetConfig, library_fps: float, stopping) -> None:
-    global _worker, _stopping, _parent
-    _stopping, _parent = stopping, os.getppid()
+def _init(config: RetargetConfig, library_fps: float, stopping, started) -> None:
+    global _worker, _stopping, _parent, _started
+    _stopping, _parent, _started = stopping, os.getppid(), started
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent's (module docstring)
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
@@ -125,8 +133,31 @@ def _on_sigterm(signum, frame) -> None:
         os._exit(128 + signum)
 
 
-def _run(job: ClipJob) -> RetargetResult:
+def _run(index: int, job: ClipJob) -> RetargetResult:
+    _started[index] = os.getpid()
     return _worker(job)
+
+
+def _gone(pid: int) -> bool:
+    """The process `pid` no longer exists (a dead pool worker is reaped by the pool's own thread
+    within ~0.1 s; until then it is a zombie and counts as there)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # another user's process took the pid: ours is gone
+        return True
+    return False
+
+
+def _died(job: ClipJob, pid: int) -> RetargetResult:
+    return RetargetResult(
+        job,
+        "failed",
+        error=f"{job.path}: the worker process (pid {pid}) died while retargeting it (killed, "
+        "e.g. for memory, or a crash in a native library); the other clips went on: retry this "
+        "one alone (--jobs 1) to see its error",
+    )
 
 
 def retarget_jobs(
@@ -140,11 +171,24 @@ def retarget_jobs(
         return
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
     stopping = ctx.Event()
+    started = ctx.Array("i", len(jobs), lock=False)
     pool = ctx.Pool(
-        min(workers, len(jobs)), initializer=_init, initargs=(config, library_fps, stopping)
+        min(workers, len(jobs)),
+        initializer=_init,
+        initargs=(config, library_fps, stopping, started),
     )
     try:
-        yield from pool.imap(_run, jobs, chunksize=1)
+        pending = [pool.apply_async(_run, (i, job)) for i, job in enumerate(jobs)]
+        for i, (job, result) in enumerate(zip(jobs, pending)):
+            while True:
+                try:
+                    yield result.get(timeout=POLL_S)
+                    break
+                except mp.TimeoutError:
+                    pid = started[i]
+                    if pid and not result.ready() and _gone(pid):
+                        yield _died(job, pid)
+                        break
         pool.close()
     finally:
         stopping.set()

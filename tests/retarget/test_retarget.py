@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing as mp
+import os
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +13,7 @@ import pytest
 
 from stubborn.motionlib import quat as Q
 from stubborn.motionlib.robot import robot_geometry
+from stubborn.retarget import batch
 from stubborn.retarget.batch import ClipJob, retarget_jobs
 from stubborn.retarget.io import clip_name, find_motion_files, read_motion
 from stubborn.retarget.io.amass import (
@@ -440,3 +444,26 @@ def test_placo_backend_gives_a_clean_trajectory(walk_human):
     assert q["joint_limit_violations"] == 0 and q["joint_speed_ratio_max"] <= 1.0
     assert q["floor_penetration_max_mm"] <= 5.0 and q["foot_slide_mean_cm_s"] <= 3.0
     assert q["target_err_mean_mm"] < 40.0 and q["keypoint_err_mean_mm"] < 65.0
+
+
+@pytest.mark.skipif(
+    "fork" not in mp.get_all_start_methods(), reason="the patch reaches forked workers"
+)
+def test_a_worker_that_dies_fails_its_clip_and_the_others_go_on(tmp_path, monkeypatch):
+    """A worker killed mid-clip (as for memory) loses that clip only; the pool does not hang."""
+    real = batch._Worker.__call__
+
+    def call(self, job):
+        if job.name == "crash":
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(self, job)
+
+    monkeypatch.setattr(batch._Worker, "__call__", call)
+    names = ["w0", "crash", "w1"]
+    jobs = [
+        ClipJob(_good_bvh(tmp_path / f"{n}.bvh", 1.0, seed=i + 1), n) for i, n in enumerate(names)
+    ]
+    results = list(retarget_jobs(jobs, RetargetConfig(), 50.0, workers=2))
+    assert [r.job.name for r in results] == names
+    assert [r.status for r in results] == ["ok", "failed", "ok"]
+    assert "worker process" in results[1].error and "died" in results[1].error

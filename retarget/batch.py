@@ -177,6 +177,7 @@ def retarget_jobs(
         initializer=_init,
         initargs=(config, library_fps, stopping, started),
     )
+    lost = False  # a worker died with a job: the pool would wait for that result forever
     try:
         pending = [pool.apply_async(_run, (i, job)) for i, job in enumerate(jobs)]
         for i, (job, result) in enumerate(zip(jobs, pending)):
@@ -187,10 +188,24 @@ def retarget_jobs(
                 except mp.TimeoutError:
                     pid = started[i]
                     if pid and not result.ready() and _gone(pid):
+                        lost = True
                         yield _died(job, pid)
                         break
+        if lost:
+            raise _Lost
+        # Every result is in: the workers exit on the pool's end-of-work sentinels. Not
+        # `terminate()` here: it drains the task queue while the sentinels are still on their way
+        # and holds its lock, and a worker left waiting on that lock hung the pool's shutdown
+        # (seen about once in ten two-clip runs).
         pool.close()
-    finally:
+        pool.join()
+    except BaseException as exc:  # stopped early (an error, Ctrl-C, dropped results) or lost
         stopping.set()
         pool.terminate()
         pool.join()
+        if not isinstance(exc, _Lost):
+            raise
+
+
+class _Lost(Exception):
+    """A worker died with a job: the pool is terminated, not joined."""

@@ -36,6 +36,7 @@ import numpy as np
 
 from stubborn.motionlib.library import LibraryWriter
 from stubborn.retarget.batch import ClipJob, retarget_jobs
+from stubborn.retarget.ik import IKParams
 from stubborn.retarget.io import SourceCleanParams, SourceRange, read_motion
 from stubborn.retarget.pipeline import RetargetConfig
 from stubborn.retarget.post.fidelity import (
@@ -108,6 +109,19 @@ def table(rows: list[tuple[str, dict]], columns) -> str:
     return "\n".join(lines)
 
 
+def ik_params(settings: list[str]) -> IKParams:
+    """IKParams with FIELD=VALUE settings (numbers and booleans) applied."""
+    params = IKParams()
+    for item in settings:
+        key, sep, text = item.partition("=")
+        if not sep or key not in {f.name for f in dataclasses.fields(IKParams)}:
+            raise SystemExit(f"--ik {item!r}: expected FIELD=VALUE with an IKParams field")
+        old = getattr(params, key)
+        value = text.lower() in ("1", "true", "yes") if isinstance(old, bool) else type(old)(text)
+        params = dataclasses.replace(params, **{key: value})
+    return params
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -127,6 +141,13 @@ def main() -> None:
     parser.add_argument("--end", type=float, default=None, help="crop every file to (s)")
     parser.add_argument("--seed", type=int, default=0, help="where the glitches go")
     parser.add_argument("--no-clean", action="store_true", help="no source cleaning")
+    parser.add_argument(
+        "--ik",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="an IKParams field for this run, e.g. --ik mesh_weight=0 (repeatable)",
+    )
     parser.add_argument(
         "--library", type=Path, help="keep the library written here (default: a temporary one)"
     )
@@ -176,7 +197,11 @@ def print_glitch_cost(results: list, tol: float = 0.05) -> None:
 
 
 def run(args: argparse.Namespace, files: list[Path], library: Path) -> None:
-    config = RetargetConfig(solver=args.solver, source=SourceCleanParams(repair=not args.no_clean))
+    config = RetargetConfig(
+        solver=args.solver,
+        source=SourceCleanParams(repair=not args.no_clean),
+        ik=ik_params(args.ik),
+    )
     jobs, reference = variant_jobs(args, files)
     results = []
     t0 = time.perf_counter()

@@ -70,6 +70,21 @@ class IKParams:
     # of a sinking step catches the rest); on LAFAN1, 0.06 keeps the same mesh self-collision
     # figures as 0.15 for less than half the IK time
     collision_detect: float = 0.06
+    # Interaction mesh (mink only, ik/mink_mesh.py): cost per m of each mapped point's Laplacian
+    # coordinate (its offset from its neighbours) against the uniformly scaled human's; 0: off.
+    # The bodies' position costs are 2-20 per m. On the first 60 s of the shared walk4 / ground1,
+    # keypoint error mm (joint jerk): 0: 62.2 / 57.3 (203 / 164); 40: 58.9 / 49.2 (229 / 152);
+    # 50: 59.0 / 48.4 (236 / 156); 60: 59.3 / 47.8 (250 / 159)
+    mesh_weight: float = 60.0
+    # m, the reach of a point's neighbourhood (its Gaussian kernel): 0.25-0.4 trade the walk
+    # (58.8-60.2 mm at 60) against the ground routine (48.4-46.1)
+    mesh_sigma: float = 0.3
+    # hinges the mesh does not move (ik/mink_mesh.py: it swung the wrists to reach the hands)
+    mesh_still_joints: tuple[str, ...] = tuple(
+        f"{side}_wrist_{axis}_joint"
+        for side in ("left", "right")
+        for axis in ("roll", "pitch", "yaw")
+    )
     backtracks: int = 4  # step halvings allowed where a step sinks a self-collision pair
     # Rejoining a limb caught on another branch (mink only, ik/mink_rejoin.py):
     rejoin: bool = True  # False: never re-seed

@@ -11,7 +11,10 @@ previous frame's solution q(t-1):
           qbar_j = (w_j^2 q0_j + w^2 q_j(t-1)) / c_j^2
 
 one mink PostureTask with cost c and target qbar, re-targeted every frame (a second task would
-cost a second (nv, nv) term in every QP for the same solution).
+cost a second (nv, nv) term in every QP for the same solution). With `IKParams.mesh_weight` > 0,
+an interaction mesh over the same bodies' points (`InteractionMeshTask`, `mink_mesh.py`) keeps
+their offsets from one another the uniformly scaled human's, so where the G1's proportions keep a
+point off its target the pose keeps the human's shape (a hand near a knee stays near it).
 
 It keeps the IK on one branch where the bodies' targets leave joints free: with an arm raised
 sideways to the horizontal, the G1's shoulder pitch and yaw axes both lie along the upper arm, so
@@ -63,6 +66,7 @@ from ..mapping import IKTargets
 from .base import IKFailed, IKParams, IKSolution, extrapolate_root
 from .mink_boxes import BoxLimit
 from .mink_limits import ContactGapLimit
+from .mink_mesh import InteractionMeshTask
 from .mink_rejoin import Rejoin
 from .mink_tasks import BodyPosesTask
 
@@ -96,6 +100,12 @@ class MinkIK:
             self._combined_cost[hinge_dof] ** 2, 1e-300
         )  # (J,)
         self.tasks = [self.bodies, self.posture]
+        self.mesh = None
+        if params.mesh_weight > 0.0:
+            self.mesh = InteractionMeshTask(
+                model, body_names, params.mesh_sigma, params.mesh_still_joints
+            )
+            self.tasks.append(self.mesh)
         self.joint_limits = mink.ConfigurationLimit(model)
         speed = params.speed_fraction * robot.cfg.velocity_limit
         self.velocity_limit = mink.VelocityLimit(
@@ -168,6 +178,10 @@ class MinkIK:
     def _set_targets(self, targets: IKTargets, t: int) -> None:
         self.bodies.set_targets(targets.pos[t], targets.quat[t])
         self.bodies.set_costs(targets.position_weight[t], targets.orientation_weight[t])
+        if self.mesh is not None:
+            # the bodies with a position target (not the torso, whose origin is not the chest)
+            weight = self.params.mesh_weight * (targets.position_weight[t] > 0.0)
+            self.mesh.set_target(targets.mesh_points[t], weight)
 
     def _iterate(self, dt: float, iters: int, tol: float, limits) -> int:
         conf = self.configuration
@@ -277,6 +291,13 @@ class MinkIK:
         p = self.params
         out = np.empty((T, self.robot.model.nq))
         t = 0
+        if self.mesh is not None:
+            if targets.mesh_points is None:
+                raise ValueError(
+                    "IKParams.mesh_weight > 0 needs IKTargets.mesh_points (build_targets makes "
+                    "them), or set mesh_weight=0"
+                )
+            self.mesh.set_points(targets.local_points)
         try:
             if self.box_limit is not None:
                 self.box_limit.forget()  # a new clip: its boxes are placed afresh

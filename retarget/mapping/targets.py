@@ -59,7 +59,9 @@ class IKTargets:
     support: boxes the human stands on and, per foot, the ground height (T,) m under it (0 on the
     floor): the one array every floor check of a foot should use instead of z = 0;
     source_keypoints (T, S, 3) m: the scaled human skeleton drawn by renders, named by
-    source_keypoint_names (the bodies' keypoints, then the toes).
+    source_keypoint_names (the bodies' keypoints, then the toes);
+    mesh_points (T, K, 3) m: the points the interaction mesh compares the robot's with
+    (`_mesh_points`, ik/mink_mesh.py): the human scaled by one factor, not per chain.
     """
 
     bodies: tuple[str, ...]
@@ -77,6 +79,7 @@ class IKTargets:
     support: Support | None = None
     source_keypoints: np.ndarray | None = None
     source_keypoint_names: tuple[str, ...] = ()
+    mesh_points: np.ndarray | None = None
 
     def ground_height(self, foot: str) -> np.ndarray:
         """(T,) m height of the surface under `foot` (0: the floor)."""
@@ -102,6 +105,29 @@ def _orientation_weights(
     low = np.clip((params.height * standing - root[:, 2]) / (params.fade * standing) + 1.0, 0, 1)
     trunk = np.array([b.robot in params.bodies for b in bmap.bodies])
     return base * (1.0 + (params.gain - 1.0) * low[:, None] * trunk)
+
+
+def _mesh_points(
+    human: HumanMotion,
+    bmap: BodyMap,
+    scaled: np.ndarray,
+    s_root: float,
+    feet_targets: np.ndarray,
+) -> np.ndarray:
+    """(T, K, 3) m, what the interaction mesh (ik/mink_mesh.py) compares the robot's points
+    with: the human scaled by the one root-chain factor about its root, placed at the scaled
+    root (`scaled`, the per-chain scaling of the joints (T, J, 3) m). The per-chain scales fit
+    each limb's length to the robot's, which the bodies' targets need, but they bend the
+    relations between limbs (hands to knees, elbows to hips) that the mesh keeps. The feet are
+    their targets' points instead, `feet_targets` (T, 2, 3) m (the legs are the root chain: the
+    same scaling, but planted, above the floor and lifted over it in swing as the targets are);
+    with the human's own feet the mesh pulls a swinging foot down onto the floor (swing drag on
+    the shared dance clip 4 -> 22 %)."""
+    raw = human.joint_pos_w[:, [human.index(b.joint) for b in bmap.bodies]]  # (T, K, 3) m
+    root = human.index(bmap.root)
+    out = scaled[:, root, None] + s_root * (raw - human.joint_pos_w[:, root, None])
+    out[:, [k for k, b in enumerate(bmap.bodies) if b.foot]] = feet_targets
+    return out
 
 
 def build_targets(
@@ -210,6 +236,8 @@ def build_targets(
         if rest.any():
             pos[:, k] = P.hold_resting(pos[:, k], quat[:, k], rest, fps, params)[0]
 
+    feet = [k for k, b in enumerate(bmap.bodies) if b.foot]
+    feet_targets = pos[:, feet] + Q.rotate(quat[:, feet], np.broadcast_to(local[feet], (T, 2, 3)))
     toes = np.stack([scaled_track[f"{f}_toe"] for f in FEET], axis=1)  # (T, 2, 3) m, for renders
     source_keypoints = np.concatenate([keypoints, toes], axis=1)
     # where the human's own skeleton is inside a box, the box is not there (support.py)
@@ -234,4 +262,5 @@ def build_targets(
         support=support,
         source_keypoints=source_keypoints,
         source_keypoint_names=tuple(b.robot for b in bmap.bodies) + tuple(f"{f}_toe" for f in FEET),
+        mesh_points=_mesh_points(human, bmap, scaled, s_root, feet_targets),
     )

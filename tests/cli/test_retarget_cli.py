@@ -209,8 +209,17 @@ def test_repaired_source_glitches_are_counted_and_worst_windows_listed(tmp_path)
     # repaired, a glitch costs a few frames: elsewhere the robot moves as on the clean walk
     lib = MotionLibrary.open(out)
     a, b = (lib.clip_fields(n)["joint_pos"] for n in ("clean", "glitched"))
-    differ = np.flatnonzero(np.abs(a - b).max(axis=1) > 0.01) / lib.fps  # s
-    assert np.all(np.minimum(np.abs(differ - 81 / 30), np.abs(differ - 120 / 30)) < 0.15)
+    glitches = np.array([81 / 30, 120 / 30])  # s
+
+    def far(differ: np.ndarray, before: float, after: float) -> np.ndarray:
+        since = differ[:, None] - glitches  # s after each glitch
+        return ~((since > -before) & (since < after)).any(axis=1)
+
+    t = np.arange(len(a)) / lib.fps  # s
+    assert not far(t[np.abs(a - b).max(axis=1) > 0.1], 0.15, 0.15).any()
+    # smaller differences fade within a second (the interaction mesh ties the hands to the
+    # knees' neighbourhood: the arms move by < 0.02 rad, the wrists' near-aligned axes by < 0.1)
+    assert not far(t[np.abs(a - b).max(axis=1) > 0.01], 0.15, 1.0).any()
 
     shown = runner.invoke(app, ["inspect-motion", str(out), "--clip", "clean"])
     assert shown.exit_code == 0, shown.output

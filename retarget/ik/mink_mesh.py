@@ -1,0 +1,100 @@
+"""A mink task that keeps the spatial relations between body parts: an interaction-mesh cost.
+
+After OmniRetarget (Yang et al., arXiv:2509.26633, docs/REFERENCES.md): instead of matching each
+point on its own, match each point's offset from its neighbours, so that where the robot cannot
+reach every target (its proportions are not the human's, a constraint holds a limb back) the
+error goes where it changes the pose's shape least. For N robot points and their human
+counterparts,
+
+    p_i = x_b(i) + R_b(i) l_i        (m, world: a point l_i fixed in body b(i))
+    h_i                              (m, the human's joint, uniformly scaled: any origin)
+    L = I - W,  W_ij = k_ij / sum_j k_ij,  k_ij = exp(-|h_i - h_j|^2 / (2 sigma^2)),  k_ii = 0
+
+error e = (L (x) I3)(p - h) (3N,): the difference of the robot's and the human's Laplacian
+coordinates p_i - sum_j W_ij p_j, and Jacobian (L (x) I3) J_p with J_p the points' stacked
+translational Jacobians. The error is blind to a common translation of all points: it fixes the
+shape, and the bodies' own position targets (mink_tasks.py) fix where the shape is.
+
+Where this fills a gap the paper leaves open to us: OmniRetarget's mesh is a Delaunay
+tetrahedralisation of the points, rebuilt each frame, with uniform weights over each vertex's
+neighbours. Near-planar poses (standing, arms down) make that tetrahedralisation flip from frame
+to frame, and each flip is a step change of the cost, i.e. jerk in the solution. The Gaussian
+kernel above gives the same locality (near points dominate each vertex's neighbourhood, far ones
+vanish) and changes smoothly with the pose. `sigma` (m) sets the neighbourhood's reach.
+
+Joints the mesh leaves alone (`still_joints`, default in IKParams: the wrists): a hand's point
+sits centimetres from its wrist axes, so the wrists are the cheapest lever on it, and the mesh,
+which cannot be met exactly (the G1's proportions are not the human's), swung them. On the first
+30 s of the shared walk4 the wrists' mean |acceleration| went 4.8 -> 11.1 rad/s^2, and a 2-frame
+source glitch changed the wrists for 3 s after it instead of not at all; the hands' orientation
+is the orientation targets' business.
+"""
+
+from __future__ import annotations
+
+import mink
+import mujoco
+import numpy as np
+
+
+class InteractionMeshTask(mink.Task):
+    """Laplacian-coordinate cost over the points of N bodies (module docstring)."""
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        bodies: tuple[str, ...],
+        sigma: float,
+        still_joints: tuple[str, ...] = (),
+    ):
+        """bodies: the N bodies whose points form the mesh; sigma (m): the kernel's reach;
+        still_joints: hinge joints the task does not move (their Jacobian columns are zero)."""
+        if sigma <= 0.0:
+            raise ValueError(f"interaction mesh sigma must be > 0 m, got {sigma}")
+        self.body_ids = np.array([model.body(b).id for b in bodies])
+        N = len(bodies)
+        super().__init__(cost=np.zeros(3 * N), gain=1.0, lm_damping=0.0)
+        self.k = 3 * N
+        self.sigma = float(sigma)
+        self.local = np.zeros((N, 3))  # m, the points in their bodies' frames
+        self.human = np.zeros((N, 3))  # m, the human's points
+        self.laplacian = np.zeros((N, N))  # L = I - W, rows of inactive points zero
+        self._jac = np.zeros((N, 3, model.nv))
+        self._point = np.empty(3)
+        self.still = np.array([model.joint(j).dofadr[0] for j in still_joints], int)
+
+    def set_points(self, local: np.ndarray) -> None:
+        """local (N, 3) m: the matched point of each body, in its frame."""
+        self.local[:] = local
+
+    def set_target(self, human: np.ndarray, weight: np.ndarray) -> None:
+        """human (N, 3) m: the human's points this frame; weight (N,) per-point cost (per m), 0
+        leaves a point out of the mesh (it is nobody's neighbour)."""
+        self.human[:] = human
+        active = weight > 0.0
+        d2 = np.sum((human[:, None] - human[None]) ** 2, axis=-1)
+        k = np.exp(-d2 / (2.0 * self.sigma**2)) * (active[:, None] & active[None])
+        np.fill_diagonal(k, 0.0)
+        total = k.sum(axis=1, keepdims=True)
+        w = np.divide(k, total, out=np.zeros_like(k), where=total > 0.0)
+        self.laplacian[:] = (np.eye(len(weight)) - w) * active[:, None]
+        self.cost[:] = np.repeat(weight, 3)
+
+    def _robot_points(self, data: mujoco.MjData) -> np.ndarray:
+        """(N, 3) m world positions of the robot's points."""
+        rot = data.xmat[self.body_ids].reshape(-1, 3, 3)
+        return data.xpos[self.body_ids] + np.einsum("nij,nj->ni", rot, self.local)
+
+    def compute_error(self, configuration: mink.Configuration) -> np.ndarray:
+        residual = self._robot_points(configuration.data) - self.human
+        return (self.laplacian @ residual).reshape(-1)
+
+    def compute_jacobian(self, configuration: mink.Configuration) -> np.ndarray:
+        model, data = configuration.model, configuration.data
+        points = self._robot_points(data)
+        for i, b in enumerate(self.body_ids):
+            self._point[:] = points[i]
+            mujoco.mj_jac(model, data, self._jac[i], None, self._point, b)
+        jac = np.einsum("nm,mjv->njv", self.laplacian, self._jac).reshape(self.k, -1)
+        jac[:, self.still] = 0.0
+        return jac

@@ -79,6 +79,9 @@ class IKParams:
     # m, the reach of a point's neighbourhood (its Gaussian kernel): 0.25-0.4 trade the walk
     # (58.8-60.2 mm at 60) against the ground routine (48.4-46.1)
     mesh_sigma: float = 0.3
+    # m, a point's residual beyond which its mesh cost grows linearly, not quadratically (Huber):
+    # a relation the G1 cannot keep (arms overhead) stops bending the rest of the body after it
+    mesh_huber: float = 0.05
     # hinges the mesh does not move (ik/mink_mesh.py: it swung the wrists to reach the hands)
     mesh_still_joints: tuple[str, ...] = tuple(
         f"{side}_wrist_{axis}_joint"

@@ -103,7 +103,7 @@ class MinkIK:
         self.mesh = None
         if params.mesh_weight > 0.0:
             self.mesh = InteractionMeshTask(
-                model, body_names, params.mesh_sigma, params.mesh_still_joints
+                model, body_names, params.mesh_sigma, params.mesh_still_joints, params.mesh_huber
             )
             self.tasks.append(self.mesh)
         self.joint_limits = mink.ConfigurationLimit(model)

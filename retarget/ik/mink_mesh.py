@@ -28,6 +28,12 @@ which cannot be met exactly (the G1's proportions are not the human's), swung th
 30 s of the shared walk4 the wrists' mean |acceleration| went 4.8 -> 11.1 rad/s^2, and a 2-frame
 source glitch changed the wrists for 3 s after it instead of not at all; the hands' orientation
 is the orientation targets' business.
+
+Robust cost (`huber`, m): the G1 cannot keep every relation (its shoulders do not raise an arm
+to the vertical), and a squared cost on one unkept relation bends the rest of the body after it
+(with the arms overhead the trunk tilted 3 -> 8 deg from the human's). Each point's residual
+r_i = |e_i| is charged Huber's loss instead, quadratic up to `huber` and linear beyond, by the
+usual reweighting: its rows' cost is scaled by sqrt(min(1, huber / r_i)) at each linearisation.
 """
 
 from __future__ import annotations
@@ -46,9 +52,11 @@ class InteractionMeshTask(mink.Task):
         bodies: tuple[str, ...],
         sigma: float,
         still_joints: tuple[str, ...] = (),
+        huber: float = 0.0,
     ):
         """bodies: the N bodies whose points form the mesh; sigma (m): the kernel's reach;
-        still_joints: hinge joints the task does not move (their Jacobian columns are zero)."""
+        still_joints: hinge joints the task does not move (their Jacobian columns are zero);
+        huber (m): a point's residual beyond which its cost grows linearly (0: quadratic)."""
         if sigma <= 0.0:
             raise ValueError(f"interaction mesh sigma must be > 0 m, got {sigma}")
         self.body_ids = np.array([model.body(b).id for b in bodies])
@@ -56,6 +64,7 @@ class InteractionMeshTask(mink.Task):
         super().__init__(cost=np.zeros(3 * N), gain=1.0, lm_damping=0.0)
         self.k = 3 * N
         self.sigma = float(sigma)
+        self.huber = float(huber)
         self.local = np.zeros((N, 3))  # m, the points in their bodies' frames
         self.human = np.zeros((N, 3))  # m, the human's points
         self.laplacian = np.zeros((N, N))  # L = I - W, rows of inactive points zero
@@ -79,6 +88,18 @@ class InteractionMeshTask(mink.Task):
         w = np.divide(k, total, out=np.zeros_like(k), where=total > 0.0)
         self.laplacian[:] = (np.eye(len(weight)) - w) * active[:, None]
         self.cost[:] = np.repeat(weight, 3)
+
+    def compute_qp_residual(self, configuration: mink.Configuration):
+        error = self.compute_error(configuration)
+        cost = self.cost
+        if self.huber > 0.0:  # each point's rows reweighted at this linearisation
+            norm = np.linalg.norm(error.reshape(-1, 3), axis=1)  # (N,) m
+            factor = np.sqrt(np.minimum(1.0, self.huber / np.maximum(norm, 1e-12)))
+            self.cost = cost * np.repeat(factor, 3)
+        try:
+            return self._weighted_residual(error, self.compute_jacobian(configuration))
+        finally:
+            self.cost = cost
 
     def _robot_points(self, data: mujoco.MjData) -> np.ndarray:
         """(N, 3) m world positions of the robot's points."""

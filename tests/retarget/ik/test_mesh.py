@@ -109,6 +109,30 @@ def test_still_joints_are_not_moved_by_the_mesh():
     np.testing.assert_array_equal(np.delete(held, dofs, 1), np.delete(full, dofs, 1))
 
 
+def test_a_residual_beyond_huber_is_charged_linearly():
+    task, conf = _task()
+    robust = InteractionMeshTask(conf.model, BODIES, 0.3, huber=0.05)
+    robust.set_points(task.local)
+    points = robust._robot_points(conf.data)
+    human = points.copy()
+    human[:, 2] += 0.4  # a common shift: no residual
+    human[4] += [0.0, 0.0, 0.3]  # one hand 30 cm higher: a large residual there
+    weight = np.full(6, 2.0)
+    for t in (task, robust):
+        t.set_target(human, weight)
+    error = robust.compute_error(conf).reshape(-1, 3)
+    norm = np.linalg.norm(error, axis=1)
+    assert norm[4] > 0.2 and (norm < 0.05).sum() >= 2  # the hand far beyond, some points within
+    plain_jac, plain_err, _ = task.compute_qp_residual(conf)
+    jac, err, _ = robust.compute_qp_residual(conf)
+    factor = np.sqrt(np.minimum(1.0, 0.05 / norm))  # Huber's reweighting per point
+    np.testing.assert_allclose(err.reshape(-1, 3), plain_err.reshape(-1, 3) * factor[:, None])
+    np.testing.assert_allclose(
+        jac.reshape(6, 3, -1), plain_jac.reshape(6, 3, -1) * factor[:, None, None]
+    )
+    np.testing.assert_array_equal(robust.cost, np.full(18, 2.0))  # the base cost is kept
+
+
 def test_sigma_must_be_positive():
     robot = robot_geometry()
     with pytest.raises(ValueError, match="sigma must be > 0"):

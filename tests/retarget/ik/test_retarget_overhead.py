@@ -19,11 +19,15 @@ from tests.fixtures.amass_overhead import make_amass_arm_raises, make_amass_jump
 from tests.fixtures.amass_synthetic import write_smplh_npz
 
 CLIPS = {
-    # clip: (poses, mean jerk bound rad/s^3; the jacks' own arm motion is about 1,500)
-    "jumping_jacks": (lambda: make_amass_jumping_jacks(3.0), 2_000.0),
+    # clip: (poses, mean jerk bound rad/s^3; the jacks' own arm motion is about 1,500). The
+    # interaction mesh (ik/mink_mesh.py) holds a sideways-raised arm in the human's plane until
+    # the shoulder roll's range forces the crossing, which then comes later and faster: mean jerk
+    # without / with it 1,640 / 1,870 (jacks), 1,790 / 2,800 (palms back), 115 / 290 (raises),
+    # for keypoint errors 41 / 30, 53 / 43, 46 / 35 mm
+    "jumping_jacks": (lambda: make_amass_jumping_jacks(3.0), 2_200.0),
     # upper arms turning inwards on the way up: the path into the shoulder pitch's second branch
-    "jumping_jacks_palms_back": (lambda: make_amass_jumping_jacks(3.0, twist=-1.5), 2_500.0),
-    "arm_raises": (lambda: make_amass_arm_raises(6.0), 200.0),
+    "jumping_jacks_palms_back": (lambda: make_amass_jumping_jacks(3.0, twist=-1.5), 3_200.0),
+    "arm_raises": (lambda: make_amass_arm_raises(6.0), 350.0),
 }
 
 
@@ -54,9 +58,11 @@ def test_without_the_fix_the_shoulders_hit_their_limits_and_get_trapped(tmp_path
     """The jumping jacks with the upper arms turning inwards, with the previous-frame and twist
     costs off, the full speed budget (in the IK and the cleanup), the URDF's shoulder pitch range
     and no rejoining: the shoulders change branch at the velocity limit and end up in the
-    backward pitch branch, far from the keypoints."""
+    backward pitch branch, far from the keypoints. The interaction mesh is off too: it came
+    later, and with it on these shoulders stay below their limits even without the fixes."""
     config = RetargetConfig()
     old = {
+        "mesh_weight": 0.0,
         "previous_weight": 0.0,
         "speed_fraction": 1.0,
         "shoulder_pitch_max": np.pi,

@@ -43,10 +43,17 @@ def test_no_end_keeps_the_last_frame_and_whole_is_a_no_op():
 )
 def test_crop_property(frames, fps, a, b):
     """Every kept frame's time lies in [start, end] (to 1e-6 s), none outside is kept that lies in
-    it, and what is recorded is the kept frames' first and last time."""
+    it, and what is recorded is the kept frames' first and last time; a range that holds fewer
+    than 2 frames is refused."""
     duration = (frames - 1) / fps
     start, end = sorted((a * duration, b * duration))
-    if end - start < 1.5 / fps:
+    if end - start < 1e-3:
+        return  # SourceRange refuses an empty range itself (test_bad_ranges_say_what_to_do)
+    k = np.arange(frames)  # frame indices; a frame within 1e-6 of a frame of the range counts
+    inside = np.count_nonzero((k >= start * fps - 1e-6) & (k <= end * fps + 1e-6))
+    if inside < 2:
+        with pytest.raises(MotionFileError, match="fewer than 2 frames"):
+            SourceRange(start, end).crop(_motion(frames, fps))
         return
     human = SourceRange(start, end).crop(_motion(frames, fps))
     t = human.joint_pos_w[:, 0, 0] / fps

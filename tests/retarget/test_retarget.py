@@ -250,7 +250,7 @@ def test_walk_quality_meets_the_targets(walk_human, retargeter):
 
 def test_root_lowered_where_a_straight_leg_cannot_reach_its_heel_strike(retargeter):
     # these varied walks land heels with the knee straight: without lowering the root a heel
-    # hangs 3-8 mm (its lowest held sphere) above the floor, 2-3 mm with it (which clip hangs
+    # hangs 9-25 mm (its lowest held sphere) above the floor, 7-22 mm with it (which clip hangs
     # most moves with every change of the targets: three are checked)
     hanging = []
     never_lowers = Retargeter(RetargetConfig(cleanup=CleanupParams(reach_passes=0)))
@@ -261,7 +261,10 @@ def test_root_lowered_where_a_straight_leg_cannot_reach_its_heel_strike(retarget
         hanging.append(unlowered["foot_float_max_mm"])
         assert lowered["foot_float_max_mm"] < unlowered["foot_float_max_mm"] - 1.0
         assert lowered["floor_penetration_max_mm"] < 1.0  # URDF meshes; the lift tolerates 0.5 mm
-        assert lowered["foot_slide_mean_cm_s"] <= unlowered["foot_slide_mean_cm_s"]
+        # with the interaction mesh the lowered root can cost a little slide (seeds 0 / 2 / 3:
+        # 1.93 / 1.98 / 2.07 -> 1.68 / 1.83 / 2.29 cm/s; without it 1.80 / 1.27 / 1.33 -> 1.53 /
+        # 1.14 / 1.20)
+        assert lowered["foot_slide_mean_cm_s"] <= unlowered["foot_slide_mean_cm_s"] + 0.3
     assert max(hanging) > 4.5
 
 

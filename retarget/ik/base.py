@@ -75,19 +75,23 @@ class IKParams:
     # The bodies' position costs are 2-20 per m. On the first 60 s of the shared walk4 / ground1,
     # keypoint error mm (joint jerk), quadratic mesh (mesh_huber 0): 0: 62.2 / 57.3 (203 / 164);
     # 40: 58.9 / 49.2 (229 / 152); 50: 59.0 / 48.4 (236 / 156); 60: 59.3 / 47.8 (250 / 159);
-    # 60 with mesh_huber 0.08: 59.0 / 47.9 (242 / 162)
+    # 60 with mesh_huber 0.08: 59.0 / 47.9 (242 / 162); and the hands' points moved to the forearm
+    # (ik/mink_mesh.py, still joints): 55.4 / 46.8 (261 / 167)
     mesh_weight: float = 60.0
     # m, the reach of a point's neighbourhood (its Gaussian kernel): 0.25-0.4 trade the walk
     # (58.8-60.2 mm at 60) against the ground routine (48.4-46.1)
     mesh_sigma: float = 0.3
     # m, a point's residual beyond which its mesh cost grows linearly, not quadratically (Huber):
     # a relation the G1 cannot keep (arms overhead) stops bending the rest of the body after it.
-    # benchmarks/retarget_real.py, all 32 variants, keypoint error mm of the arms-overhead dance /
-    # obstacles (mesh off: 64.6 / 66.4): 0 (quadratic): 70.6 / 74.9; 0.05: 61.3 / 64.3; 0.08:
-    # 60.9 / 66.5; 0.1: 62.0 / 66.7. Planted-foot slide on ground1 (off: 1.92 cm/s): 0.05: 2.26,
-    # 0.08: 1.96, 0.1: 1.94 (one landing at 152 s decides it: 3.8 vs 6.4 cm/s over its 5 s)
+    # benchmarks/retarget_real.py, all 32 variants (the hands' points still on the hands),
+    # keypoint error mm of the arms-overhead dance / obstacles (mesh off: 64.6 / 66.4): 0
+    # (quadratic): 70.6 / 74.9; 0.05: 61.3 / 64.3; 0.08: 60.9 / 66.5; 0.1: 62.0 / 66.7.
+    # Planted-foot slide on ground1 (off: 1.92 cm/s): 0.05: 2.26, 0.08: 1.96, 0.1: 1.94 (one
+    # landing at 152 s decides it: 3.8 vs 6.4 cm/s over its 5 s); with the forearm points
+    # 0.06 / 0.08 / 0.1: 2.20 / 2.03 / 2.05
     mesh_huber: float = 0.08
-    # hinges the mesh does not move (ik/mink_mesh.py: it swung the wrists to reach the hands)
+    # hinges the mesh does not move (ik/mink_mesh.py: it swung the wrists to reach the hands);
+    # the points below them move to the topmost one's anchor (the hands' to the wrist roll)
     mesh_still_joints: tuple[str, ...] = tuple(
         f"{side}_wrist_{axis}_joint"
         for side in ("left", "right")

@@ -27,7 +27,14 @@ sits centimetres from its wrist axes, so the wrists are the cheapest lever on it
 which cannot be met exactly (the G1's proportions are not the human's), swung them. On the first
 30 s of the shared walk4 the wrists' mean |acceleration| went 4.8 -> 11.1 rad/s^2, and a 2-frame
 source glitch changed the wrists for 3 s after it instead of not at all; the hands' orientation
-is the orientation targets' business.
+is the orientation targets' business. A point below such a joint is moved up its chain to the
+joint's anchor (on the topmost still joint of its chain: for a hand, the wrist roll's, on the
+forearm), which no still joint moves, and its human counterpart to the same fraction of the
+segment from the nearest mesh point above it (the elbow: p_h = h_a + f (h_i - h_a), f from the
+robot's zero pose). The mesh then cannot move those joints, and its Jacobian is still the exact
+derivative of its error: zeroing the joints' Jacobian columns instead (the points left on the
+hands) let the wrists move the points behind the mesh's back, and the quickstart walk's wrists
+swung by up to 1.2 rad twice a stride (joint jerk 283 -> 1,121 rad/s^3; 684 this way).
 
 Robust cost (`huber`, m): the G1 cannot keep every relation (its shoulders do not raise an arm
 to the vertical), and a squared cost on one unkept relation bends the rest of the body after it
@@ -55,12 +62,14 @@ class InteractionMeshTask(mink.Task):
         huber: float = 0.0,
     ):
         """bodies: the N bodies whose points form the mesh; sigma (m): the kernel's reach;
-        still_joints: hinge joints the task does not move (their Jacobian columns are zero);
-        huber (m): a point's residual beyond which its cost grows linearly (0: quadratic)."""
+        still_joints: hinge joints the task does not move (module docstring: the points below
+        them move up to the topmost one's anchor); huber (m): a point's residual beyond which its
+        cost grows linearly (0: quadratic)."""
         if sigma <= 0.0:
             raise ValueError(f"interaction mesh sigma must be > 0 m, got {sigma}")
         self.body_ids = np.array([model.body(b).id for b in bodies])
         N = len(bodies)
+        self._pivots = _pivots(model, self.body_ids, {model.joint(j).id for j in still_joints})
         super().__init__(cost=np.zeros(3 * N), gain=1.0, lm_damping=0.0)
         self.k = 3 * N
         self.sigma = float(sigma)
@@ -70,16 +79,37 @@ class InteractionMeshTask(mink.Task):
         self.laplacian = np.zeros((N, N))  # L = I - W, rows of inactive points zero
         self._jac = np.zeros((N, 3, model.nv))
         self._point = np.empty(3)
-        self.still = np.array([model.joint(j).dofadr[0] for j in still_joints], int)
+        self._zero_pose = mujoco.MjData(model)  # the robot's zero pose, for the fractions
+        mujoco.mj_kinematics(model, self._zero_pose)
+        self._matched = self.body_ids.copy()  # the bodies the points were given on
+        self.fraction = np.ones(N)  # of the segment from the ancestor's point (pivoted points)
+        for i, (body, anchor, _) in self._pivots.items():
+            self.body_ids[i] = body
+            self.local[i] = anchor
 
     def set_points(self, local: np.ndarray) -> None:
-        """local (N, 3) m: the matched point of each body, in its frame."""
-        self.local[:] = local
+        """local (N, 3) m: the matched point of each body, in its frame. A pivoted point stays
+        on its joint's anchor; its fraction of the segment from its ancestor's point is set here."""
+        d = self._zero_pose
+        world = d.xpos[self._matched] + np.einsum(
+            "nij,nj->ni", d.xmat[self._matched].reshape(-1, 3, 3), local
+        )  # (N, 3) m, the matched points in the zero pose
+        for i in range(len(local)):
+            if i not in self._pivots:
+                self.local[i] = local[i]
+        pivot = self._robot_points(d)
+        for i, (_, _, a) in self._pivots.items():
+            self.fraction[i] = np.linalg.norm(pivot[i] - world[a]) / np.linalg.norm(
+                world[i] - world[a]
+            )
 
     def set_target(self, human: np.ndarray, weight: np.ndarray) -> None:
         """human (N, 3) m: the human's points this frame; weight (N,) per-point cost (per m), 0
         leaves a point out of the mesh (it is nobody's neighbour)."""
         self.human[:] = human
+        for i, (_, _, a) in self._pivots.items():
+            self.human[i] = human[a] + self.fraction[i] * (human[i] - human[a])
+        human = self.human
         active = weight > 0.0
         d2 = np.sum((human[:, None] - human[None]) ** 2, axis=-1)
         k = np.exp(-d2 / (2.0 * self.sigma**2)) * (active[:, None] & active[None])
@@ -116,6 +146,34 @@ class InteractionMeshTask(mink.Task):
         for i, b in enumerate(self.body_ids):
             self._point[:] = points[i]
             mujoco.mj_jac(model, data, self._jac[i], None, self._point, b)
-        jac = np.einsum("nm,mjv->njv", self.laplacian, self._jac).reshape(self.k, -1)
-        jac[:, self.still] = 0.0
-        return jac
+        return np.einsum("nm,mjv->njv", self.laplacian, self._jac).reshape(self.k, -1)
+
+
+def _pivots(model: mujoco.MjModel, body_ids: np.ndarray, still: set[int]) -> dict:
+    """Point index -> (body, anchor (3,) m in it, ancestor point index) for the points below a
+    still joint: the topmost still joint's body and anchor, and the nearest mesh point above."""
+    pivots = {}
+    for i, b in enumerate(body_ids):
+        top, body = None, int(b)
+        while body > 0:
+            first = model.body_jntadr[body]
+            for j in range(first, first + model.body_jntnum[body]):
+                if j in still:
+                    top = j
+            body = model.body_parentid[body]
+        if top is None:
+            continue
+        pivot = int(model.jnt_bodyid[top])
+        above, ancestor = model.body_parentid[pivot], None
+        while above > 0 and ancestor is None:
+            hits = np.flatnonzero(body_ids == above)
+            ancestor = int(hits[0]) if len(hits) else None
+            above = model.body_parentid[above]
+        if ancestor is None:
+            raise ValueError(
+                f"interaction mesh: body {model.body(int(b)).name!r} is below the still joint "
+                f"{model.joint(top).name!r} and no mesh body is above it; add one (the elbow for "
+                "a hand) or leave the joint moving"
+            )
+        pivots[i] = (pivot, model.jnt_pos[top].copy(), ancestor)
+    return pivots

@@ -74,14 +74,9 @@ def test_a_point_without_weight_is_in_nobodys_neighbourhood():
     np.testing.assert_array_equal(task.compute_jacobian(conf).reshape(len(BODIES), 3, -1)[2], 0.0)
 
 
-def test_the_jacobian_is_the_errors_derivative():
-    task, conf = _task()
-    rng = np.random.default_rng(1)
-    task.set_target(task._robot_points(conf.data) + rng.normal(0, 0.05, (6, 3)), np.ones(6))
-    jac = task.compute_jacobian(conf)  # (3N, nv)
+def _finite_difference_jacobian(task, conf, eps: float = 1e-6) -> np.ndarray:
     q0, e0 = conf.q.copy(), task.compute_error(conf)
-    eps = 1e-6
-    numeric = np.empty_like(jac)
+    numeric = np.empty((len(e0), conf.model.nv))
     for v in range(conf.model.nv):
         dq = np.zeros(conf.model.nv)
         dq[v] = eps
@@ -89,10 +84,18 @@ def test_the_jacobian_is_the_errors_derivative():
         conf.integrate_inplace(dq, 1.0)
         numeric[:, v] = (task.compute_error(conf) - e0) / eps
     conf.update(q0)
-    np.testing.assert_allclose(jac, numeric, atol=1e-5)
+    return numeric
 
 
-def test_still_joints_are_not_moved_by_the_mesh():
+def test_the_jacobian_is_the_errors_derivative():
+    task, conf = _task()
+    rng = np.random.default_rng(1)
+    task.set_target(task._robot_points(conf.data) + rng.normal(0, 0.05, (6, 3)), np.ones(6))
+    jac = task.compute_jacobian(conf)  # (3N, nv)
+    np.testing.assert_allclose(jac, _finite_difference_jacobian(task, conf), atol=1e-5)
+
+
+def test_still_joints_are_not_moved_by_the_mesh_and_its_jacobian_stays_exact():
     task, conf = _task()
     wrists = IKParams().mesh_still_joints
     assert len(wrists) == 6 and all("wrist" in j for j in wrists)
@@ -105,8 +108,32 @@ def test_still_joints_are_not_moved_by_the_mesh():
     full, held = task.compute_jacobian(conf), still.compute_jacobian(conf)
     dofs = [conf.model.joint(j).dofadr[0] for j in wrists]
     assert np.abs(full[:, dofs]).max() > 1e-3  # the hands' points do move with the wrists
-    np.testing.assert_array_equal(held[:, dofs], 0.0)
-    np.testing.assert_array_equal(np.delete(held, dofs, 1), np.delete(full, dofs, 1))
+    np.testing.assert_allclose(held[:, dofs], 0.0, atol=1e-12)  # the wrist-roll anchors do not
+    np.testing.assert_allclose(held, _finite_difference_jacobian(still, conf), atol=1e-5)
+    # the hands' points: on the forearm at the wrist roll, the human's at the same fraction of
+    # the elbow -> hand segment
+    model, d = conf.model, still._zero_pose
+    for hand, side in ((4, "left"), (5, "right")):
+        assert model.body(int(still.body_ids[hand])).name == f"{side}_wrist_roll_link"
+
+    def point(body: str, local: np.ndarray) -> np.ndarray:
+        b = model.body(body).id
+        return d.xpos[b] + d.xmat[b].reshape(3, 3) @ local
+
+    elbow = point("left_elbow_link", task.local[3])
+    roll = point("left_wrist_roll_link", np.zeros(3))
+    hand = point("left_wrist_yaw_link", task.local[4])
+    f = np.linalg.norm(roll - elbow) / np.linalg.norm(hand - elbow)
+    assert 0.3 < f < 1.0 and still.fraction[4] == pytest.approx(f)
+    np.testing.assert_allclose(still.human[4], human[3] + f * (human[4] - human[3]))
+    np.testing.assert_array_equal(np.delete(still.human, [4, 5], 0), np.delete(human, [4, 5], 0))
+
+
+def test_a_point_below_a_still_joint_needs_a_mesh_point_above():
+    model = robot_geometry().model
+    bodies = ("left_knee_link", "left_wrist_yaw_link")  # nothing of the arm's chain above
+    with pytest.raises(ValueError, match="no mesh body is above it"):
+        InteractionMeshTask(model, bodies, 0.3, ("left_wrist_roll_joint",))
 
 
 def test_a_residual_beyond_huber_is_charged_linearly():

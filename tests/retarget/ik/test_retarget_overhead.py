@@ -22,7 +22,7 @@ CLIPS = {
     # clip: (poses, mean jerk bound rad/s^3; the jacks' own arm motion is about 1,500). The
     # interaction mesh (ik/mink_mesh.py) holds a sideways-raised arm in the human's plane until
     # the shoulder roll's range forces the crossing, which then comes later and faster: mean jerk
-    # without / with it 1,640 / 1,870 (jacks), 1,790 / 2,800 (palms back), 115 / 290 (raises),
+    # without / with it 1,640 / 1,870 (jacks), 1,790 / 2,870 (palms back), 115 / 320 (raises),
     # for keypoint errors 41 / 30, 53 / 43, 46 / 35 mm
     "jumping_jacks": (lambda: make_amass_jumping_jacks(3.0), 2_200.0),
     # upper arms turning inwards on the way up: the path into the shoulder pitch's second branch

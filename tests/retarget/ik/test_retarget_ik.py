@@ -234,8 +234,14 @@ def test_an_arm_that_comes_down_leaves_the_shoulder_roll_limit():
     roll = robot.joint_qpos[names.index("left_shoulder_roll_joint")]
     pitch = robot.joint_qpos[names.index("left_shoulder_pitch_joint")]
     bodies = tuple(b.robot for b in bmap.bodies)
+    # the interaction mesh off too (it came later): with it the loose arm ends on the same wrong
+    # branch over the head (pitch -2.15 rad) but short of the roll limit (1.80 rad)
     rejoins = dataclasses.replace(
-        IKParams(), posture_joints=(), previous_weight=0.0, shoulder_pitch_max=np.inf
+        IKParams(),
+        posture_joints=(),
+        previous_weight=0.0,
+        shoulder_pitch_max=np.inf,
+        mesh_weight=0.0,
     )
     loose = dataclasses.replace(rejoins, rejoin=False)
     qpos = {

@@ -71,13 +71,22 @@ class IKParams:
     # figures as 0.15 for less than half the IK time
     collision_detect: float = 0.06
     # Interaction mesh (mink only, ik/mink_mesh.py): cost per m of each mapped point's Laplacian
-    # coordinate (its offset from its neighbours) against the uniformly scaled human's; 0: off.
+    # coordinate (its offset from its neighbours) against the uniformly scaled human's, where the
+    # body is low (on the ground; `mesh_weight_upright` below); 0: no mesh at all.
     # The bodies' position costs are 2-20 per m. On the first 60 s of the shared walk4 / ground1,
     # keypoint error mm (joint jerk), quadratic mesh (mesh_huber 0): 0: 62.2 / 57.3 (203 / 164);
     # 40: 58.9 / 49.2 (229 / 152); 50: 59.0 / 48.4 (236 / 156); 60: 59.3 / 47.8 (250 / 159);
     # 60 with mesh_huber 0.08: 59.0 / 47.9 (242 / 162); and the hands' points moved to the forearm
     # (ik/mink_mesh.py, still joints): 55.4 / 46.8 (261 / 167)
     mesh_weight: float = 60.0
+    # the same where the body is upright (mapping/targets.py, `low`: 0 upright, 1 on the ground;
+    # mesh_weight between). Standing, the mesh draws a swinging hand towards the thigh as the
+    # human's is, and the collision bounds then open the gap by turning the hand: the shared
+    # walk4's first 40 s, left hand over 20 deg off its orientation target in 14% of frames at 60,
+    # 3% at 30, 0.6% at 20 (keypoint error 56.2 / 56.0 / 56.3 mm); on the ground the relations
+    # between hands, knees and feet are what the mesh is for (ground1's first 60 s: 46.8 mm at
+    # 60, 49.2 at 30, 50.8 at 20)
+    mesh_weight_upright: float = 20.0
     # m, the reach of a point's neighbourhood (its Gaussian kernel): 0.25-0.4 trade the walk
     # (58.8-60.2 mm at 60) against the ground routine (48.4-46.1)
     mesh_sigma: float = 0.3

@@ -179,8 +179,11 @@ class MinkIK:
         self.bodies.set_targets(targets.pos[t], targets.quat[t])
         self.bodies.set_costs(targets.position_weight[t], targets.orientation_weight[t])
         if self.mesh is not None:
-            # the bodies with a position target (not the torso, whose origin is not the chest)
-            weight = self.params.mesh_weight * (targets.position_weight[t] > 0.0)
+            # the bodies with a position target (not the torso, whose origin is not the chest), at
+            # mesh_weight_upright upright to mesh_weight low (IKParams)
+            p, low = self.params, targets.low[t] if targets.low is not None else 1.0
+            w = p.mesh_weight_upright + (p.mesh_weight - p.mesh_weight_upright) * low
+            weight = w * (targets.position_weight[t] > 0.0)
             self.mesh.set_target(targets.mesh_points[t], weight)
 
     def _iterate(self, dt: float, iters: int, tol: float, limits) -> int:

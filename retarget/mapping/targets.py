@@ -61,7 +61,8 @@ class IKTargets:
     source_keypoints (T, S, 3) m: the scaled human skeleton drawn by renders, named by
     source_keypoint_names (the bodies' keypoints, then the toes);
     mesh_points (T, K, 3) m: the points the interaction mesh compares the robot's with
-    (`_mesh_points`, ik/mink_mesh.py): the human scaled by one factor, not per chain.
+    (`_mesh_points`, ik/mink_mesh.py): the human scaled by one factor, not per chain;
+    low (T,): how low the body is, 0 upright to 1 on the ground (`_low_fraction`).
     """
 
     bodies: tuple[str, ...]
@@ -80,6 +81,7 @@ class IKTargets:
     source_keypoints: np.ndarray | None = None
     source_keypoint_names: tuple[str, ...] = ()
     mesh_points: np.ndarray | None = None
+    low: np.ndarray | None = None
 
     def ground_height(self, foot: str) -> np.ndarray:
         """(T,) m height of the surface under `foot` (0: the floor)."""
@@ -90,19 +92,22 @@ class IKTargets:
         return int(self.pos.shape[0])
 
 
-def _orientation_weights(
-    bmap: BodyMap, robot: RobotGeometry, root: np.ndarray, params: LowTrunkParams
-) -> np.ndarray:
-    """(T, K) orientation weights: the body map's, the trunk's times `params.gain` where the
-    scaled root track root (T, 3) m (the floor at z = 0) is low (`LowTrunkParams`)."""
-    base = np.array([b.orientation_weight for b in bmap.bodies])
+def _low_fraction(robot: RobotGeometry, root: np.ndarray, params: LowTrunkParams) -> np.ndarray:
+    """(T,) in [0, 1]: how low the scaled root track root (T, 3) m is (the floor at z = 0), 0
+    upright, 1 below `params.height` - `params.fade` of the standing hip height."""
     sole = robot.soles["left"]
     standing = (
         robot.point("left_hip_roll_link+right_hip_roll_link")[2]
         - robot.point(sole.body)[2]
         + sole.height
     )
-    low = np.clip((params.height * standing - root[:, 2]) / (params.fade * standing) + 1.0, 0, 1)
+    return np.clip((params.height * standing - root[:, 2]) / (params.fade * standing) + 1.0, 0, 1)
+
+
+def _orientation_weights(bmap: BodyMap, low: np.ndarray, params: LowTrunkParams) -> np.ndarray:
+    """(T, K) orientation weights: the body map's, the trunk's times `params.gain` where the body
+    is low (`low` (T,), `_low_fraction`)."""
+    base = np.array([b.orientation_weight for b in bmap.bodies])
     trunk = np.array([b.robot in params.bodies for b in bmap.bodies])
     return base * (1.0 + (params.gain - 1.0) * low[:, None] * trunk)
 
@@ -244,14 +249,14 @@ def build_targets(
     support.near &= human_clear(
         support.boxes, source_keypoints, support.margin, support_params.human_inside
     )
+    low = _low_fraction(robot, scaled[:, human.index(bmap.root)], low_trunk)
     return IKTargets(
         bodies=tuple(b.robot for b in bmap.bodies),
         pos=pos,
         quat=quat,
         position_weight=weights,
-        orientation_weight=_orientation_weights(
-            bmap, robot, scaled[:, human.index(bmap.root)], low_trunk
-        ),
+        orientation_weight=_orientation_weights(bmap, low, low_trunk),
+        low=low,
         keypoints=keypoints,
         local_points=local,
         contact=contact,

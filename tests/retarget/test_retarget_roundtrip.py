@@ -221,15 +221,15 @@ def test_roundtrip_with_the_interaction_mesh(roundtrip):
     origin, which the wrist pitch moves: its "forearm" (elbow to hand) bends with the wrist,
     unlike a human's, and the mesh's forearm point (ik/mink_mesh.py: at the wrist roll, and at
     the same fraction of the elbow -> hand segment in the source) is off where the wrists bend.
-    Reached: joints mean 0.016 rad, the arms' outside the wrists within 0.09 rad, wrists within
-    0.27 rad; root within 4 mm; keypoints 3.3 mm mean."""
+    Reached: joints mean 0.012 rad, within 0.11 rad outside the wrists (a shoulder pitch), the
+    wrists within 0.07; root within 4 mm; keypoints 3.2 mm mean."""
     qpos, human, _, _ = roundtrip
     retargeter = Retargeter()
     traj, _ = retargeter.retarget(human)
     err = np.abs(traj.joint_pos - qpos[:, retargeter.robot.joint_qpos])  # (T, J) rad
     wrist = np.array(["wrist" in n for n in retargeter.robot.cfg.joint_names])
-    assert err.mean() < 0.02
-    assert err[:, ~wrist].max() < 0.1 and err[:, wrist].max() < 0.35
+    assert err.mean() < 0.015
+    assert err[:, ~wrist].max() < 0.15 and err[:, wrist].max() < 0.1
     assert np.abs(traj.root_pos - qpos[:, :3]).max() < 0.01
     assert traj.quality["target_err_mean_mm"] < 10.0
 

@@ -19,15 +19,13 @@ from tests.fixtures.amass_overhead import make_amass_arm_raises, make_amass_jump
 from tests.fixtures.amass_synthetic import write_smplh_npz
 
 CLIPS = {
-    # clip: (poses, mean jerk bound rad/s^3; the jacks' own arm motion is about 1,500). The
-    # interaction mesh (ik/mink_mesh.py) holds a sideways-raised arm in the human's plane until
-    # the shoulder roll's range forces the crossing, which then comes later and faster: mean jerk
-    # without / with it 1,640 / 1,870 (jacks), 1,790 / 2,870 (palms back), 115 / 320 (raises),
-    # for keypoint errors 41 / 30, 53 / 43, 46 / 35 mm
-    "jumping_jacks": (lambda: make_amass_jumping_jacks(3.0), 2_200.0),
+    # clip: (poses, mean jerk bound rad/s^3; the jacks' own arm motion is about 1,500). With the
+    # interaction mesh (ik/mink_mesh.py, upright weight) 1,700 / 2,130 / 187 against 1,640 /
+    # 1,790 / 115 without, for keypoint errors 31 / 47 / 37 against 41 / 53 / 46 mm
+    "jumping_jacks": (lambda: make_amass_jumping_jacks(3.0), 2_000.0),
     # upper arms turning inwards on the way up: the path into the shoulder pitch's second branch
-    "jumping_jacks_palms_back": (lambda: make_amass_jumping_jacks(3.0, twist=-1.5), 3_200.0),
-    "arm_raises": (lambda: make_amass_arm_raises(6.0), 350.0),
+    "jumping_jacks_palms_back": (lambda: make_amass_jumping_jacks(3.0, twist=-1.5), 2_500.0),
+    "arm_raises": (lambda: make_amass_arm_raises(6.0), 200.0),
 }
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from stubborn.motionlib.robot import robot_geometry
 from stubborn.retarget.mapping import LowTrunkParams, load_body_map
-from stubborn.retarget.mapping.targets import _orientation_weights
+from stubborn.retarget.mapping.targets import _low_fraction, _orientation_weights
 
 
 def test_trunk_orientation_weighs_more_where_the_body_is_low():
@@ -28,11 +28,13 @@ def test_trunk_orientation_weighs_more_where_the_body_is_low():
     heights = np.concatenate([heights, [params.height, 0.3]]) * standing
     root = np.zeros((len(heights), 3))
     root[:, 2] = heights
-    w = _orientation_weights(bmap, robot, root, params)
+    low = _low_fraction(robot, root, params)
+    np.testing.assert_allclose(low, [0.0, 0.0, 0.5, 1.0, 1.0])
+    w = _orientation_weights(bmap, low, params)
     np.testing.assert_allclose(w[:, ~trunk], np.tile(base[~trunk], (len(root), 1)))
     np.testing.assert_allclose(w[:2, trunk], np.tile(base[trunk], (2, 1)))  # standing
     np.testing.assert_allclose(w[2, trunk], 2.0 * base[trunk])  # half faded in
     np.testing.assert_allclose(w[3:, trunk], np.tile(3.0 * base[trunk], (2, 1)))  # low
-    assert _orientation_weights(bmap, robot, root, LowTrunkParams(gain=1.0)) == pytest.approx(
+    assert _orientation_weights(bmap, low, LowTrunkParams(gain=1.0)) == pytest.approx(
         np.tile(base, (len(root), 1))
     )

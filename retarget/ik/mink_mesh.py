@@ -77,8 +77,14 @@ class InteractionMeshTask(mink.Task):
         self.local = np.zeros((N, 3))  # m, the points in their bodies' frames
         self.human = np.zeros((N, 3))  # m, the human's points
         self.laplacian = np.zeros((N, N))  # L = I - W, rows of inactive points zero
-        self._jac = np.zeros((N, 3, model.nv))
-        self._point = np.empty(3)
+        self._eye = np.eye(N)
+        self._off_diagonal = 1.0 - self._eye
+        # (nbody, nv) 1 on the dofs between the root and each body, for the points' Jacobians
+        self._chain = np.zeros((model.nbody, model.nv))
+        for b in range(1, model.nbody):
+            self._chain[b] = self._chain[model.body_parentid[b]]
+            self._chain[b, model.dof_bodyid == b] = 1.0
+        self._root = int(model.body_rootid[self.body_ids[0]])
         self._zero_pose = mujoco.MjData(model)  # the robot's zero pose, for the fractions
         mujoco.mj_kinematics(model, self._zero_pose)
         self._matched = self.body_ids.copy()  # the bodies the points were given on
@@ -110,13 +116,14 @@ class InteractionMeshTask(mink.Task):
         for i, (_, _, a) in self._pivots.items():
             self.human[i] = human[a] + self.fraction[i] * (human[i] - human[a])
         human = self.human
-        active = weight > 0.0
-        d2 = np.sum((human[:, None] - human[None]) ** 2, axis=-1)
-        k = np.exp(-d2 / (2.0 * self.sigma**2)) * (active[:, None] & active[None])
-        np.fill_diagonal(k, 0.0)
+        active = (weight > 0.0).astype(float)
+        diff = human[:, None] - human[None]  # (N, N, 3) m
+        k = np.exp(np.einsum("ijk,ijk->ij", diff, diff) * (-0.5 / self.sigma**2))
+        k *= active[:, None] * active[None] * self._off_diagonal
         total = k.sum(axis=1, keepdims=True)
-        w = np.divide(k, total, out=np.zeros_like(k), where=total > 0.0)
-        self.laplacian[:] = (np.eye(len(weight)) - w) * active[:, None]
+        k /= np.where(total > 0.0, total, 1.0)  # W: rows of points without neighbours zero
+        np.subtract(self._eye, k, out=self.laplacian)
+        self.laplacian *= active[:, None]
         self.cost[:] = np.repeat(weight, 3)
 
     def compute_qp_residual(self, configuration: mink.Configuration):
@@ -141,12 +148,19 @@ class InteractionMeshTask(mink.Task):
         return (self.laplacian @ residual).reshape(-1)
 
     def compute_jacobian(self, configuration: mink.Configuration) -> np.ndarray:
-        model, data = configuration.model, configuration.data
-        points = self._robot_points(data)
-        for i, b in enumerate(self.body_ids):
-            self._point[:] = points[i]
-            mujoco.mj_jac(model, data, self._jac[i], None, self._point, b)
-        return np.einsum("nm,mjv->njv", self.laplacian, self._jac).reshape(self.k, -1)
+        # All points at once from the dofs' motion axes (MuJoCo's cdof, [angular, linear] at the
+        # tree's centre of mass c, current after mink's update): a dof moves point p at
+        # v + w x (p - c) if it lies between the root and p's body. What mj_jac gives point by
+        # point, without a Python loop over the points.
+        data = configuration.data
+        r = self._robot_points(data) - data.subtree_com[self._root]  # (N, 3) m
+        w, v = data.cdof[:, :3].T, data.cdof[:, 3:].T  # (3, nv) each
+        jac = np.empty((len(r), 3, w.shape[1]))  # (N, 3, nv): v + w x r, row by row
+        jac[:, 0] = v[0] + w[1] * r[:, 2, None] - w[2] * r[:, 1, None]
+        jac[:, 1] = v[1] + w[2] * r[:, 0, None] - w[0] * r[:, 2, None]
+        jac[:, 2] = v[2] + w[0] * r[:, 1, None] - w[1] * r[:, 0, None]
+        jac *= self._chain[self.body_ids][:, None, :]
+        return (self.laplacian @ jac.reshape(len(r), -1)).reshape(self.k, -1)
 
 
 def _pivots(model: mujoco.MjModel, body_ids: np.ndarray, still: set[int]) -> dict:

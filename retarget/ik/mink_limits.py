@@ -33,6 +33,15 @@ import numpy as np
 from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
 
 
+def dof_chains(model: mujoco.MjModel) -> np.ndarray:
+    """(nbody, nv) 1 on the dofs between the root and each body (parents precede children)."""
+    chain = np.zeros((model.nbody, model.nv))
+    for b in range(1, model.nbody):
+        chain[b] = chain[model.body_parentid[b]]
+        chain[b, model.dof_bodyid == b] = 1.0
+    return chain
+
+
 class ContactGapLimit(mink.Limit):
     """mink's `CollisionAvoidanceLimit` bound on the contacts of one `mj_collision` call.
 
@@ -82,11 +91,7 @@ class ContactGapLimit(mink.Limit):
         model.body_margin[:] = 0.0
         np.maximum.at(model.body_margin, model.geom_bodyid, model.geom_margin)
         model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
-        # (nbody, nv) 1 on the dofs between the root and each body (parents precede children)
-        self.chain = np.zeros((model.nbody, model.nv))
-        for b in range(1, model.nbody):
-            self.chain[b] = self.chain[model.body_parentid[b]]
-            self.chain[b, model.dof_bodyid == b] = 1.0
+        self.chain = dof_chains(model)
 
     def distance_rows(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """After `mj_collision` (and `mj_comPos`): the contacts' distances (K,) m, their body

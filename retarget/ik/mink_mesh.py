@@ -49,6 +49,8 @@ import mink
 import mujoco
 import numpy as np
 
+from .mink_limits import dof_chains
+
 
 class InteractionMeshTask(mink.Task):
     """Laplacian-coordinate cost over the points of N bodies (module docstring)."""
@@ -79,11 +81,6 @@ class InteractionMeshTask(mink.Task):
         self.laplacian = np.zeros((N, N))  # L = I - W, rows of inactive points zero
         self._eye = np.eye(N)
         self._off_diagonal = 1.0 - self._eye
-        # (nbody, nv) 1 on the dofs between the root and each body, for the points' Jacobians
-        self._chain = np.zeros((model.nbody, model.nv))
-        for b in range(1, model.nbody):
-            self._chain[b] = self._chain[model.body_parentid[b]]
-            self._chain[b, model.dof_bodyid == b] = 1.0
         self._root = int(model.body_rootid[self.body_ids[0]])
         self._zero_pose = mujoco.MjData(model)  # the robot's zero pose, for the fractions
         mujoco.mj_kinematics(model, self._zero_pose)
@@ -92,6 +89,7 @@ class InteractionMeshTask(mink.Task):
         for i, (body, anchor, _) in self._pivots.items():
             self.body_ids[i] = body
             self.local[i] = anchor
+        self._chain_points = dof_chains(model)[self.body_ids][:, None, :]  # (N, 1, nv)
 
     def set_points(self, local: np.ndarray) -> None:
         """local (N, 3) m: the matched point of each body, in its frame. A pivoted point stays
@@ -127,14 +125,17 @@ class InteractionMeshTask(mink.Task):
         self.cost[:] = np.repeat(weight, 3)
 
     def compute_qp_residual(self, configuration: mink.Configuration):
-        error = self.compute_error(configuration)
+        # the error and the Jacobian from one evaluation of the points, with Huber's reweighting
+        data = configuration.data
+        points = self._robot_points(data)
+        error = (self.laplacian @ (points - self.human)).reshape(-1)
         cost = self.cost
         if self.huber > 0.0:  # each point's rows reweighted at this linearisation
             norm = np.linalg.norm(error.reshape(-1, 3), axis=1)  # (N,) m
             factor = np.sqrt(np.minimum(1.0, self.huber / np.maximum(norm, 1e-12)))
             self.cost = cost * np.repeat(factor, 3)
         try:
-            return self._weighted_residual(error, self.compute_jacobian(configuration))
+            return self._weighted_residual(error, self._jacobian(data, points))
         finally:
             self.cost = cost
 
@@ -148,18 +149,21 @@ class InteractionMeshTask(mink.Task):
         return (self.laplacian @ residual).reshape(-1)
 
     def compute_jacobian(self, configuration: mink.Configuration) -> np.ndarray:
-        # All points at once from the dofs' motion axes (MuJoCo's cdof, [angular, linear] at the
-        # tree's centre of mass c, current after mink's update): a dof moves point p at
-        # v + w x (p - c) if it lies between the root and p's body. What mj_jac gives point by
-        # point, without a Python loop over the points.
         data = configuration.data
-        r = self._robot_points(data) - data.subtree_com[self._root]  # (N, 3) m
+        return self._jacobian(data, self._robot_points(data))
+
+    def _jacobian(self, data: mujoco.MjData, points: np.ndarray) -> np.ndarray:
+        """(3N, nv) of the error, at the robot's points (N, 3) m. All points at once from the
+        dofs' motion axes (MuJoCo's cdof, [angular, linear] at the tree's centre of mass c,
+        current after mink's update): a dof moves point p at v + w x (p - c) if it lies between
+        the root and p's body; what mj_jac gives point by point, without a loop over them."""
+        r = points - data.subtree_com[self._root]  # (N, 3) m
         w, v = data.cdof[:, :3].T, data.cdof[:, 3:].T  # (3, nv) each
         jac = np.empty((len(r), 3, w.shape[1]))  # (N, 3, nv): v + w x r, row by row
         jac[:, 0] = v[0] + w[1] * r[:, 2, None] - w[2] * r[:, 1, None]
         jac[:, 1] = v[1] + w[2] * r[:, 0, None] - w[0] * r[:, 2, None]
         jac[:, 2] = v[2] + w[0] * r[:, 1, None] - w[1] * r[:, 0, None]
-        jac *= self._chain[self.body_ids][:, None, :]
+        jac *= self._chain_points
         return (self.laplacian @ jac.reshape(len(r), -1)).reshape(self.k, -1)
 
 

@@ -22,6 +22,7 @@ The clips are LAFAN1 (CC BY-NC-ND 4.0): nothing this script writes may be commit
 
 Usage: python benchmarks/train_real.py [--lafan ../shared/lafan1] [--out runs/train_real]
        [--minutes 90] [--num-envs 256] [--ablation-minutes 0] [--skip-build] [--skip-train]
+       [--probe-interval 50] [--main-probe-interval 250]
        [--speeds 1 2 3.5 5] [--trials 16] [--fallen 12] [--set section.field=value ...]
 """
 
@@ -203,7 +204,12 @@ def main() -> None:
     ap.add_argument("--num-envs", type=int, default=256)
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--ablation-minutes", type=float, default=0.0)
-    ap.add_argument("--probe-interval", type=int, default=50, help="recovery probe, iterations")
+    ap.add_argument(
+        "--probe-interval", type=int, default=50, help="recovery probe, iterations (ablation)"
+    )
+    ap.add_argument(
+        "--main-probe-interval", type=int, default=250, help="recovery probe, iterations (main run)"
+    )
     ap.add_argument("--speeds", type=float, nargs="+", default=[1.0, 2.0, 3.5, 5.0])
     ap.add_argument("--trials", type=int, default=16, help="pushes per segment and speed")
     ap.add_argument("--fallen", type=int, default=12, help="fallen starts per segment")
@@ -218,13 +224,14 @@ def main() -> None:
         build_library(args.lafan.resolve(), lib, log)
     sets = [x for o in args.overrides for x in ("--set", o)]
     probe = ["--set", f"recovery_probe.interval={args.probe_interval}"]
+    main_probe = ["--set", f"recovery_probe.interval={args.main_probe_interval}"]
     main_run = out / "run"
     t0 = time.time()
     if not args.skip_train:
         run(
             [stubborn(), "train", "--motions", str(lib), "--preset", args.preset]
             + ["--num-envs", str(args.num_envs), "--max-minutes", f"{args.minutes:g}"]
-            + ["--run-dir", str(main_run), *probe, *sets],
+            + ["--run-dir", str(main_run), *main_probe, *sets],
             log,
         )
     minutes = (time.time() - t0) / 60

@@ -17,6 +17,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 
+import torch
 import yaml
 
 from ..env.config import ACTION_OFFSETS, EnvCfg
@@ -157,6 +158,12 @@ class TrainCfg:
             raise ValueError("env.termination.p_term must lie in [0, 1]")
 
 
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 matrices in hardware (AMX-BF16 or AVX512-BF16)."""
+    caps = torch.cpu.get_capabilities()
+    return bool(caps.get("amx_bf16") or caps.get("avx512_bf16"))
+
+
 # Named starting points for `stubborn train --preset NAME`: overrides of the paper's defaults, each
 # with why. Command-line options and --set apply on top.
 PRESETS: dict[str, dict[str, object]] = {
@@ -176,15 +183,22 @@ PRESETS: dict[str, dict[str, object]] = {
         # here on the benchmarks/train_real.py segments).
         "policy.init_std": 0.4,
         # Hard termination first, then PT (the paper uses PT from the start): an untrained policy
-        # falls at once, and with PT ~60% of a CPU run's samples are then spent lying down.
-        "env.termination.hard_warmup_iterations": 600,
-        # One torch thread: the physics threads run in between, and on a busy 2-core machine two
-        # torch threads in the PPO update oversubscribe the cores (measured here with other jobs running: 18.4 s
-        # per update with two threads, 2.7 s with one).
-        "runner.torch_threads": 1,
-        # rsl-rl's bfloat16 autocast in the update: this machine's AMX halves the update's time
-        # (3.6-4.2 s -> 1.7-2.1 s per iteration at 256 envs, measured back to back).
-        "algorithm.use_mixed_precision": True,
+        # falls at once, and with PT ~60% of a CPU run's samples are then spent lying down. 2,500
+        # iterations is about a 90-minute CPU run: on benchmarks/train_real.py's real segments, PT
+        # after 250 hard iterations left the policy lying down for the rest of a 60-minute run
+        # (e_kp 0.13 -> 0.36 m), so on a CPU budget the whole run tracks first; PT then starts on
+        # a run continued from it (the README's ablation).
+        "env.termination.hard_warmup_iterations": 2500,
+        # rsl-rl's bfloat16 autocast in the update only where the CPU multiplies bfloat16 in
+        # hardware (AMX or AVX512-BF16): there it halves the update (3.6-4.2 -> 1.7-2.1 s per
+        # iteration at 256 envs); on an AVX2-only CPU (an AMD EPYC here) the emulated products
+        # make the update 13x slower (1.8 -> 24.4 s). Resolved when the preset is applied and
+        # recorded as true/false in the run's config.yaml.
+        "algorithm.use_mixed_precision": cpu_has_fast_bf16,
+        # runner.torch_threads is not set: the update runs on torch's default threads (one per
+        # core). On an idle 2-core machine two threads take 0.98 s per update at 256 envs, one
+        # 1.81 s; where other jobs share the cores two threads can collapse (18.4 s vs 2.7 s
+        # measured once): then --set runner.torch_threads=1.
     },
 }
 
@@ -194,6 +208,7 @@ def apply_preset(cfg: TrainCfg, name: str) -> TrainCfg:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
     values = {"preset": name, **PRESETS[name]}
+    values = {k: v() if callable(v) else v for k, v in values.items()}
     return apply_overrides(cfg, [f"{k}={override_value(v)}" for k, v in values.items()])
 
 

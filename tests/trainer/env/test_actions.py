@@ -8,6 +8,7 @@ import torch
 
 from stubborn.trainer.config import PRESETS, TrainCfg, apply_preset
 from stubborn.trainer.env import TrackingEnv
+from stubborn.trainer.rl.config import dump_yaml
 from tests.fixtures.libraries import write_library
 
 
@@ -58,3 +59,13 @@ def test_presets_apply_their_overrides_and_are_recorded():
     bad.env.action_offset = "zero"
     with pytest.raises(ValueError, match="env.action_offset must be one of default, reference"):
         bad.validate()
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_the_cpu_preset_uses_bfloat16_only_where_the_cpu_has_it(monkeypatch, bf16):
+    # the hardware is read when the preset is applied; the run records the resolved true/false
+    caps = {"avx2": True, "amx_bf16": bf16, "avx512_bf16": False}
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: caps)
+    cfg = apply_preset(TrainCfg(), "cpu")
+    assert cfg.algorithm.use_mixed_precision is bf16
+    assert f"use_mixed_precision: {str(bf16).lower()}" in dump_yaml(cfg)

@@ -111,6 +111,11 @@ class EnvCfg:
     (RobotDancing, cited by the paper; the ``cpu`` preset): a zero action then already plays the
     motion back through the PD loop, so a policy starts near the reference instead of near a
     standing pose. Exported policies record it (metadata ``action_offset``)."""
+    reference_contact_height: float = 0.05
+    """m: a body's floor contact is not an undesired contact (reward table) on frames where the
+    reference's own lowest point of that body is within this of the floor (kneeling, crawling,
+    lying: the motion's contacts). A gap the paper leaves (which bodies are undesired), filled
+    in :mod:`.ground_contact`; 0 penalises every contact but the feet's, on every frame."""
     max_qvel: float = 1000.0
     """|qvel| (rad/s or m/s) above which an env's physics counts as exploded and is reset."""
     termination: TerminationCfg = field(default_factory=TerminationCfg)

@@ -47,8 +47,10 @@ from ...motionlib.library import MotionLibrary
 from ...motionlib.robot import RobotConfig, load_robot_config
 from ...motionlib.trajectory import FRAME_FIELDS
 from ..physics import PhysicsBackend, make_backend
+from ..physics.model import build_training_spec
 from . import randomization as rnd
 from .config import EnvCfg
+from .ground_contact import reference_on_ground
 from .observations import (
     Dims,
     ObsInputs,
@@ -158,6 +160,10 @@ class TrackingEnv(VecEnv):
             if b not in robot.allowed_contacts
         ]
         self.undesired_contacts = torch.tensor(undesired, device=self.device)
+        # (F, C_u) bool: frames where the reference rests that body on the floor itself
+        self.reference_contacts = self._reference_contacts(
+            [self.backend.contact_body_names[i] for i in undesired]
+        )
         dims = Dims(J, len(self.body_names), len(self.backend.contact_body_names))
         self.obs_terms = observation_terms(cfg.observations, dims)
         self.obs_layout = obs_layout(cfg.observations, dims)
@@ -223,12 +229,25 @@ class TrackingEnv(VecEnv):
             v[:, 6:],
         )
 
+    def _reference_contacts(self, bodies: list[str]) -> torch.Tensor:
+        """(F, C_u) bool on the device, :func:`~.ground_contact.reference_on_ground` of every
+        library frame for the undesired-contact bodies."""
+        ref = self._reference(torch.arange(self.num_frames, device=self.device))
+        qpos = torch.cat([ref.root_pos, ref.root_quat, ref.tracking.joint_pos], dim=1)
+        model = build_training_spec(self.robot).compile()
+        on = reference_on_ground(
+            model, qpos.double().cpu().numpy(), bodies, self.cfg.reference_contact_height
+        )
+        return torch.as_tensor(on, device=self.device)
+
     def evaluate(self) -> tuple[TrackingState, Reference, dict[str, torch.Tensor], TerminationOut]:
         """Robot state, reference, weighted reward terms and PT outcome at the current state/frames."""
         robot = self.robot_tracking_state()
         ref = self.reference(self.frame)
         q = self.backend.qpos
         contacts = self.backend.contact_forces.index_select(1, self.undesired_contacts)
+        # a body the reference itself puts on the floor may touch it (ground_contact.py)
+        contacts = contacts * ~self.reference_contacts[self.frame].unsqueeze(-1)
         # paper Table: reward terms.
         rewards = compute_rewards(
             self.cfg.rewards,

@@ -12,7 +12,8 @@ the reference keeps that body above the floor: its lowest collision point more t
 
 The lowest points come from the training model's own collision primitives (spheres, capsules,
 cylinders, boxes) posed by forward kinematics of the reference's root and joints, once per
-library frame when the env is built.
+library frame when the env is built. Only the floor counts: a hand the reference rests on a
+support box (a vault) is still an undesired contact there.
 """
 
 from __future__ import annotations

@@ -11,12 +11,15 @@ a wall-clock budget (``stubborn train --preset cpu``), then evaluates it the way
 - fallen starts: the robot dropped lying on its back, front or side; got up when the error falls
   below 0.25 m within 10 s.
 
-Rates come with Wilson 95% intervals. ``--ablation-minutes M`` also trains, from the main run's last
-checkpoint, the same number of further iterations with PT and with hard termination (the paper's
-w/o-PT ablation), and scores both on the same pushes and fallen starts with the recovery probe's
-curve over those iterations. Everything is driven through the ``stubborn`` command line, as a user
-would run it; outputs go to ``--out`` (default ``runs/train_real``): the library, the runs, the eval
-JSON files, ``table.md`` and ``curves.png``.
+With residual actions (the ``cpu`` preset) the same nominal playback is also scored for the
+reference played back through the PD loop alone (the checkpoint with its actor's last layer
+zeroed): what the policy adds. Rates come with Wilson 95% intervals. ``--ablation-minutes M``
+also trains, from the main run's last checkpoint, the same number of further iterations with PT
+and with hard termination (the paper's w/o-PT ablation), and scores both on the same pushes and
+fallen starts with the recovery probe's curve over those iterations. Everything is driven
+through the ``stubborn`` command line, as a user would run it; outputs go to ``--out`` (default
+``runs/train_real``): the library, the runs, the eval JSON files, ``table.md`` and
+``curves.png``.
 
 The clips are LAFAN1 (CC BY-NC-ND 4.0): nothing this script writes may be committed.
 
@@ -147,6 +150,25 @@ def evaluate(ckpt: Path, lib: Path, out: Path, args, log: Path) -> dict:
     return report
 
 
+def playback_checkpoint(ckpt: Path, out: Path) -> Path | None:
+    """A copy of ``ckpt`` whose actor outputs zero (its last layer zeroed): with residual actions
+    that is the reference played back through the PD loop, the baseline the policy has to beat.
+    None when the policy's actions are not residuals (a zero action is then the default pose)."""
+    import torch
+
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    if state["config"]["env"]["action_offset"] != "reference":
+        return None
+    actor = state["actor_state_dict"]
+    last = max(
+        int(k.split(".")[1]) for k in actor if k.startswith("mlp.") and k.endswith(".weight")
+    )
+    for key in (f"mlp.{last}.weight", f"mlp.{last}.bias"):
+        actor[key] = torch.zeros_like(actor[key])
+    torch.save(state, out)
+    return out
+
+
 def clip_label(name: str) -> str:
     for label, stem, start, end in SEGMENTS:
         if name == f"{stem}_{start:g}-{end:g}s":
@@ -175,6 +197,17 @@ def table(name: str, report: dict, meta: str) -> str:
     got_up = report["fallen"]["got_up"]
     lines += ["", f"fallen starts got up (error < 0.25 m within 10 s): {rate(got_up)}", ""]
     return "\n".join(lines)
+
+
+def playback_table(nominal: dict) -> str:
+    lines = ["### baseline: the reference played back (zero residual, the same PD loop)", ""]
+    lines += ["| segment | MPBPE mm | MPJPE mrad | success |", "|---|---|---|---|"]
+    for c in nominal["clips"]:
+        lines.append(
+            f"| {clip_label(c['clip'])} | {c['mpbpe_mm']:.1f} | {c['mpjpe_mrad']:.1f} "
+            f"| {'yes' if c['success'] else 'no'} |"
+        )
+    return "\n".join(lines + [""])
 
 
 def plot(runs: dict[str, Path], png: Path) -> None:
@@ -247,6 +280,20 @@ def main() -> None:
             "one policy, all segments", evaluate(ckpt, lib, out / "eval_main.json", args, log), meta
         )
     ]
+    zero = playback_checkpoint(ckpt, out / "playback.pt")
+    if zero is not None:
+        base = [
+            stubborn(),
+            "eval",
+            str(zero),
+            "--motions",
+            str(lib),
+            "--num-envs",
+            str(args.num_envs),
+        ]
+        nominal = json.loads(run([*base, "--json"], log))
+        (out / "eval_playback.json").write_text(json.dumps(nominal, indent=1))
+        doc.append(playback_table(nominal))
     runs = {"main": main_run}
     if args.ablation_minutes > 0:
         # Equal iterations for both arms: the PT arm runs for the time budget, the hard arm for as

@@ -22,34 +22,39 @@ import mujoco
 import numpy as np
 
 
-def geom_lowest_z(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) -> np.ndarray:
-    """(G,) m: lowest world z of each geom ``geoms`` (G,) at ``data``'s pose (after kinematics).
+def geom_lowest_z(model: mujoco.MjModel, geoms: np.ndarray, z: np.ndarray, rz: np.ndarray):
+    """(..., G) m: lowest world z of each geom ``geoms`` (G,) from its centre height z (..., G)
+    and the world z row of its rotation rz (..., G, 3) (``geom_xpos[:, 2]``, ``geom_xmat[:, 6:9]``).
 
     Sphere: z - r; capsule: z - |R_zz| h - r; cylinder: z - |R_zz| h - r sqrt(1 - R_zz^2); box:
-    z - sum_i |R_zi| s_i (R the geom's world rotation, h its half length); any other type: z - its
+    z - sum_i |R_zi| s_i (h the half length, s the half sizes); any other type: z - its
     bounding-sphere radius (conservative: reads as lower than it is).
     """
-    z = data.geom_xpos[geoms, 2]
-    rz = data.geom_xmat[geoms].reshape(-1, 3, 3)[:, 2, :]  # (G, 3): the world z row
-    size = model.geom_size[geoms]
+    size = model.geom_size[geoms]  # (G, 3)
     kind = model.geom_type[geoms]
-    low = z - model.geom_rbound[geoms]
-    sphere = kind == mujoco.mjtGeom.mjGEOM_SPHERE
-    capsule = kind == mujoco.mjtGeom.mjGEOM_CAPSULE
-    cylinder = kind == mujoco.mjtGeom.mjGEOM_CYLINDER
-    box = kind == mujoco.mjtGeom.mjGEOM_BOX
-    axis = np.abs(rz[:, 2])
-    low[sphere] = z[sphere] - size[sphere, 0]
-    low[capsule] = z[capsule] - axis[capsule] * size[capsule, 1] - size[capsule, 0]
+    axis = np.abs(rz[..., 2])
     radial = np.sqrt(np.clip(1.0 - axis**2, 0.0, 1.0))
-    low[cylinder] = (
-        z[cylinder] - axis[cylinder] * size[cylinder, 1] - radial[cylinder] * size[cylinder, 0]
+    drop = np.select(
+        [
+            kind == mujoco.mjtGeom.mjGEOM_SPHERE,
+            kind == mujoco.mjtGeom.mjGEOM_CAPSULE,
+            kind == mujoco.mjtGeom.mjGEOM_CYLINDER,
+            kind == mujoco.mjtGeom.mjGEOM_BOX,
+        ],
+        [
+            np.broadcast_to(size[:, 0], axis.shape),
+            axis * size[:, 1] + size[:, 0],
+            axis * size[:, 1] + radial * size[:, 0],
+            (np.abs(rz) * size).sum(axis=-1),
+        ],
+        default=np.broadcast_to(model.geom_rbound[geoms], axis.shape),
     )
-    low[box] = z[box] - (np.abs(rz[box]) * size[box]).sum(axis=1)
-    return low
+    return z - drop
 
 
-def body_lowest_z(model: mujoco.MjModel, qpos: np.ndarray, bodies: list[str]) -> np.ndarray:
+def body_lowest_z(
+    model: mujoco.MjModel, qpos: np.ndarray, bodies: list[str], chunk: int = 65536
+) -> np.ndarray:
     """(F, C) m: lowest world z of each body's collision geoms at every pose qpos (F, nq)."""
     ids = [model.body(b).id for b in bodies]
     colliding = (model.geom_contype | model.geom_conaffinity) > 0
@@ -58,16 +63,21 @@ def body_lowest_z(model: mujoco.MjModel, qpos: np.ndarray, bodies: list[str]) ->
         missing = [b for b, g in zip(bodies, geoms) if len(g) == 0]
         raise ValueError(f"bodies without collision geometry: {', '.join(missing)}")
     flat = np.concatenate(geoms)
-    owner = np.repeat(np.arange(len(ids)), [len(g) for g in geoms])
+    starts = np.cumsum([0] + [len(g) for g in geoms[:-1]])
     data = mujoco.MjData(model)
     out = np.empty((len(qpos), len(ids)))
-    low = np.empty(len(ids))
-    for f, q in enumerate(qpos):
-        data.qpos[:] = q
-        mujoco.mj_kinematics(model, data)
-        low.fill(np.inf)
-        np.minimum.at(low, owner, geom_lowest_z(model, data, flat))
-        out[f] = low
+    for a in range(0, len(qpos), chunk):
+        poses = qpos[a : a + chunk]
+        z = np.empty((len(poses), len(flat)))
+        rz = np.empty((len(poses), len(flat), 3))
+        for f, q in enumerate(poses):  # kinematics only: a few microseconds per pose
+            data.qpos[:] = q
+            mujoco.mj_kinematics(model, data)
+            z[f] = data.geom_xpos[flat, 2]
+            rz[f] = data.geom_xmat[flat, 6:9]
+        out[a : a + len(poses)] = np.minimum.reduceat(
+            geom_lowest_z(model, flat, z, rz), starts, axis=1
+        )
     return out
 
 

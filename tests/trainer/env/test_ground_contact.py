@@ -53,7 +53,7 @@ def test_lowest_points_of_primitives_match_their_surfaces():
         data.qpos[:] = [*rng.normal(size=3), *(q / np.linalg.norm(q))]
         mujoco.mj_kinematics(model, data)
         geoms = np.arange(model.ngeom)
-        low = geom_lowest_z(model, data, geoms)
+        low = geom_lowest_z(model, geoms, data.geom_xpos[:, 2], data.geom_xmat[:, 6:9])
         expect = [_brute_force_lowest(model, data, g) for g in geoms]
         np.testing.assert_allclose(low, expect, atol=1e-6)
 

@@ -14,17 +14,18 @@ a wall-clock budget (``stubborn train --preset cpu``), then evaluates it the way
 With residual actions (the ``cpu`` preset) the same nominal playback is also scored for the
 reference played back through the PD loop alone (the checkpoint with its actor's last layer
 zeroed): what the policy adds. Rates come with Wilson 95% intervals. ``--ablation-minutes M``
-also trains, from the main run's last checkpoint, the same number of further iterations with PT
-and with hard termination (the paper's w/o-PT ablation), and scores both on the same pushes and
-fallen starts with the recovery probe's curve over those iterations. Everything is driven
-through the ``stubborn`` command line, as a user would run it; outputs go to ``--out`` (default
-``runs/train_real``): the library, the runs, the eval JSON files, ``table.md`` and
-``curves.png``.
+(or ``--ablation-iterations N``) also trains, from the main run's last checkpoint, the same
+number of further iterations with PT and with hard termination (the paper's w/o-PT ablation),
+and scores both on the same pushes and fallen starts with the recovery probe's curve over those
+iterations. Everything is driven through the ``stubborn`` command line, as a user would run it;
+outputs go to ``--out`` (default ``runs/train_real``): the library, the runs, the eval JSON
+files, ``table.md`` and ``curves.png``.
 
 The clips are LAFAN1 (CC BY-NC-ND 4.0): nothing this script writes may be committed.
 
 Usage: python benchmarks/train_real.py [--lafan ../shared/lafan1] [--out runs/train_real]
-       [--minutes 90] [--num-envs 256] [--ablation-minutes 0] [--skip-build] [--skip-train]
+       [--minutes 90] [--iterations 0] [--num-envs 256] [--ablation-minutes 0]
+       [--ablation-iterations 0] [--skip-build] [--skip-train]
        [--probe-interval 50] [--main-probe-interval 250]
        [--speeds 1 2 3.5 5] [--trials 16] [--fallen 12] [--set section.field=value ...]
 """
@@ -236,7 +237,16 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=90.0)
     ap.add_argument("--num-envs", type=int, default=256)
     ap.add_argument("--preset", default="cpu")
+    ap.add_argument(
+        "--iterations", type=int, default=0, help="main run: stop here too (0: minutes only)"
+    )
     ap.add_argument("--ablation-minutes", type=float, default=0.0)
+    ap.add_argument(
+        "--ablation-iterations",
+        type=int,
+        default=0,
+        help="iterations per ablation arm instead of --ablation-minutes (0: by minutes)",
+    )
     ap.add_argument(
         "--probe-interval", type=int, default=50, help="recovery probe, iterations (ablation)"
     )
@@ -264,6 +274,7 @@ def main() -> None:
         run(
             [stubborn(), "train", "--motions", str(lib), "--preset", args.preset]
             + ["--num-envs", str(args.num_envs), "--max-minutes", f"{args.minutes:g}"]
+            + (["--max-iterations", str(args.iterations)] if args.iterations > 0 else [])
             + ["--run-dir", str(main_run), *main_probe, *sets],
             log,
         )
@@ -295,9 +306,9 @@ def main() -> None:
         (out / "eval_playback.json").write_text(json.dumps(nominal, indent=1))
         doc.append(playback_table(nominal))
     runs = {"main": main_run}
-    if args.ablation_minutes > 0:
-        # Equal iterations for both arms: the PT arm runs for the time budget, the hard arm for as
-        # many iterations as the PT arm completed.
+    if args.ablation_minutes > 0 or args.ablation_iterations > 0:
+        # Equal iterations for both arms: the PT arm runs for the time budget (or the iterations),
+        # the hard arm for as many iterations as the PT arm completed.
         pt_run, hard_run = out / "ablation_pt", out / "ablation_hard"
         common = ["--num-envs", str(args.num_envs), *probe, *sets]
         run(
@@ -308,7 +319,12 @@ def main() -> None:
                 "--set",
                 "env.termination.probabilistic=true",
             ]
-            + ["--max-minutes", f"{args.ablation_minutes:g}", *common],
+            + (
+                ["--max-iterations", str(iters + args.ablation_iterations)]
+                if args.ablation_iterations > 0
+                else ["--max-minutes", f"{args.ablation_minutes:g}"]
+            )
+            + common,
             log,
         )
         pt_ckpt = latest_checkpoint(pt_run)

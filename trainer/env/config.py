@@ -116,6 +116,14 @@ class EnvCfg:
     reference's own lowest point of that body is within this of the floor (kneeling, crawling,
     lying: the motion's contacts). A gap the paper leaves (which bodies are undesired), filled
     in :mod:`.ground_contact`; 0 penalises every contact but the feet's, on every frame."""
+    perturbation_warmup_iterations: int = 0
+    """PPO iterations at the start of a run without pushes, reset noise and domain randomization
+    (each as configured after). Not in the paper, which perturbs from the start (0, the default).
+    On a CPU budget the nominal task is learned first: the reference played back with zero
+    residual survives 49 steps unperturbed and 40 perturbed, and 226 iterations on the
+    benchmarks/train_real.py segments reached keypoint error 0.098 m unperturbed vs 0.129 m
+    perturbed. Envs first reset during the warm-up keep the model's nominal parameters until
+    their first reset after it."""
     max_qvel: float = 1000.0
     """|qvel| (rad/s or m/s) above which an env's physics counts as exploded and is reset."""
     termination: TerminationCfg = field(default_factory=TerminationCfg)

@@ -36,6 +36,7 @@ Interface (rsl-rl ``VecEnv``; N = num_envs, J = 29 joints, D_a / D_c = actor / c
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import time
 
@@ -46,10 +47,10 @@ from tensordict import TensorDict
 from ...motionlib.library import MotionLibrary
 from ...motionlib.robot import RobotConfig, load_robot_config
 from ...motionlib.trajectory import FRAME_FIELDS
-from ..physics import PhysicsBackend, make_backend
+from ..physics import PhysicsBackend, PhysicsParams, make_backend
 from ..physics.model import build_training_spec
 from . import randomization as rnd
-from .config import EnvCfg
+from .config import EnvCfg, ResetCfg
 from .ground_contact import reference_on_ground
 from .observations import (
     Dims,
@@ -64,6 +65,9 @@ from .rewards import RewardInputs, TrackingState, compute_rewards
 from .sampling import AdaptiveSampler, EpisodeErrorTracker, keypoint_error, valid_starts
 from .termination import TerminationOut, probabilistic_termination
 from .terrain import ClipTerrain
+
+NO_RESET_NOISE = ResetCfg(**{f.name: 0.0 for f in dataclasses.fields(ResetCfg)})
+"""Episodes start exactly at the reference state (the perturbation warm-up)."""
 
 
 class TrackingEnv(VecEnv):
@@ -97,6 +101,9 @@ class TrackingEnv(VecEnv):
         self.max_episode_length = cfg.episode_length
         self.termination = cfg.termination
         """The termination rule applied; the runner switches it during a hard-termination warm-up."""
+        self.perturbed = True
+        """Whether pushes, reset noise and domain randomization apply (as configured); the runner
+        turns them off during ``cfg.perturbation_warmup_iterations``."""
         self.decimation = robot.decimation
         self.step_dt = robot.policy_dt
         self.gen = torch.Generator(device=self.device).manual_seed(seed)
@@ -311,7 +318,7 @@ class TrackingEnv(VecEnv):
 
         # e_kp of the state the step starts from: frames t0 .. t0 + T - 1 of paper Eq. (4).
         self.tracker.add(self.e_kp)
-        if self.cfg.push.enabled:
+        if self.cfg.push.enabled and self.perturbed:
             rnd.push(
                 self.cfg.push, self.backend, self.push_timer, self.step_dt, self.gen, self.device
             )
@@ -407,15 +414,20 @@ class TrackingEnv(VecEnv):
         gen, dev = self.gen, self.device
         self.push_timer[env_ids] = rnd.push_interval(self.cfg.push, E, self.step_dt, gen, dev)
 
-        qpos, qvel = rnd.reset_state(
-            self.cfg.reset, self.reference(t0), self.joint_limits, gen, dev
-        )
+        noise = self.cfg.reset if self.perturbed else NO_RESET_NOISE
+        qpos, qvel = rnd.reset_state(noise, self.reference(t0), self.joint_limits, gen, dev)
         self.backend.set_state(env_ids, qpos, qvel)
         dr = self.cfg.domain_rand
         if dr.enabled:
             J, L = self.num_actions, len(self.backend.link_names)
-            self.backend.set_params(env_ids, rnd.physics_params(dr, E, J, L, gen, dev))
-            self.delay[env_ids] = rnd.action_delay(dr, E, self.backend.sim_dt, gen, dev)
+            if self.perturbed:
+                params = rnd.physics_params(dr, E, J, L, gen, dev)
+                delay = rnd.action_delay(dr, E, self.backend.sim_dt, gen, dev)
+            else:  # the model's own values (its floor friction is MuJoCo's default, 1)
+                params = PhysicsParams.nominal(E, J, L, device=dev)
+                delay = torch.zeros(E, dtype=torch.long, device=dev)
+            self.backend.set_params(env_ids, params)
+            self.delay[env_ids] = delay
         if self.terrain.enabled:  # after set_params: the boxes take the floor's friction by default
             lo, hi, friction = self.terrain.draw(self.clip_index[t0], gen)
             self.backend.set_boxes(env_ids, lo, hi, friction)

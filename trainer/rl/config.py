@@ -130,8 +130,11 @@ class TrainCfg:
             )
         if env.nthread < 0 or env.nconmax < 1 or env.njmax < 1:
             raise ValueError("env.nthread must be >= 0, env.nconmax and env.njmax >= 1")
-        if env.termination.hard_warmup_iterations < 0:
-            raise ValueError("env.termination.hard_warmup_iterations must be >= 0")
+        if env.termination.hard_warmup_iterations < 0 or env.perturbation_warmup_iterations < 0:
+            raise ValueError(
+                "env.termination.hard_warmup_iterations and env.perturbation_warmup_iterations "
+                "must be >= 0"
+            )
         if env.action_offset not in ACTION_OFFSETS:
             raise ValueError(
                 f"env.action_offset must be one of {', '.join(ACTION_OFFSETS)}, "

@@ -12,8 +12,8 @@ through rsl-rl's own extension points:
   iteration through :mod:`logging` (logger ``stubborn.trainer.rl.runner``), and runs the
   end-of-iteration work: checkpoints (every ``runner.save_interval`` iterations and every
   ``runner.save_minutes``; old ones pruned by ``runner.keep_last`` / ``keep_every``), the
-  hard-termination warm-up (``env.termination.hard_warmup_iterations``), the time budget and the
-  :class:`Callback` list;
+  warm-ups (``env.termination.hard_warmup_iterations``, ``env.perturbation_warmup_iterations``),
+  the time budget and the :class:`Callback` list;
 - :class:`StubbornPPO`, rsl-rl's PPO with the update run on ``runner.torch_threads`` threads
   (collection on one: its tensors are small and torch's threads would spin against the physics
   threads) and the learning rate of every optimizer step recorded through torch's
@@ -294,9 +294,9 @@ class StubbornRunner(OnPolicyRunner):
         budget = self.train_cfg.runner.max_minutes
         self._deadline = time.monotonic() + 60.0 * budget if budget > 0 else float("inf")
         self._schedule_save()
-        self.env.termination = termination_at(
-            self.train_cfg.env.termination, self.current_learning_iteration
-        )
+        self._set_curriculum(self.current_learning_iteration)
+        if not self.env.perturbed:  # the first episodes (begun when the env was made) too
+            self.env.reset(torch.arange(self.env.num_envs, device=self.env.device))
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # collection; StubbornPPO.update takes its own
         try:
@@ -333,9 +333,16 @@ class StubbornRunner(OnPolicyRunner):
                 self.logger.scalars(scalars, done)
                 if scalars and not self.logger.disable_logs:
                     log.info("  ".join(f"{k.split('/')[-1]} {v:.2f}" for k, v in scalars.items()))
-        self.env.termination = termination_at(self.train_cfg.env.termination, done)
+        self._set_curriculum(done)
         if distributed.agree(time.monotonic() >= self._deadline):  # all ranks stop together
             raise _BudgetSpent
+
+    def _set_curriculum(self, iteration: int) -> None:
+        """The rules in force from a (0-based) iteration on: the hard-termination and the
+        perturbation warm-ups."""
+        env_cfg = self.train_cfg.env
+        self.env.termination = termination_at(env_cfg.termination, iteration)
+        self.env.perturbed = iteration >= env_cfg.perturbation_warmup_iterations
 
     def policy_copy(self) -> MLPModel:
         """A copy of the current actor in eval mode, on the runner's device (training's own stays

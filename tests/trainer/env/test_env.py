@@ -413,3 +413,46 @@ def test_library_value_checks_can_be_skipped(tmp_path):
         TrackingEnv(quiet_cfg(2), path)
     env = TrackingEnv(quiet_cfg(2, verify_library=False), path)
     assert env.num_envs == 2
+
+
+def test_perturbation_warmup_starts_at_the_reference_without_pushes_or_randomization(
+    libs, monkeypatch
+):
+    """``env.perturbed`` False (the runner's perturbation warm-up): episodes start exactly at the
+    reference state, nothing is pushed and no physics parameters are drawn; True perturbs again."""
+    cfg = EnvCfg(num_envs=6)
+    cfg.push.interval_s = (0.02, 0.02)  # a push due at every step once perturbed
+    env = TrackingEnv(cfg, libs["base"], seed=0)
+    from stubborn.trainer.env import randomization as rnd
+
+    calls = {"push": 0, "params": 0}
+    real_push, real_params = rnd.push, rnd.physics_params
+
+    def push(*args, **kwargs):
+        calls["push"] += 1
+        return real_push(*args, **kwargs)
+
+    def params(*args, **kwargs):
+        calls["params"] += 1
+        return real_params(*args, **kwargs)
+
+    monkeypatch.setattr(rnd, "push", push)
+    monkeypatch.setattr(rnd, "physics_params", params)
+
+    def start_offsets():
+        env.reset(torch.arange(6), start_frames=torch.tensor([0, 10, 40, 79, 90, 130]))
+        ref = env.reference(env.frame)
+        return float((env.backend.qpos[:, :3] - ref.root_pos).abs().max()), float(
+            (env.backend.qpos[:, 7:] - ref.tracking.joint_pos).abs().max()
+        )
+
+    env.perturbed = False
+    assert start_offsets() == pytest.approx((0.0, 0.0), abs=1e-6)
+    env.step(torch.zeros(6, env.num_actions))
+    assert calls == {"push": 0, "params": 0}
+    assert not bool(env.delay.any())
+    env.perturbed = True
+    root, joints = start_offsets()
+    assert root > 1e-3 and joints > 1e-3  # BeyondMimic's reset noise is back
+    env.step(torch.zeros(6, env.num_actions))
+    assert calls == {"push": 1, "params": 1}

@@ -105,6 +105,25 @@ def test_hard_warmup_switches_to_pt_after_its_iterations(lib, tmp_path, monkeypa
     )
 
 
+def test_perturbation_warmup_turns_perturbations_on_after_its_iterations(
+    lib, tmp_path, monkeypatch
+):
+    cfg = tiny_cfg(lib, tmp_path, max_iterations=3, save_interval=100)
+    cfg.env.perturbation_warmup_iterations = 2
+    from stubborn.trainer import env as env_module
+
+    perturbed = []
+    real_step = env_module.TrackingEnv.step
+
+    def recording(self, actions):
+        perturbed.append(self.perturbed)
+        return real_step(self, actions)
+
+    monkeypatch.setattr(env_module.TrackingEnv, "step", recording)
+    train(cfg)
+    assert perturbed == [False] * 24 + [True] * 12  # 12 steps per iteration
+
+
 def test_ctrl_c_saves_a_checkpoint_and_returns(lib, tmp_path, monkeypatch):
     cfg = tiny_cfg(lib, tmp_path, max_iterations=5, save_interval=100)
     from stubborn.trainer import env as env_module

@@ -48,6 +48,12 @@ class ContactParams:
     # a foot whose toes are down keeps the heading it landed with until it lifts off (planting.py);
     # False: it turns with the human foot, about its held toe point
     hold_heading: bool = True
+    # in the blend_time before a contact the foot's horizontal target moves onto the spot it
+    # will hold (faded in like the planting), instead of the human foot's path shifted by the
+    # contact's correction: a foot the human lands at speed within a frame (fast steps, 1.5-2x
+    # motion) is over its spot before it sets down, not swept across it; its height still
+    # follows the human's. False: the shifted path
+    land_over_spot: bool = True
     toe_hold_speed: float = 0.30  # m/s: a foot planted on its toes whose ankle is this slow too
     # (crouching, kneeling: not a toe-off, where the ankle swings forward) holds its whole pose,
     # position and orientation; the speed below which a foot joint enters contact; 0 turns it off

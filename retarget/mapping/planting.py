@@ -67,7 +67,15 @@ def plant_foot(
             anchor_w = base_p + Q.rotate(base_q, anchors[s])
             anchor_w[2] = ground[t] + sole.radius
         out_p[t], out_q[t] = anchor_w - rotated[s][t], pivot_q[t]
-    return _blend(pos, quat, out_p, out_q, state != NONE, blend_frames(params, fps))
+    return _blend(
+        pos,
+        quat,
+        out_p,
+        out_q,
+        state != NONE,
+        blend_frames(params, fps),
+        land=params.land_over_spot,
+    )
 
 
 def _run_start(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -104,15 +112,22 @@ def fade_weights(contact: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndarr
     return src, w
 
 
-def _blend(pos, quat, new_p, new_q, contact, frames) -> tuple[np.ndarray, np.ndarray]:
+def _blend(
+    pos, quat, new_p, new_q, contact, frames, land: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """Carry the contact frames' correction (new - raw) into the `frames` frames around each
-    contact, fading linearly to zero, so the target has no jump where a contact starts or ends."""
+    contact, fading linearly to zero, so the target has no jump where a contact starts or ends.
+    With `land`, before a contact the horizontal position fades toward the contact's first
+    target itself (new[s] - raw[t] instead of new[s] - raw[s]): the approach ends over the spot."""
     src, w = fade_weights(contact, frames)
     around = (~contact) & (w > 0)
     if not around.any():
         return new_p, new_q
     s = src[around]
     dp = new_p[s] - pos[s]
+    if land:
+        before = s > np.flatnonzero(around)
+        dp[before, :2] = new_p[s[before], :2] - pos[around][before, :2]
     dq = Q.mul(new_q[s], Q.conj(quat[s]))
     ident = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), dq.shape)
     new_p[around] = pos[around] + w[around, None] * dp

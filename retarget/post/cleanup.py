@@ -17,12 +17,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 from scipy.ndimage import maximum_filter1d, uniform_filter1d
 from scipy.signal import butter, filtfilt
 
 from ...motionlib import quat as Q
-from ...motionlib.robot import RobotGeometry
+from ...motionlib.robot import RobotGeometry, chain_hinges
 from ..mapping import IKTargets
 from .collisions import CollisionScanner
 from .replant import LegReplanter, ReplantParams
@@ -47,6 +48,9 @@ class CleanupParams:
     # and the re-solved legs may add speed to a leg the IK held at its budget (85 %); a
     # reference asking for the motors' full speed is one a tracking policy cannot follow
     speed_fraction: float = 0.88
+    # a limb whose step is too fast slows down as a whole (enforce_joint_limits); False: each
+    # joint is clipped alone
+    limb_speed: bool = True
     # rad: the floor lift also checks poses between two frames (linear in the joints, as the
     # library resamples), as many as keep the joints' step between checked poses below this
     # (none where a frame's step is below it): at 1.5-2x speed a foot rolling off its toe, an
@@ -78,21 +82,64 @@ def smooth_qpos(qpos: np.ndarray, fps: float, params: CleanupParams) -> np.ndarr
     return out
 
 
+def limb_groups(model: mujoco.MjModel, joint_names) -> list[np.ndarray]:
+    """The robot's hinges (indices into `joint_names`) grouped by limb: the joints on the chain
+    from the root to each leaf body (a foot, a hand) that no other leaf's chain shares, and the
+    shared ones (the waist, shared by both arms) grouped by the leaves that share them."""
+    names = list(joint_names)
+    hinged = np.zeros(model.nbody, dtype=bool)
+    hinged[model.jnt_bodyid[model.jnt_type == mujoco.mjtJoint.mjJNT_HINGE]] = True
+    below = hinged.copy()  # some hinge in the body's subtree, itself excluded after this
+    for b in range(model.nbody - 1, 0, -1):
+        below[model.body_parentid[b]] |= below[b]
+    has_child = np.zeros(model.nbody, dtype=bool)
+    for b in range(1, model.nbody):
+        if below[b]:
+            has_child[model.body_parentid[b]] = True
+    users: dict[int, list[int]] = {}
+    for leaf in np.flatnonzero(hinged & ~has_child).tolist():
+        for j in chain_hinges(model, leaf):
+            users.setdefault(j, []).append(leaf)
+    groups: dict[tuple, list[int]] = {}
+    for j, leaves in users.items():
+        groups.setdefault(tuple(leaves), []).append(names.index(model.joint(j).name))
+    return [np.array(sorted(g)) for g in groups.values()]
+
+
 def enforce_joint_limits(
-    joint_pos: np.ndarray, lo: np.ndarray, hi: np.ndarray, vmax: np.ndarray, fps: float
+    joint_pos: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    vmax: np.ndarray,
+    fps: float,
+    groups: list[np.ndarray] | None = None,
 ) -> np.ndarray:
     """Clip joints (T, J) rad into [lo, hi] and limit every frame-to-frame step to vmax / fps.
 
     The step limit is a causal pass (a step toward an in-range value stays in range); it only
-    acts where the filtered IK exceeded a speed limit, which the IK's own limit makes rare.
+    acts where the filtered IK exceeded a speed limit, which the IK's own limit makes rare. With
+    `groups` (index arrays, `limb_groups`) a limb whose step is too fast has the whole step
+    scaled down by the fastest joint's excess, so the limb moves along its own path, slower
+    (a per-joint clip would mix joints from two poses: a foot leaving its spot at a lift-off
+    swings off the path the leg's own poses trace); joints in no group are clipped alone.
     """
     q = np.clip(joint_pos, lo, hi)
     step = vmax / fps
     dq = np.diff(q, axis=0)
     if np.all(np.abs(dq) <= step):
         return q
+    groups = groups or []
+    rest = np.setdiff1d(np.arange(q.shape[1]), np.concatenate([*groups, np.zeros(0, int)]))
     for t in range(1, len(q)):
-        q[t] = q[t - 1] + np.clip(q[t] - q[t - 1], -step, step)
+        d = q[t] - q[t - 1]
+        if np.all(np.abs(d) <= step):
+            continue
+        for g in groups:
+            excess = np.max(np.abs(d[g]) / step[g])
+            if excess > 1.0:
+                d[g] /= excess
+        d[rest] = np.clip(d[rest], -step[rest], step[rest])
+        q[t] = q[t - 1] + d
     return q
 
 
@@ -234,7 +281,8 @@ def cleanup(
     out = keep_self_clearance(out, smoothed, replant.leg_qpos, self_scanner, fps, params)
     adr = robot.joint_qpos
     vmax = params.speed_fraction * robot.cfg.velocity_limit
+    groups = limb_groups(robot.model, robot.cfg.joint_names) if params.limb_speed else None
     out[:, adr] = enforce_joint_limits(
-        out[:, adr], robot.joint_range[:, 0], robot.joint_range[:, 1], vmax, fps
+        out[:, adr], robot.joint_range[:, 0], robot.joint_range[:, 1], vmax, fps, groups
     )
     return lift_off_floor(out, scanner, fps, params)

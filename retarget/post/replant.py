@@ -102,11 +102,16 @@ class LegReplanter:
                     [Q.cross(axes, point[:, None] - pos[:, leg.joint_bodies]), axes], axis=2
                 )
                 J = J.transpose(0, 2, 1) * self._w[None, :, None]  # (N, 6 rows, 6 joints)
-                JT = J.transpose(0, 2, 1)
-                step = np.linalg.solve(
-                    JT @ J + self.params.damping * np.eye(len(leg.cols)),
-                    JT @ (err * self._w)[..., None],
-                )[..., 0]
+                q = solved[:, leg.cols]
+                step = self._step(J, err * self._w)
+                # a joint at a range bound that the step pushes further: solve again without it,
+                # so the other joints make up for it (clipping alone drops that part of the step)
+                blocked = ((q <= leg.lo) & (step < 0)) | ((q >= leg.hi) & (step > 0))
+                rows = blocked.any(axis=1)
+                if rows.any():
+                    free = J[rows] * ~blocked[rows, None, :]
+                    again = self._step(free, (err * self._w)[rows])
+                    step[rows] = np.where(blocked[rows], 0.0, again)
                 step *= np.minimum(
                     1.0,
                     self.params.max_step
@@ -118,6 +123,14 @@ class LegReplanter:
             delta = (solved[:, leg.cols] - joints[:, leg.cols]) * weight[foot][sel, None]
             out[sel[:, None], adr[leg.cols]] += delta
         return out
+
+    def _step(self, J: np.ndarray, err: np.ndarray) -> np.ndarray:
+        """Damped least-squares steps (N, n) of the leg joints for weighted Jacobians J (N, 6, n)
+        and weighted errors err (N, 6)."""
+        JT = J.transpose(0, 2, 1)
+        return np.linalg.solve(
+            JT @ J + self.params.damping * np.eye(J.shape[2]), JT @ err[..., None]
+        )[..., 0]
 
     def unreached_height(self, qpos: np.ndarray, targets: IKTargets) -> np.ndarray:
         """(T,) m: on each contact frame, how far the held sole point of a planted foot stays above

@@ -186,3 +186,34 @@ def test_a_flat_foot_keeps_the_heading_it_landed_with():
     np.testing.assert_allclose(Q.yaw(free_q), yaw, atol=1e-9)
     heel = free_p + Q.rotate(free_q, np.broadcast_to(sole.anchors["heel"], (T, 3)))
     assert np.linalg.norm(heel[-1, :2] - heel[0, :2]) > 0.03
+
+
+def test_a_fast_landing_foot_arrives_over_its_spot_before_it_sets_down():
+    """The human foot sweeps 0.12 m per frame (3.6 m/s) until the frame it lands on, 8 cm above
+    the floor before: in the blend frames before the contact the target moves onto the spot in
+    x, y (its distance to the spot shrinks by the fade weight), while its height follows the
+    human's shifted as before; off (land_over_spot False), the target sweeps in with the human."""
+    robot = robot_geometry()
+    sole = robot.soles["left"]
+    T, s = 20, 12
+    flat = sole.radius - sole.anchors["toe"][2]
+    pos = np.zeros((T, 3))
+    pos[:s, 0] = 0.12 * (np.arange(s) - s)
+    pos[:, 2] = flat
+    pos[:s, 2] += 0.08
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (T, 1))
+    state = np.where(np.arange(T) >= s, C.FLAT, C.NONE)
+    params = ContactParams()
+    frames = P.blend_frames(params, 30.0)
+    on_p, _ = P.plant_foot(pos, quat, state, sole, 30.0, params)
+    off_p, _ = P.plant_foot(
+        pos, quat, state, sole, 30.0, dataclasses.replace(params, land_over_spot=False)
+    )
+    spot = on_p[s]
+    for k in range(1, frames + 1):
+        w = 1.0 - k / (frames + 1)
+        raw = np.linalg.norm(pos[s - k, :2] - spot[:2])
+        np.testing.assert_allclose(np.linalg.norm(on_p[s - k, :2] - spot[:2]), (1 - w) * raw)
+        assert np.linalg.norm(off_p[s - k, :2] - spot[:2]) > 0.9 * raw  # the human's sweep
+        assert on_p[s - k, 2] == pytest.approx(off_p[s - k, 2])  # the height is unchanged
+    np.testing.assert_allclose(on_p[: s - frames], pos[: s - frames])  # before the fade: raw

@@ -8,7 +8,13 @@ import numpy as np
 
 from stubborn.motionlib.robot import robot_geometry, urdf_collision_model
 from stubborn.retarget.post import CleanupParams
-from stubborn.retarget.post.cleanup import between_frames, keep_self_clearance, lift_off_floor
+from stubborn.retarget.post.cleanup import (
+    between_frames,
+    enforce_joint_limits,
+    keep_self_clearance,
+    lift_off_floor,
+    limb_groups,
+)
 from stubborn.retarget.post.collisions import CollisionScanner
 
 
@@ -74,3 +80,32 @@ def test_the_floor_lift_covers_the_poses_between_two_frames():
     assert not lift_off_floor(q, scanner, 30.0, frames_only)[1].any()
     out, lift = lift_off_floor(q, scanner, 30.0, CleanupParams())
     assert lift.min() > 0.02 and scanner(between_frames(out, 0.02)[0]).floor_depth.max() < 2e-3
+
+
+def test_limb_groups_are_the_g1_legs_waist_and_arms():
+    robot = robot_geometry()
+    names = robot.cfg.joint_names
+    groups = [[names[i] for i in g] for g in limb_groups(robot.model, names)]
+    assert sorted(len(g) for g in groups) == [3, 6, 6, 7, 7]
+    assert sum(len(g) for g in groups) == len(names)
+    waist = next(g for g in groups if len(g) == 3)
+    assert all(n.startswith("waist") for n in waist)
+    for g in groups:
+        sides = {n.split("_")[0] for n in g}
+        assert len(sides) == 1  # one limb, one side
+
+
+def test_a_too_fast_limb_step_is_scaled_as_a_whole_and_ranges_hold():
+    """Joints 0-2 are one limb, joint 3 alone: the limb's step, twice its limit on joint 0, is
+    halved on all three (its direction kept); joint 3 is clipped; ranges clip first."""
+    lo, hi = np.full(4, -1.0), np.full(4, 1.0)
+    vmax, fps = np.full(4, 3.0), 30.0  # 0.1 rad per frame
+    q = np.zeros((2, 4))
+    q[1] = [0.2, 0.1, -0.05, 0.3]
+    out = enforce_joint_limits(q, lo, hi, vmax, fps, [np.array([0, 1, 2])])
+    np.testing.assert_allclose(out[1], [0.1, 0.05, -0.025, 0.1])
+    alone = enforce_joint_limits(q, lo, hi, vmax, fps)
+    np.testing.assert_allclose(alone[1], [0.1, 0.1, -0.05, 0.1])  # per joint: the mix
+    q[1, 0] = 5.0  # out of range: clipped to 1, then the step limit
+    out = enforce_joint_limits(q, lo, hi, vmax, fps, [np.array([0, 1, 2])])
+    assert out[1, 0] == 0.1 and np.all(out <= hi) and np.all(out >= lo)

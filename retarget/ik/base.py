@@ -10,9 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
+import mujoco
 import numpy as np
 
-from ...motionlib import quat as Q
 from ..mapping import IKTargets
 
 
@@ -144,7 +144,13 @@ def extrapolate_root(q1: np.ndarray, q0: np.ndarray) -> np.ndarray:
     solution with this root (a rigid motion of the whole robot, which changes no self-collision
     distance)."""
     g = 2.0 * q1[:7] - q0[:7]
-    g[3:7] = Q.normalize(Q.mul(Q.mul(q1[3:7], Q.conj(q0[3:7])), q1[3:7]))
+    # one frame's quaternions: MuJoCo's C products, ~50x faster than the batched numpy ones
+    step, conj, quat = np.empty(4), np.empty(4), np.empty(4)
+    mujoco.mju_negQuat(conj, q0[3:7])
+    mujoco.mju_mulQuat(step, q1[3:7], conj)
+    mujoco.mju_mulQuat(quat, step, q1[3:7])
+    mujoco.mju_normalize4(quat)
+    g[3:7] = quat
     return g
 
 

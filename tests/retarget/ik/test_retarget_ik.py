@@ -11,6 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from stubborn.motionlib import quat as Q
 from stubborn.motionlib.robot import (
     chain_hinges,
     robot_geometry,
@@ -18,6 +19,7 @@ from stubborn.motionlib.robot import (
     urdf_collision_model,
 )
 from stubborn.retarget.ik import IKParams, IKSolution, MinkIK, PlacoIK
+from stubborn.retarget.ik.base import extrapolate_root
 from stubborn.retarget.ik.mink_limits import ContactGapLimit
 from stubborn.retarget.io import HumanMotion, MotionFileError, to_human_motion
 from stubborn.retarget.io.amass import read_amass
@@ -254,3 +256,15 @@ def test_an_arm_that_comes_down_leaves_the_shoulder_roll_limit():
     assert end["loose"][1] > top - 0.05, end  # stuck at the roll limit
     assert np.all(np.abs(end["default"]) < 0.5), end  # the arm hangs: shoulder near zero
     assert np.all(np.abs(end["rejoins"]) < 0.5), end  # re-seeded off the roll limit
+
+
+def test_the_warm_start_root_continues_at_constant_velocity():
+    """extrapolate_root: position 2 p1 - p0, and the rotation from q0 to q1 applied once more
+    (checked against the quaternion module's products)."""
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q0, q1 = (np.r_[rng.normal(size=3), Q.normalize(rng.normal(size=4))] for _ in range(2))
+        g = extrapolate_root(q1, q0)
+        np.testing.assert_allclose(g[:3], 2 * q1[:3] - q0[:3])
+        want = Q.normalize(Q.mul(Q.mul(q1[3:7], Q.conj(q0[3:7])), q1[3:7]))
+        np.testing.assert_allclose(g[3:7], want, atol=1e-12)

@@ -2,7 +2,8 @@
 stretched leg cannot reach, joint ranges, joint speeds, floor.
 
 Order matters: the filter first (it may overshoot a range or a speed by a little and moves planted
-feet by millimetres), then the planted legs are re-solved (`replant.py`); where a planted
+feet by millimetres; where it sinks two bodies into each other that the IK kept apart, the IK's
+poses come back there), then the planted legs are re-solved (`replant.py`); where a planted
 foot still hangs above its spot (a heel strike with the knee straight: the scaled human leg reaches
 further than the G1's) by more than a tolerance, the root is lowered by the excess, less wherever
 that would put a body below the floor, and the legs re-solved, in up to `reach_passes` passes (a
@@ -231,6 +232,38 @@ def lower_to_reach(
     return out
 
 
+def unfilter_self_contacts(
+    smoothed: np.ndarray,
+    raw: np.ndarray,
+    self_scanner: CollisionScanner,
+    fps: float,
+    params: CleanupParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    """smoothed (T, nq) blended back to the unfiltered IK poses raw (T, nq) wherever the filter
+    put two bodies deeper into each other than the IK's pose has them by more than
+    `params.self_tolerance` (the IK keeps every pair apart; the filter, mixing neighbouring
+    frames, can pass a swinging hand through a hip), faded in and out over the floor_window
+    envelope; the root rotation is blended as a normalised quaternion sum. Returns the poses
+    and their deepest body-pair overlap (T,) m, which `keep_self_clearance` reuses."""
+    depth = self_scanner(smoothed).self_depth
+    near = np.flatnonzero(depth > params.self_tolerance)
+    if near.size == 0:
+        return smoothed, depth
+    deeper = depth[near] > self_scanner(raw[near]).self_depth + params.self_tolerance
+    if not deeper.any():
+        return smoothed, depth
+    need = np.zeros(len(smoothed))
+    need[near[deeper]] = 1.0
+    w = np.minimum(envelope(need, fps, params), 1.0)[:, None]
+    out = smoothed + w * (raw - smoothed)
+    sign = np.where(np.sum(raw[:, 3:7] * smoothed[:, 3:7], axis=1, keepdims=True) < 0, -1.0, 1.0)
+    out[:, 3:7] = Q.normalize(smoothed[:, 3:7] + w * (sign * raw[:, 3:7] - smoothed[:, 3:7]))
+    changed = np.flatnonzero(w[:, 0] > 0)
+    depth = depth.copy()
+    depth[changed] = self_scanner(out[changed]).self_depth
+    return out, depth
+
+
 def keep_self_clearance(
     qpos: np.ndarray,
     reference: np.ndarray,
@@ -238,16 +271,21 @@ def keep_self_clearance(
     self_scanner: CollisionScanner,
     fps: float,
     params: CleanupParams,
+    reference_depth: np.ndarray | None = None,
 ) -> np.ndarray:
     """qpos (T, nq) with the `legs` qpos entries blended back to `reference` (T, nq), the pose
     before the re-solve, wherever the deepest body-pair overlap is more than
     `params.self_tolerance` deeper than the reference's (the root's height changes no self
-    distance). Only frames whose legs moved are scanned (by more than 1e-4 rad, which moves a leg
-    geom by less than 0.1 mm)."""
+    distance; `reference_depth` (T,) m: the reference's, if already scanned). Only frames whose
+    legs moved are scanned (by more than 1e-4 rad, which moves a leg geom by less than 0.1 mm)."""
     moved = np.flatnonzero(np.abs(qpos[:, legs] - reference[:, legs]).max(axis=1) > 1e-4)
     if moved.size == 0:
         return qpos
-    before = self_scanner(reference[moved]).self_depth
+    before = (
+        self_scanner(reference[moved]).self_depth
+        if reference_depth is None
+        else reference_depth[moved]
+    )
     after = self_scanner(qpos[moved]).self_depth
     sunk = np.zeros(len(qpos))
     # deeper by more than the tolerance: the same overlap elsewhere (an arm in the torso, which
@@ -275,10 +313,12 @@ def cleanup(
     """Filtered, replanted, limited, floor-free qpos (T, nq) and the floor lift applied (T,) m.
     `scanner`: floor contacts; `self_scanner`: robot-robot contacts on the URDF geometry, which
     keep the re-solved legs out of the other bodies (`keep_self_clearance`)."""
-    smoothed = smooth_qpos(qpos, fps, params)
+    smoothed, depth = unfilter_self_contacts(
+        smooth_qpos(qpos, fps, params), qpos, self_scanner, fps, params
+    )
     out = replant(smoothed, targets, blend_frames)
     out = lower_to_reach(out, targets, replant, scanner, fps, params, blend_frames)
-    out = keep_self_clearance(out, smoothed, replant.leg_qpos, self_scanner, fps, params)
+    out = keep_self_clearance(out, smoothed, replant.leg_qpos, self_scanner, fps, params, depth)
     adr = robot.joint_qpos
     vmax = params.speed_fraction * robot.cfg.velocity_limit
     groups = limb_groups(robot.model, robot.cfg.joint_names) if params.limb_speed else None

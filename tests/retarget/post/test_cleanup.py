@@ -14,6 +14,7 @@ from stubborn.retarget.post.cleanup import (
     keep_self_clearance,
     lift_off_floor,
     limb_groups,
+    unfilter_self_contacts,
 )
 from stubborn.retarget.post.collisions import CollisionScanner
 
@@ -45,6 +46,33 @@ def test_legs_keep_the_ik_pose_where_the_re_solve_sinks_them_into_another_body()
     ramp = kept[40 - 2 * r : 40]
     assert np.all(np.diff(ramp) <= 1e-12) and ramp.min() > 0.0 and ramp.max() < 1.0
     np.testing.assert_array_equal(out[85:95], resolved[85:95])  # no contact: the re-solve stays
+
+
+def test_where_the_filter_sinks_two_bodies_together_the_ik_pose_comes_back():
+    """Filtered poses that swing the left leg into the right one on frames 40-44 (the IK's own
+    poses keep them apart, hip roll 0): there the IK's poses come back, faded over the
+    floor-window envelope, and the returned overlap depths are those of the returned poses;
+    elsewhere the filtered poses stay."""
+    robot = robot_geometry()
+    names = list(robot.cfg.joint_names)
+    roll = robot.joint_qpos[names.index("left_hip_roll_joint")]
+    raw = np.tile(robot.default_qpos, (100, 1))
+    smoothed = raw.copy()
+    smoothed[:, roll] = -0.05  # a filter's small change everywhere
+    smoothed[40:45, roll] = -0.5  # into the other leg
+    scanner = CollisionScanner(robot, urdf_collision_model(robot.cfg))
+    params = CleanupParams()
+    out, depth = unfilter_self_contacts(smoothed, raw, scanner, 50.0, params)
+    np.testing.assert_allclose(depth, scanner(out).self_depth)
+    assert depth.max() < params.self_tolerance
+    np.testing.assert_allclose(out[40:45], raw[40:45])
+    r = round(params.floor_window * 50.0)
+    np.testing.assert_array_equal(out[: 40 - 2 * r], smoothed[: 40 - 2 * r])
+    np.testing.assert_array_equal(out[45 + 2 * r :], smoothed[45 + 2 * r :])
+    clean = smoothed.copy()
+    clean[40:45, roll] = -0.05
+    kept, _ = unfilter_self_contacts(clean, raw, scanner, 50.0, params)
+    assert kept is clean  # nothing sunk: the filtered poses as they are
 
 
 def test_between_frames_are_as_many_as_the_largest_step_needs():

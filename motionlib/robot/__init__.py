@@ -2,6 +2,7 @@
 
 from .collision import (
     box_pool,
+    hull_collision_model,
     place_boxes,
     robot_geoms,
     self_collision_pairs,
@@ -35,6 +36,7 @@ __all__ = [
     "chain_hinges",
     "data_path",
     "example_robot_data_share",
+    "hull_collision_model",
     "joint_qpos_indices",
     "load_robot_config",
     "mj_qpos_to_pin_q",

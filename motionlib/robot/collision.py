@@ -7,6 +7,13 @@ every body pair collide except a body and its nearest ancestor that has collisio
 (bodies on fixed joints belong to their parent). The floor plane collides with every robot geom.
 A pool of world boxes waits below the floor for obstacles known only per clip (the support boxes
 the human stands on: `box_pool`, `place_boxes`).
+
+`hull_collision_model(cfg, tolerance)` is the same model for a solver that calls MuJoCo's
+collision thousands of times: each collision mesh becomes the hull of a subset of its convex
+hull's vertices (`simplify_hull`) that leaves no vertex more than `tolerance` outside any face
+plane. MuJoCo's distance between two convex meshes walks the hulls' vertex graphs (the G1's hold
+up to 2,167 vertices); with a few hundred the calls take about half the time, and distances are
+overestimated by at most about twice the tolerance (a hull inside the mesh's).
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ import functools
 
 import mujoco
 import numpy as np
+from scipy.spatial import ConvexHull
 
 from .config import RobotConfig, load_robot_config
 from .model import build_mj_model, build_mj_spec
@@ -47,8 +55,57 @@ def add_parked_boxes(spec: mujoco.MjSpec, n: int, prefix: str, **geom) -> None:
         )
 
 
+def hull_collision_model(cfg: RobotConfig | None, tolerance: float) -> mujoco.MjModel:
+    """`urdf_collision_model()` with every collision mesh simplified to within `tolerance` m
+    (module docstring; shared: copy it before changing it). Same bodies, geoms, pairs and ids."""
+    if not tolerance > 0.0:
+        raise ValueError(f"hull_collision_model: tolerance must be > 0 m, got {tolerance}")
+    return _hull_model(cfg or load_robot_config(), float(tolerance))
+
+
+def simplify_hull(points: np.ndarray, tolerance: float) -> np.ndarray:
+    """A subset (M, 3) of the convex hull vertices of `points` (N, 3) whose hull leaves every
+    point within `tolerance` of each of its face planes: from the extremes along the axes, each
+    round adds, per face, the point farthest outside it (quickhull's rule, stopped early)."""
+    hull_pts = points[ConvexHull(points).vertices]
+    keep = set(np.concatenate([hull_pts.argmin(axis=0), hull_pts.argmax(axis=0)]).tolist())
+    while True:
+        planes = ConvexHull(hull_pts[sorted(keep)]).equations  # (F, 4): n . x + c <= 0 inside
+        outside = hull_pts @ planes[:, :3].T + planes[:, 3]  # (N, F) m
+        far = outside.argmax(axis=0)[outside.max(axis=0) > tolerance]
+        new = set(far.tolist()) - keep
+        if not new:
+            return hull_pts[sorted(keep)]
+        keep |= new
+
+
+@functools.lru_cache(maxsize=2)
+def _hull_model(cfg: RobotConfig, tolerance: float) -> mujoco.MjModel:
+    full = _urdf_model(cfg)
+    spec = _urdf_spec(cfg)
+    for mesh in spec.meshes:
+        m = mujoco.mj_name2id(full, mujoco.mjtObj.mjOBJ_MESH, mesh.name)
+        if full.mesh_graphadr[m] < 0:  # no hull: only visual geoms use it
+            continue
+        first = full.mesh_vertadr[m]
+        vert = full.mesh_vert[first : first + full.mesh_vertnum[m]].astype(np.float64)
+        # the compiler moved the vertices into the mesh's inertial frame (mesh_pos, mesh_quat);
+        # given back in the file's frame, it places the new mesh where the old one was
+        rot = np.empty(9)
+        mujoco.mju_quat2Mat(rot, full.mesh_quat[m])
+        kept = simplify_hull(vert, tolerance) @ rot.reshape(3, 3).T + full.mesh_pos[m]
+        mesh.file = ""
+        mesh.scale = [1.0, 1.0, 1.0]
+        mesh.uservert = kept.ravel().tolist()  # no faces: MuJoCo takes the hull
+    return spec.compile()
+
+
 @functools.lru_cache(maxsize=2)
 def _urdf_model(cfg: RobotConfig) -> mujoco.MjModel:
+    return _urdf_spec(cfg).compile()
+
+
+def _urdf_spec(cfg: RobotConfig) -> mujoco.MjSpec:
     spec = build_mj_spec(dataclasses.replace(cfg, mesh_to="mesh", self_pairs=()))
     add_parked_boxes(spec, BOX_POOL, "support_box_", contype=1, conaffinity=1)
     # The exclusions are decided here; MuJoCo's parent filter would also drop a body against a
@@ -60,7 +117,7 @@ def _urdf_model(cfg: RobotConfig) -> mujoco.MjModel:
     model = build_mj_model(cfg)  # the same body tree, cheaper to compile than the meshes
     for a, b in sorted(_excluded_bodies(model)):
         spec.add_exclude(bodyname1=model.body(a).name, bodyname2=model.body(b).name)
-    return spec.compile()
+    return spec
 
 
 def _rigid_owner(model: mujoco.MjModel) -> np.ndarray:

@@ -70,6 +70,13 @@ class IKParams:
     # of a sinking step catches the rest); on LAFAN1, 0.06 keeps the same mesh self-collision
     # figures as 0.15 for less than half the IK time
     collision_detect: float = 0.06
+    # m, how far the IK's collision meshes may lie inside the URDF's (each becomes the hull of a
+    # subset of its hull's vertices, motionlib.robot.hull_collision_model): MuJoCo's mesh distance
+    # walks the hulls' vertex graphs, and with 100-360 vertices instead of up to 2,167 it takes
+    # about half the time. A pair's distance then reads at most ~1.7x this too far (0.8 mm at
+    # 0.5 mm, over a 30 s dance), inside the 3 mm margin above; the cleanup and every check
+    # measure the URDF's meshes. 0: the URDF's meshes
+    collision_hull_tolerance: float = 0.0005
     # Interaction mesh (mink only, ik/mink_mesh.py): cost per m of each mapped point's Laplacian
     # coordinate (its offset from its neighbours) against the uniformly scaled human's, where the
     # body is low (on the ground; `mesh_weight_upright` below); 0: no mesh at all.

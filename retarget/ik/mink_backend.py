@@ -30,7 +30,8 @@ so a frame-to-frame step never exceeds them; a branch change that needs more spe
 spread over more frames), and collision avoidance (`ContactGapLimit`, mink's
 CollisionAvoidanceLimit bound on the contacts of one MuJoCo collision call per step,
 `mink_limits.py`) on the URDF's own collision geometry (meshes, spheres, cylinders:
-`urdf_collision_model`, what an independent mesh check measures): every body pair that may
+`urdf_collision_model`, what an independent mesh check measures; its meshes simplified to
+within `IKParams.collision_hull_tolerance`, `hull_collision_model`): every body pair that may
 collide (all but a body and its nearest ancestor with collision geometry: wrists against hips,
 foot against foot included), and the floor against every robot geom, so no knee, hand or pelvis
 is solved into the ground; the clip's support boxes (boxes the human stands on,
@@ -59,6 +60,7 @@ from ...motionlib.robot import (
     RobotGeometry,
     box_pool,
     chain_hinges,
+    hull_collision_model,
     robot_geoms,
     urdf_collision_model,
 )
@@ -79,8 +81,14 @@ class MinkIK:
     ):
         self.robot = robot
         self.params = params = params if params is not None else IKParams()
-        # The URDF's own collision geometry: what the IK keeps apart is what a mesh check measures.
-        model = copy.deepcopy(urdf_collision_model(robot.cfg))
+        # The URDF's own collision geometry, what a mesh check measures, its meshes simplified to
+        # within `collision_hull_tolerance` (fewer vertices for MuJoCo's distance to walk).
+        geometry = (
+            hull_collision_model(robot.cfg, params.collision_hull_tolerance)
+            if params.collision_hull_tolerance > 0.0
+            else urdf_collision_model(robot.cfg)
+        )
+        model = copy.deepcopy(geometry)
         for name, upper in params.upper_ranges().items():
             j = model.joint(name).id
             model.jnt_range[j, 1] = min(model.jnt_range[j, 1], upper)
@@ -129,6 +137,12 @@ class MinkIK:
                 params.collision_gain,
                 params.floor_detect,
                 params.support_box_release,
+                # on the URDF's meshes where the IK's are simplified (mink_boxes.py)
+                (
+                    copy.deepcopy(urdf_collision_model(robot.cfg))
+                    if params.collision_hull_tolerance > 0.0
+                    else None
+                ),
             )
         model.geom_contype[pool] = model.geom_conaffinity[pool] = 0
         # One MuJoCo collision call per step on the URDF's geometry: every body pair that may
@@ -147,7 +161,7 @@ class MinkIK:
         if self.box_limit is not None:
             self.limits.append(self.box_limit)
         # The same geometry with no margins, for `_step`: it reports the penetrations only.
-        self._mesh = urdf_collision_model(robot.cfg)
+        self._mesh = geometry
         self._mesh_data = mujoco.MjData(self._mesh)
         self._hinges = np.stack([_chain_dofs(model, b) for b in range(model.nbody)])
         self.rejoin = (

@@ -13,6 +13,13 @@ deeper than `release` is left free: a box is only an estimate, and a leg that la
 it (a jump onto a high box, joint speeds at their limits) would be thrown out of it through the
 nearest face, a jump of the whole robot; it follows its targets out instead. Only pairs whose
 robot geom's bounding sphere is within reach of the (axis-aligned) box are queried.
+
+The boxes may live in a model of their own (`geometry`: the URDF's meshes where the IK collides
+simplified hulls, `IKParams.collision_hull_tolerance`), posed at the IK's configuration when a
+box is placed. A box face against a flat hull face gives one arbitrary witness point per pair,
+and a shin pushed along the face by its target then turned into it by the millimetre, step after
+step, until the release let it through; on the URDF's curved meshes the witness moves with the
+turn.
 """
 
 from __future__ import annotations
@@ -26,7 +33,9 @@ from .mink_limits import GapLimit
 
 
 class BoxLimit(GapLimit):
-    """`GapLimit` between the pool box geoms `pool` and `robot_geoms`, boxes placed by `place`."""
+    """`GapLimit` between the pool box geoms `pool` and `robot_geoms`, boxes placed by `place`;
+    `geometry`: the model the pairs are measured in, if not the configuration's (same tree and
+    geom ids; module docstring)."""
 
     def __init__(
         self,
@@ -36,11 +45,13 @@ class BoxLimit(GapLimit):
         gain: float,
         detect: float,
         release: float,
+        geometry: mujoco.MjModel | None = None,
     ):
         self.pool = np.asarray(pool, dtype=int)
         self.release = release
+        self._data = None if geometry is None else mujoco.MjData(geometry)
         super().__init__(
-            model,
+            geometry if geometry is not None else model,
             [(self.pool.tolist(), robot_geoms)],
             gain=gain,
             minimum_distance_from_collisions=0.0,
@@ -83,7 +94,13 @@ class BoxLimit(GapLimit):
     ) -> mink.Constraint:
         if not self.placed:
             return mink.Constraint()
-        c = super().compute_qp_inequalities(configuration, dt)
+        data = configuration.data
+        if self._data is not None:
+            data = self._data
+            data.qpos[:] = configuration.q
+            mujoco.mj_kinematics(self.model, data)
+            mujoco.mj_comPos(self.model, data)
+        c = self.constraint(data)
         if c.inactive:
             return c
         keep = c.h >= -self.gain * self.release  # h = gain * d (minimum distance 0)

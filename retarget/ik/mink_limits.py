@@ -184,7 +184,11 @@ class GapLimit(mink.CollisionAvoidanceLimit):
     def compute_qp_inequalities(
         self, configuration: mink.Configuration, dt: float
     ) -> mink.Constraint:
-        model, data = self.model, configuration.data
+        return self.constraint(configuration.data)
+
+    def constraint(self, data: mujoco.MjData) -> mink.Constraint:
+        """The bound at `data` (of `self.model`: kinematics and com frames current)."""
+        model = self.model
         reach = self.collision_detection_distance
         rows, h = [], []
         for idx in self.near_pairs(data, reach):

@@ -3,6 +3,7 @@ start frames only on flat ground, schema-1 libraries, the render's stick figure 
 
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -18,7 +19,7 @@ from typer.testing import CliRunner
 from stubborn.cli.main import app
 from stubborn.motionlib import quat as Q
 from stubborn.motionlib.library import LibraryWriter, MotionLibrary
-from stubborn.motionlib.robot import robot_geometry
+from stubborn.motionlib.robot import place_boxes, robot_geometry, urdf_collision_model
 from stubborn.retarget.ik import IKParams, MinkIK
 from stubborn.retarget.io.bvh import to_human_motion
 from stubborn.retarget.mapping import SupportBox, SupportParams, build_targets
@@ -324,12 +325,18 @@ def _knee_into_box(limits: bool):
     fixed.set_target(conf.get_transform_frame_to_world("pelvis", "body"))
     leg = [g for g in range(model.ngeom) if "left" in model.body(model.geom_bodyid[g]).name]
     missed, deepest, fromto = 0, 0.0, np.empty(6)
+    # measured on the URDF's meshes, where the IK's may be simplified
+    truth = copy.deepcopy(urdf_collision_model(robot.cfg))
+    place_boxes(truth, lim.pool, lo[None], hi[None])
+    data = mujoco.MjData(truth)
     for i in range(40):
         task.set_target(mink.SE3.from_translation(knee + [min(0.01 * i, 0.2), 0.0, 0.0]))
         conf.update()
-        near = set(lim.near_pairs(conf.data, lim.collision_detection_distance).tolist())
+        data.qpos[:] = conf.q
+        mujoco.mj_kinematics(truth, data)
+        near = set(lim.near_pairs(data, lim.collision_detection_distance).tolist())
         for idx, (g1, g2) in enumerate(lim.geom_id_pairs):
-            d = mujoco.mj_geomDistance(model, conf.data, g1, g2, 0.1, fromto)
+            d = mujoco.mj_geomDistance(truth, data, g1, g2, 0.1, fromto)
             missed += d < lim.collision_detection_distance and idx not in near
             if g1 in leg or g2 in leg:
                 deepest = max(deepest, -d)

@@ -267,18 +267,23 @@ def unfilter_self_contacts(
 def keep_self_clearance(
     qpos: np.ndarray,
     reference: np.ndarray,
-    legs: np.ndarray,
+    legs: list[tuple[np.ndarray, np.ndarray]],
     self_scanner: CollisionScanner,
     fps: float,
     params: CleanupParams,
     reference_depth: np.ndarray | None = None,
 ) -> np.ndarray:
-    """qpos (T, nq) with the `legs` qpos entries blended back to `reference` (T, nq), the pose
-    before the re-solve, wherever the deepest body-pair overlap is more than
-    `params.self_tolerance` deeper than the reference's (the root's height changes no self
-    distance; `reference_depth` (T,) m: the reference's, if already scanned). Only frames whose
-    legs moved are scanned (by more than 1e-4 rad, which moves a leg geom by less than 0.1 mm)."""
-    moved = np.flatnonzero(np.abs(qpos[:, legs] - reference[:, legs]).max(axis=1) > 1e-4)
+    """qpos (T, nq) with legs blended back to `reference` (T, nq), the pose before the re-solve,
+    wherever the deepest body-pair overlap is more than `params.self_tolerance` deeper than the
+    reference's (the root's height changes no self distance; `reference_depth` (T,) m: the
+    reference's, if already scanned), faded in and out over the floor_window envelope. `legs`:
+    per leg, its qpos entries and its bodies (nbody,) bool (`LegReplanter.leg_groups`); a leg
+    comes back where one of its bodies is in an overlap deeper than the tolerance, so a planted
+    foot stays on its spot while the other leg clears (both legs where neither is in one). Only
+    frames whose legs moved are scanned (by more than 1e-4 rad, which moves a leg geom by less
+    than 0.1 mm)."""
+    every = np.concatenate([idx for idx, _ in legs])
+    moved = np.flatnonzero(np.abs(qpos[:, every] - reference[:, every]).max(axis=1) > 1e-4)
     if moved.size == 0:
         return qpos
     before = (
@@ -287,15 +292,21 @@ def keep_self_clearance(
         else reference_depth[moved]
     )
     after = self_scanner(qpos[moved]).self_depth
-    sunk = np.zeros(len(qpos))
     # deeper by more than the tolerance: the same overlap elsewhere (an arm in the torso, which
     # the legs do not move) reads a little differently once the root is lowered
-    sunk[moved[after > before + params.self_tolerance]] = 1.0
-    if not sunk.any():
+    sunk = moved[after > before + params.self_tolerance]
+    if sunk.size == 0:
         return qpos
-    keep = np.minimum(envelope(sunk, fps, params), 1.0)[:, None]
+    need = np.zeros((len(legs), len(qpos)))
+    for t in sunk:
+        pairs = self_scanner.contact_bodies(qpos[t], params.self_tolerance)
+        mine = [bodies[pairs].any() for _, bodies in legs]
+        need[:, t] = mine if any(mine) else True
     out = qpos.copy()
-    out[:, legs] += keep * (reference[:, legs] - qpos[:, legs])
+    for (idx, _), n in zip(legs, need):
+        if n.any():
+            keep = np.minimum(envelope(n, fps, params), 1.0)[:, None]
+            out[:, idx] += keep * (reference[:, idx] - qpos[:, idx])
     return out
 
 
@@ -318,7 +329,7 @@ def cleanup(
     )
     out = replant(smoothed, targets, blend_frames)
     out = lower_to_reach(out, targets, replant, scanner, fps, params, blend_frames)
-    out = keep_self_clearance(out, smoothed, replant.leg_qpos, self_scanner, fps, params, depth)
+    out = keep_self_clearance(out, smoothed, replant.leg_groups, self_scanner, fps, params, depth)
     adr = robot.joint_qpos
     vmax = params.speed_fraction * robot.cfg.velocity_limit
     groups = limb_groups(robot.model, robot.cfg.joint_names) if params.limb_speed else None

@@ -58,3 +58,13 @@ class CollisionScanner:
             mujoco.mj_collision(m, d)
             floor[t], self_[t], _ = deepest_contacts(d, self.floor_id)
         return CollisionScan(floor, self_)
+
+    def contact_bodies(self, q: np.ndarray, depth: float) -> np.ndarray:
+        """(K, 2) body ids of the robot-robot contacts of the pose q (nq,) deeper than `depth` m."""
+        m, d = self.model, self.data
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        geoms = d.contact.geom[: d.ncon]
+        deep = (d.contact.dist[: d.ncon] < -depth) & ~(geoms == self.floor_id).any(axis=1)
+        return m.geom_bodyid[geoms[deep]]

@@ -56,6 +56,15 @@ class LegReplanter:
         self._bodies = np.array([leg.body for leg in self.legs.values()])  # FK of the legs only
         # qpos indices of the joints this pass changes (both legs)
         self.leg_qpos = robot.joint_qpos[np.concatenate([leg.cols for leg in self.legs.values()])]
+        # per leg: its joints' qpos indices and its bodies (nbody,) bool (the leg joints' bodies
+        # and what hangs below them)
+        self.leg_groups = []
+        for leg in self.legs.values():
+            bodies = np.zeros(model.nbody, dtype=bool)
+            bodies[leg.joint_bodies + 1] = True
+            for b in range(1, model.nbody):
+                bodies[b] |= bodies[model.body_parentid[b]]
+            self.leg_groups.append((robot.joint_qpos[leg.cols], bodies))
 
     def _goals(self, targets: IKTargets, sel: np.ndarray, active: dict[str, np.ndarray]) -> dict:
         """Per foot, at frames ``sel``: the held sole point in the foot frame (the body origin

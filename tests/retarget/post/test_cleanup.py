@@ -17,6 +17,7 @@ from stubborn.retarget.post.cleanup import (
     unfilter_self_contacts,
 )
 from stubborn.retarget.post.collisions import CollisionScanner
+from stubborn.retarget.post.replant import LegReplanter
 
 
 def test_legs_keep_the_ik_pose_where_the_re_solve_sinks_them_into_another_body():
@@ -28,7 +29,7 @@ def test_legs_keep_the_ik_pose_where_the_re_solve_sinks_them_into_another_body()
     names = list(robot.cfg.joint_names)
     roll = robot.joint_qpos[names.index("left_hip_roll_joint")]
     pitch = robot.joint_qpos[names.index("left_hip_pitch_joint")]
-    legs = robot.joint_qpos[[i for i, n in enumerate(names) if "hip" in n or "knee" in n]]
+    legs = LegReplanter(robot).leg_groups
     reference = np.tile(robot.default_qpos, (100, 1))
     resolved = reference.copy()
     resolved[20:80, roll] = -0.2
@@ -46,6 +47,29 @@ def test_legs_keep_the_ik_pose_where_the_re_solve_sinks_them_into_another_body()
     ramp = kept[40 - 2 * r : 40]
     assert np.all(np.diff(ramp) <= 1e-12) and ramp.min() > 0.0 and ramp.max() < 1.0
     np.testing.assert_array_equal(out[85:95], resolved[85:95])  # no contact: the re-solve stays
+
+
+def test_only_the_leg_in_the_overlap_comes_back():
+    """Re-solved legs on frames 40-59: the left hip flexed and rolled in (its hip roll link 9 mm
+    into the pelvis), the right hip flexed a little, clear of everything. The left leg comes back
+    to the reference there; the right leg, a planted foot's, keeps its re-solve."""
+    robot = robot_geometry()
+    names = list(robot.cfg.joint_names)
+    joint = {n: robot.joint_qpos[names.index(n)] for n in names}
+    reference = np.tile(robot.default_qpos, (100, 1))
+    resolved = reference.copy()
+    resolved[40:60, joint["left_hip_pitch_joint"]] = -2.0
+    resolved[40:60, joint["left_hip_roll_joint"]] = -0.3
+    resolved[40:60, joint["right_hip_pitch_joint"]] = -0.3
+    scanner = CollisionScanner(robot, urdf_collision_model(robot.cfg))
+    assert scanner(resolved[40:41]).self_depth[0] > 0.005
+    legs = LegReplanter(robot).leg_groups
+    (left, _), (right, _) = legs
+    assert joint["left_hip_pitch_joint"] in left and joint["right_hip_pitch_joint"] in right
+    out = keep_self_clearance(resolved, reference, legs, scanner, 50.0, CleanupParams())
+    np.testing.assert_allclose(out[40:60][:, left], reference[40:60][:, left])
+    np.testing.assert_array_equal(out[:, right], resolved[:, right])
+    assert scanner(out).self_depth.max() < CleanupParams().self_tolerance
 
 
 def test_where_the_filter_sinks_two_bodies_together_the_ik_pose_comes_back():

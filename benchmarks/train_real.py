@@ -25,7 +25,7 @@ The clips are LAFAN1 (CC BY-NC-ND 4.0): nothing this script writes may be commit
 
 Usage: python benchmarks/train_real.py [--lafan ../shared/lafan1] [--out runs/train_real]
        [--minutes 90] [--iterations 0] [--num-envs 256] [--ablation-minutes 0]
-       [--ablation-iterations 0] [--skip-build] [--skip-train]
+       [--ablation-iterations 0] [--segments walk dance ...] [--skip-build] [--skip-train]
        [--probe-interval 50] [--main-probe-interval 250]
        [--speeds 1 2 3.5 5] [--trials 16] [--fallen 12] [--set section.field=value ...]
 """
@@ -121,9 +121,11 @@ def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     return {k: sorted(v) for k, v in out.items()}
 
 
-def build_library(lafan: Path, lib: Path, log: Path) -> None:
+def build_library(lafan: Path, lib: Path, log: Path, labels: list[str]) -> None:
     lib.unlink(missing_ok=True)
     for label, stem, start, end in SEGMENTS:
+        if label not in labels:
+            continue
         src = lafan / f"{stem}.bvh"
         if not src.exists():
             raise SystemExit(f"{src}: missing (the shared LAFAN1 clips are needed)")
@@ -256,6 +258,13 @@ def main() -> None:
     ap.add_argument("--speeds", type=float, nargs="+", default=[1.0, 2.0, 3.5, 5.0])
     ap.add_argument("--trials", type=int, default=16, help="pushes per segment and speed")
     ap.add_argument("--fallen", type=int, default=12, help="fallen starts per segment")
+    ap.add_argument(
+        "--segments",
+        nargs="+",
+        choices=[s[0] for s in SEGMENTS],
+        default=[s[0] for s in SEGMENTS],
+        help="the segments the policy trains on (default all)",
+    )
     ap.add_argument("--skip-build", action="store_true")
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
@@ -264,7 +273,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     log, lib = out / "commands.log", out / "segments.h5"
     if not args.skip_build:
-        build_library(args.lafan.resolve(), lib, log)
+        build_library(args.lafan.resolve(), lib, log, args.segments)
     sets = [x for o in args.overrides for x in ("--set", o)]
     probe = ["--set", f"recovery_probe.interval={args.probe_interval}"]
     main_probe = ["--set", f"recovery_probe.interval={args.main_probe_interval}"]
@@ -288,7 +297,10 @@ def main() -> None:
     )
     doc = [
         table(
-            "one policy, all segments", evaluate(ckpt, lib, out / "eval_main.json", args, log), meta
+            "one policy, "
+            + ("all segments" if len(args.segments) == len(SEGMENTS) else ", ".join(args.segments)),
+            evaluate(ckpt, lib, out / "eval_main.json", args, log),
+            meta,
         )
     ]
     zero = playback_checkpoint(ckpt, out / "playback.pt")

@@ -54,10 +54,8 @@ class LegReplanter:
             )
         self._w = np.array([1.0, 1.0, 1.0, *[params.orientation_weight] * 3])
         self._bodies = np.array([leg.body for leg in self.legs.values()])  # FK of the legs only
-        # qpos indices of the joints this pass changes (both legs)
-        self.leg_qpos = robot.joint_qpos[np.concatenate([leg.cols for leg in self.legs.values()])]
-        # per leg: its joints' qpos indices and its bodies (nbody,) bool (the leg joints' bodies
-        # and what hangs below them)
+        # per leg: the qpos indices of the joints this pass changes and its bodies (nbody,) bool
+        # (the leg joints' bodies and what hangs below them)
         self.leg_groups = []
         for leg in self.legs.values():
             bodies = np.zeros(model.nbody, dtype=bool)

@@ -20,7 +20,8 @@ compare). One row per clip and variant, `<clip>` for the original, `<clip>_<vari
 
 Usage: OMP_NUM_THREADS=1 nice -n 10 python benchmarks/retarget_real.py [--data DIR] [--jobs 2]
        [--clips walk4_subject1 ...] [--solver mink|placo] [--variants original mirror ...]
-       [--start S] [--end E] [--seed 0] [--no-clean] [--library OUT.h5]
+       [--start S] [--end E] [--seed 0] [--no-clean] [--library OUT.h5] [--ik FIELD=VALUE]
+       [--set contact.speed_off=0.4]
 """
 
 from __future__ import annotations
@@ -36,7 +37,6 @@ import numpy as np
 
 from stubborn.motionlib.library import LibraryWriter
 from stubborn.retarget.batch import ClipJob, retarget_jobs
-from stubborn.retarget.ik import IKParams
 from stubborn.retarget.io import SourceCleanParams, SourceRange, read_motion
 from stubborn.retarget.pipeline import RetargetConfig
 from stubborn.retarget.post.fidelity import (
@@ -109,17 +109,26 @@ def table(rows: list[tuple[str, dict]], columns) -> str:
     return "\n".join(lines)
 
 
-def ik_params(settings: list[str]) -> IKParams:
-    """IKParams with FIELD=VALUE settings (numbers and booleans) applied."""
-    params = IKParams()
+def with_settings(config, settings: list[str], prefix: str = ""):
+    """`config` (a dataclass) with PATH=VALUE settings applied: PATH a field, dotted into nested
+    dataclasses (contact.speed_off=0.4, cleanup.replant.iterations=4); numbers and booleans."""
     for item in settings:
-        key, sep, text = item.partition("=")
-        if not sep or key not in {f.name for f in dataclasses.fields(IKParams)}:
-            raise SystemExit(f"--ik {item!r}: expected FIELD=VALUE with an IKParams field")
-        old = getattr(params, key)
+        path, sep, text = item.partition("=")
+        keys = (prefix + path).split(".")
+        parents = [config]
+        for key in keys[:-1]:
+            parents.append(getattr(parents[-1], key, None))
+        leaf = parents[-1]
+        if not sep or leaf is None or keys[-1] not in {f.name for f in dataclasses.fields(leaf)}:
+            raise SystemExit(
+                f"{item!r}: expected PATH=VALUE with a field of {type(config).__name__}"
+            )
+        old = getattr(leaf, keys[-1])
         value = text.lower() in ("1", "true", "yes") if isinstance(old, bool) else type(old)(text)
-        params = dataclasses.replace(params, **{key: value})
-    return params
+        for parent, key in zip(reversed(parents), reversed(keys)):
+            value = dataclasses.replace(parent, **{key: value})
+        config = value
+    return config
 
 
 def main() -> None:
@@ -147,6 +156,14 @@ def main() -> None:
         default=[],
         metavar="FIELD=VALUE",
         help="an IKParams field for this run, e.g. --ik mesh_weight=0 (repeatable)",
+    )
+    parser.add_argument(
+        "--set",
+        dest="settings",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        help="a RetargetConfig field, e.g. --set contact.speed_off=0.4 (repeatable)",
     )
     parser.add_argument(
         "--library", type=Path, help="keep the library written here (default: a temporary one)"
@@ -197,11 +214,8 @@ def print_glitch_cost(results: list, tol: float = 0.05) -> None:
 
 
 def run(args: argparse.Namespace, files: list[Path], library: Path) -> None:
-    config = RetargetConfig(
-        solver=args.solver,
-        source=SourceCleanParams(repair=not args.no_clean),
-        ik=ik_params(args.ik),
-    )
+    config = RetargetConfig(solver=args.solver, source=SourceCleanParams(repair=not args.no_clean))
+    config = with_settings(with_settings(config, args.ik, "ik."), args.settings)
     jobs, reference = variant_jobs(args, files)
     results = []
     t0 = time.perf_counter()
@@ -220,11 +234,11 @@ def run(args: argparse.Namespace, files: list[Path], library: Path) -> None:
     )
 
     rows, seg_rows, lib_rows, notes = [], [], [], []
-    scanner = None
+    scanners = {}  # per source format: the keypoints differ (LAFAN1, AMASS variants)
     for res in results:
         human = reference[res.job.name]
         kp = keypoints_for(human.source_format)
-        scanner = scanner or GeometryScanner(kp)
+        scanner = scanners.setdefault(human.source_format, GeometryScanner(kp))
         report = fidelity_report(human, res.traj, scanner, kp)
         speed = res.source_frames / sum(v for k, v in res.times.items())
         repaired = res.traj.quality["source_repaired_frames"]

@@ -11,6 +11,7 @@ from stubborn.motionlib import quat as Q
 from stubborn.retarget.io import local_pose, read_motion, to_human_motion, world_pose
 from stubborn.retarget.mapping import load_body_map
 from stubborn.retarget.mapping.calibration import calibrated_offsets
+from tests.fixtures import lafan_as_amass as AMASS
 from tests.fixtures import source_variants as V
 from tests.fixtures.real_clips import lafan1_folder
 from tests.fixtures.synthetic_variants import make_varied_clip
@@ -150,3 +151,24 @@ def test_overhead_raises_both_upper_arms_to_the_vertical():
         np.testing.assert_allclose(o.joint_pos_w[:140], h.joint_pos_w[:140], atol=1e-9)
     legs = [h.index(j) for j in ("LeftFoot", "RightFoot", "Hips")]
     np.testing.assert_allclose(o.joint_pos_w[:, legs], h.joint_pos_w[:, legs], atol=1e-9)
+
+
+def test_a_lafan1_performance_as_an_amass_file_turns_every_joint_as_the_actor_did(human):
+    """Read back through the AMASS reader: each SMPL joint's world rotation relative to frame 0
+    is the LAFAN1 joint's (the constant alignment cancels), on SMPL's own bones; the lower foot
+    joint stays as near the floor as the actor's toe."""
+    a = V.variant(human, "amass")
+    assert a.source_format == "amass-smplh" and a.num_frames == human.num_frames
+    assert a.name == human.name
+    idx = [human.index(AMASS.SMPL_FROM_LAFAN[n]) for n in a.joint_names]
+    R_a = Q.to_matrix(a.joint_quat_w)
+    R_h = Q.to_matrix(human.joint_quat_w[:, idx])
+    rel_a = R_a @ R_a[:1].transpose(0, 1, 3, 2)
+    rel_h = R_h @ R_h[:1].transpose(0, 1, 3, 2)
+    np.testing.assert_allclose(rel_a, rel_h, atol=1e-6)
+    feet = [a.index("L_Foot"), a.index("R_Foot")]
+    toes = [human.index("LeftToe"), human.index("RightToe")]
+    low_a = a.joint_pos_w[:, feet, 2].min(axis=1)
+    low_h = human.joint_pos_w[:, toes, 2].min(axis=1)
+    assert abs(np.percentile(low_a, 5) - np.percentile(low_h, 5)) < 1e-6
+    assert np.ptp(_bones(a), axis=0).max() < 1e-6  # rigid SMPL bones

@@ -7,10 +7,14 @@ and the feet are planted on the estimated surface instead.
 
 A foot is *still and raised* on a frame where its heel (ankle) and toe joints both move slower
 than `still_speed` horizontally and `still_vertical_speed` vertically, and the lower of the two
-is more than `min_height` above its own planted height on the floor (`contacts.planted_height`).
-Every run of such frames lasting `min_still_time` or more is a support contact: its height is
-the median of that lowest point, its footprint the horizontal extent of the foot's points,
-padded by `footprint_margin`, and cut back where it overlaps a lower box's (`_trim_overlaps`).
+is more than `min_height` above its own planted height on the floor (`contacts.planted_height`),
+and no other joint of the body (a knee, the pelvis, a hand: `body_low`) is lower than that foot:
+a foot held still in the air while the actor kneels, sits or lies stands on nothing (a LAFAN1
+ground routine on SMPL's proportions, kneeling with the feet 10-19 cm up, gave one 12 cm
+"platform" of 3.5 x 7.2 m under 89% of its frames). Every run of such frames lasting
+`min_still_time` or more is a support contact: its height is the median of that lowest point,
+its footprint the horizontal extent of the foot's points, padded by `footprint_margin`, and cut
+back where it overlaps a lower box's (`_trim_overlaps`).
 Contacts of either foot at a similar height (`merge_height`) whose footprints lie within
 `merge_gap` of each other are one box: an axis-aligned box standing on the floor, top at the
 weighted mean height. Only the part of a box the feet touched is known, which is all that
@@ -143,11 +147,14 @@ def estimate_support(
     scaled_planted: dict[str, float],
     fps: float,
     params: SupportParams = SupportParams(),
+    body_low: np.ndarray | None = None,
 ) -> Support:
     """Boxes and per-frame ground heights (see the module docstring).
 
     human / scaled: "<foot>_heel" and "<foot>_toe" -> (T, 3) tracks, human m / scaled robot m;
-    planted / scaled_planted: "heel", "toe" -> floor planted height of that joint, same units.
+    planted / scaled_planted: "heel", "toe" -> floor planted height of that joint, same units;
+    body_low: (T,) human m, the height of the body's lowest joint other than the feet' (None:
+    not checked).
     """
     T = len(next(iter(human.values())))
     if not params.enabled or T < 2:
@@ -167,6 +174,8 @@ def estimate_support(
         for p in ("heel", "toe"):
             h, v = _speed(human[f"{f}_{p}"], fps)
             still &= (h < params.still_speed) & (v < params.still_vertical_speed)
+        if body_low is not None:  # the foot bears the body: nothing else is below it
+            still &= body_low >= np.minimum(*(human[f"{f}_{p}"][:, 2] for p in ("heel", "toe")))
         for a, b in _runs(still & (rise[f] > params.min_height), min_len):
             xy = np.concatenate([scaled[f"{f}_{p}"][a:b, :2] for p in ("heel", "toe")])
             contacts.append(

@@ -92,6 +92,16 @@ class IKTargets:
         return int(self.pos.shape[0])
 
 
+def _body_low(human: HumanMotion, bmap: BodyMap) -> np.ndarray:
+    """(T,) m: the height of the human's lowest joint that is not a foot's (a contact joint or
+    below one)."""
+    foot = np.zeros(len(human.joint_names), dtype=bool)
+    foot[[human.index(j) for j in bmap.contact.values()]] = True
+    for j, parent in enumerate(human.parents):  # parents precede children
+        foot[j] |= parent >= 0 and foot[parent]
+    return human.joint_pos_w[:, ~foot, 2].min(axis=1)
+
+
 def _low_fraction(robot: RobotGeometry, root: np.ndarray, params: LowTrunkParams) -> np.ndarray:
     """(T,) in [0, 1]: how low the scaled root track root (T, 3) m is (the floor at z = 0), 0
     upright, 1 below `params.height` - `params.fade` of the standing hip height."""
@@ -171,7 +181,9 @@ def build_targets(
         part: C.planted_height([scaled_track[f"{foot}_{part}"] for foot in FEET], fps, params)
         for part in ("heel", "toe")
     }
-    support = estimate_support(track, scaled_track, planted, scaled_planted, fps, support_params)
+    support = estimate_support(
+        track, scaled_track, planted, scaled_planted, fps, support_params, _body_low(human, bmap)
+    )
 
     K = len(bmap.bodies)
     T = human.num_frames

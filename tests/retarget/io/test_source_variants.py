@@ -155,8 +155,9 @@ def test_overhead_raises_both_upper_arms_to_the_vertical():
 
 def test_a_lafan1_performance_as_an_amass_file_turns_every_joint_as_the_actor_did(human):
     """Read back through the AMASS reader: each SMPL joint's world rotation relative to frame 0
-    is the LAFAN1 joint's (the constant alignment cancels), on SMPL's own bones; the lower foot
-    joint stays as near the floor as the actor's toe."""
+    is the LAFAN1 joint's (the constant alignment cancels), on SMPL's own bones; the body's
+    lowest joint stays about as high as the actor's (the gait's feet differ in shape, which the
+    0.5 s smoothing leaves)."""
     a = V.variant(human, "amass")
     assert a.source_format == "amass-smplh" and a.num_frames == human.num_frames
     assert a.name == human.name
@@ -166,9 +167,7 @@ def test_a_lafan1_performance_as_an_amass_file_turns_every_joint_as_the_actor_di
     rel_a = R_a @ R_a[:1].transpose(0, 1, 3, 2)
     rel_h = R_h @ R_h[:1].transpose(0, 1, 3, 2)
     np.testing.assert_allclose(rel_a, rel_h, atol=1e-6)
-    feet = [a.index("L_Foot"), a.index("R_Foot")]
-    toes = [human.index("LeftToe"), human.index("RightToe")]
-    low_a = a.joint_pos_w[:, feet, 2].min(axis=1)
-    low_h = human.joint_pos_w[:, toes, 2].min(axis=1)
-    assert abs(np.percentile(low_a, 5) - np.percentile(low_h, 5)) < 1e-6
+    low_a = a.joint_pos_w[..., 2].min(axis=1)
+    low_h = human.joint_pos_w[..., 2].min(axis=1)
+    assert abs(np.mean(low_a - low_h)) < 0.005 and np.median(np.abs(low_a - low_h)) < 0.025
     assert np.ptp(_bones(a), axis=0).max() < 1e-6  # rigid SMPL bones

@@ -24,7 +24,7 @@ from stubborn.retarget.ik import IKParams, MinkIK
 from stubborn.retarget.io.bvh import to_human_motion
 from stubborn.retarget.mapping import SupportBox, SupportParams, build_targets
 from stubborn.retarget.mapping import contacts as C
-from stubborn.retarget.mapping.support import _trim_overlaps, human_clear
+from stubborn.retarget.mapping.support import _trim_overlaps, estimate_support, human_clear
 from stubborn.retarget.pipeline import Retargeter
 from stubborn.retarget.post.fidelity import LAFAN1_KEYPOINTS, FidelityParams, GeometryScanner
 from stubborn.trainer.env.sampling import AdaptiveSampler, AdaptiveSamplingCfg, valid_starts
@@ -86,6 +86,24 @@ def test_flat_ground_false_on_the_box_only(step):
     assert not flat[(t > ON + RAMP) & (t < OFF)].any()
     margin = SupportParams().flat_margin
     assert flat[(t < ON - margin - 0.1) | (t > OFF + RAMP + margin + 0.1)].all()
+
+
+def test_a_still_raised_foot_over_a_lower_body_is_no_support(retargeter, step):
+    """The box step's stand on the box, with a joint other than the feet below them (a knee on
+    the floor, feet held up behind): nothing to stand on; with the body above the feet, the box."""
+    human = step[0]
+    bmap = retargeter.body_map(human)
+    track = {k: human.joint_pos_w[:, human.index(j)] for k, j in bmap.contact.items()}
+    params = C.ContactParams()
+    planted = {
+        part: C.planted_height([track[f"{f}_{part}"] for f in ("left", "right")], human.fps, params)
+        for part in ("heel", "toe")
+    }
+    args = (track, track, planted, planted, human.fps)
+    T = human.num_frames
+    assert len(estimate_support(*args).boxes) == 1
+    assert len(estimate_support(*args, body_low=np.full(T, 10.0)).boxes) == 1
+    assert estimate_support(*args, body_low=np.zeros(T)).boxes == []
 
 
 def test_no_box_on_a_flat_walk(retargeter):

@@ -16,7 +16,9 @@ on: mirrored left-right, played backwards (walking backwards, getting down where
 up), sped up 1.5x and 2x, and with capture glitches injected at seeded places (half-turn joint
 flips, marker jumps, 1-3 frames each; scored against the clip without them, so the figures say
 what the glitches still cost after the source cleaning; `--no-clean` turns the cleaning off to
-compare). One row per clip and variant, `<clip>` for the original, `<clip>_<variant>` else.
+compare), and as SMPL+H AMASS files on SMPL's skeleton, read back by the AMASS reader (`amass`,
+`amass_spin`: real motion through the AMASS path; tests/fixtures/lafan_as_amass.py). One row per
+clip and variant, `<clip>` for the original, `<clip>_<variant>` else.
 
 Usage: OMP_NUM_THREADS=1 nice -n 10 python benchmarks/retarget_real.py [--data DIR] [--jobs 2]
        [--clips walk4_subject1 ...] [--solver mink|placo] [--variants original mirror ...]

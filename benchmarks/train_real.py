@@ -25,7 +25,8 @@ The clips are LAFAN1 (CC BY-NC-ND 4.0): nothing this script writes may be commit
 
 Usage: python benchmarks/train_real.py [--lafan ../shared/lafan1] [--out runs/train_real]
        [--minutes 90] [--iterations 0] [--num-envs 256] [--ablation-minutes 0]
-       [--ablation-iterations 0] [--segments walk dance ...] [--skip-build] [--skip-train]
+       [--ablation-iterations 0] [--segments walk dance ...] [--init-from CKPT]
+       [--skip-build] [--skip-train]
        [--probe-interval 50] [--main-probe-interval 250]
        [--speeds 1 2 3.5 5] [--trials 16] [--fallen 12] [--set section.field=value ...]
 """
@@ -265,6 +266,11 @@ def main() -> None:
         default=[s[0] for s in SEGMENTS],
         help="the segments the policy trains on (default all)",
     )
+    ap.add_argument(
+        "--init-from",
+        type=Path,
+        help="main run: start from this checkpoint's networks (e.g. a run on --segments walk)",
+    )
     ap.add_argument("--skip-build", action="store_true")
     ap.add_argument("--skip-train", action="store_true")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
@@ -284,6 +290,7 @@ def main() -> None:
             [stubborn(), "train", "--motions", str(lib), "--preset", args.preset]
             + ["--num-envs", str(args.num_envs), "--max-minutes", f"{args.minutes:g}"]
             + (["--max-iterations", str(args.iterations)] if args.iterations > 0 else [])
+            + (["--init-from", str(args.init_from)] if args.init_from else [])
             + ["--run-dir", str(main_run), *main_probe, *sets],
             log,
         )
@@ -294,6 +301,7 @@ def main() -> None:
     meta = (
         f"`{ckpt}`: preset {args.preset}, {args.num_envs} envs, {iters} iterations in "
         f"{minutes:.0f} min on {os.cpu_count()} cores (load average {load[0]:.1f} / {load[2]:.1f})"
+        + (f", networks from `{args.init_from}`" if args.init_from else "")
     )
     doc = [
         table(

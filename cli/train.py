@@ -50,6 +50,12 @@ def train(
         "loads: its configuration, networks, optimizer, iteration and AdpS weights; "
         "options given here override its configuration",
     ),
+    init_from: Path | None = typer.Option(
+        None,
+        "--init-from",
+        help="Start a new run from this checkpoint's networks and optimizer, on any library "
+        "(a curriculum: one clip first, then all); iterations and AdpS weights start at 0",
+    ),
     no_pt: bool = typer.Option(
         False,
         "--no-pt",
@@ -128,6 +134,10 @@ def train(
 
     if resume is None and motions is None:
         raise ValueError("--motions LIB.h5 is required (unless --resume gives a checkpoint)")
+    if resume is not None and init_from is not None:
+        raise ValueError("--resume and --init-from exclude each other")
+    if init_from is not None and not init_from.is_file():
+        raise ValueError(f"--init-from {init_from}: no such checkpoint file")
     if resume is not None and resume.is_dir():
         resume, skipped = latest_checkpoint(resume)
         for line in skipped:
@@ -149,6 +159,7 @@ def train(
     given = {
         "motions": None if motions is None else str(motions),
         "run_dir": None if run_dir is None else str(run_dir),
+        "init_from": None if init_from is None else str(init_from),
         "env.num_envs": num_envs,
         "env.nthread": threads,
         "env.backend": backend,

@@ -56,11 +56,25 @@ def train(
     if resume is not None:
         runner.load(resume)
         log.info("resumed %s at iteration %d", resume, runner.current_learning_iteration)
+    elif cfg.init_from:
+        warm_start(runner, cfg.init_from)
+        log.info("networks and optimizer from %s", cfg.init_from)
     distributed.sync_start(runner, seed, rank)
     remaining = cfg.runner.max_iterations - runner.current_learning_iteration
     if remaining > 0:
         runner.learn(remaining)
     return runner
+
+
+def warm_start(runner: StubbornRunner, path: str | os.PathLike) -> None:
+    """Load another run's networks and optimizer into ``runner`` (``TrainCfg.init_from``).
+
+    Unlike a resume the library may differ (the AdpS weights, per library frame, are not
+    taken) and the iteration count stays 0, so iteration-based schedules such as
+    ``env.termination.hard_warmup_iterations`` count from this run's start."""
+    state = ckpt.load_checkpoint(path, map_location=runner.device)
+    ckpt.check_compatible(state, runner.env, path, same_library=False, cfg=runner.train_cfg)
+    runner.alg.load(state, {"actor": True, "critic": True, "optimizer": True}, strict=True)
 
 
 def config_from_checkpoint(path: str | os.PathLike) -> TrainCfg:

@@ -87,6 +87,11 @@ class TrainCfg:
     motions: str = ""
     """Motion library (.h5)."""
     run_dir: str = "runs/stubborn"
+    init_from: str = ""
+    """Checkpoint whose networks (actor, critic, their observation normalizers, the exploration
+    std) and optimizer state a fresh run starts from, on any library of the same robot and
+    observation layout: a curriculum (one clip first, then the whole library). The iteration
+    count, AdpS weights and random streams start fresh. Empty: new networks. Ignored on resume."""
     env: EnvCfg = field(default_factory=EnvCfg)
     policy: PolicyCfg = field(default_factory=PolicyCfg)
     algorithm: PPOCfg = field(default_factory=PPOCfg)

@@ -82,6 +82,37 @@ def test_resume_restores_sampler_weights_and_refuses_other_library(lib, tmp_path
         stranger.load(tmp_path / "a" / "model_1.pt")
 
 
+def test_init_from_starts_a_new_run_on_another_library(lib, tmp_path):
+    """A curriculum: networks and optimizer from a run on one library, iterations and AdpS fresh."""
+    cli = CliRunner()
+    first = tmp_path / "first"
+    assert cli.invoke(app, [*tiny_train_args(lib, first), "--no-pt"]).exit_code == 0
+    source = load_checkpoint(first / "model_2.pt")
+    other = write_library(tmp_path / "other.h5", [("walk", 31, 0.4), ("turn", 25, 0.3)])
+    second = tmp_path / "second"
+    args = [*tiny_train_args(other, second), "--max-iterations", "1"]  # the last one counts
+    result = cli.invoke(app, [*args, "--no-pt", "--init-from", str(first / "model_2.pt")])
+    assert result.exit_code == 0, result.output
+    assert "it 1/1" in result.output
+    assert yaml.safe_load((second / "config.yaml").read_text())["init_from"] == str(
+        first / "model_2.pt"
+    )
+    after = load_checkpoint(second / "model_1.pt")
+    assert after["iter"] == 1 and after["library_id"] != source["library_id"]
+    # Adam continued (2 iterations before, one here; 5 epochs x 4 mini-batches each)
+    steps = [s["step"] for s in after["optimizer_state_dict"]["state"].values()]
+    assert float(steps[0]) == 3 * 5 * 4
+    # the normalizer's running statistics continued too
+    key = next(k for k in source["actor_state_dict"] if k.endswith("count"))
+    assert after["actor_state_dict"][key] > source["actor_state_dict"][key]
+
+    both = [*args, "--init-from", str(first / "model_2.pt"), "--resume", str(first)]
+    result = cli.invoke(app, both)
+    assert result.exit_code != 0 and "exclude each other" in result.output
+    result = cli.invoke(app, [*args, "--init-from", str(tmp_path / "none.pt")])
+    assert result.exit_code != 0 and "no such checkpoint" in result.output
+
+
 def test_hard_warmup_switches_to_pt_after_its_iterations(lib, tmp_path, monkeypatch):
     cfg = tiny_cfg(lib, tmp_path, max_iterations=3, save_interval=100)
     cfg.env.termination.hard_warmup_iterations = 2

@@ -276,7 +276,7 @@ def import_motion(
                     "frames": info.length,
                     "source_file": t.source_file,
                     "source_format": t.source_format,
-                    "source_fps": t.fps,
+                    "source_fps": t.source_fps or t.fps,
                 }
             )
             out.print(

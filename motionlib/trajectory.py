@@ -48,6 +48,8 @@ class RobotTrajectory:
     source_format: str = ""
     source_range_s: tuple[float, float] | None = None
     """(first, last) frame times (s) within the source file; None: not known (imported motion)."""
+    source_fps: float | None = None
+    """Hz of the source file, where it differs from fps (a resampled clip); None: fps."""
     quality: dict = field(default_factory=dict)
     flat_ground: np.ndarray | None = None
     support_boxes: list = field(default_factory=list)
@@ -108,6 +110,8 @@ def resample(traj: RobotTrajectory, fps: float) -> RobotTrajectory:
         joint_pos=lerp(traj.joint_pos),
         source_file=traj.source_file,
         source_format=traj.source_format,
+        source_range_s=traj.source_range_s,
+        source_fps=traj.source_fps or traj.fps,
         quality=dict(traj.quality),
         # a library frame is flat only if both source frames around it are
         flat_ground=None

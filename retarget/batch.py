@@ -87,7 +87,7 @@ class _Worker:
             return RetargetResult(job, "failed", error=str(exc), frame=exc.frame)
         t1 = time.perf_counter()
         try:
-            traj, times = self.retargeter.retarget(human)
+            traj, times = self.retargeter.retarget(human, self.library_fps)
             traj.validate(self.retargeter.robot.cfg.num_joints)
             t2 = time.perf_counter()
             frames = library_frames(traj, self.library_fps, self.fk)

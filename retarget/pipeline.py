@@ -42,6 +42,7 @@ from .post import (
     fidelity_report,
     keypoints_for,
     quality_report,
+    resample_held,
 )
 
 SOLVERS = ("mink", "placo")
@@ -119,14 +120,21 @@ class Retargeter:
             self._solvers[key] = backend(self.robot, bodies, self.config.ik)
         return self._solvers[key]
 
-    def retarget(self, human: HumanMotion) -> tuple[RobotTrajectory, dict[str, float]]:
+    def retarget(
+        self, human: HumanMotion, fps: float | None = None
+    ) -> tuple[RobotTrajectory, dict[str, float]]:
         """The cleaned robot trajectory (quality report attached) and stage times (s). The
         fidelity figures compare it with the source as repaired (`io/cleaning.py`); how much was
-        repaired is in the report (source_repaired_frames, source_repaired_joints)."""
+        repaired is in the report (source_repaired_frames, source_repaired_joints).
+
+        fps: the rate of the returned trajectory (the library's), resampled with the planted
+        feet held (`post/resample.py`); None: the IK's rate (the source's, at most max_ik_fps).
+        The quality report is of the IK's frames, the fidelity figures of the returned ones."""
         times = {}
         t0 = time.perf_counter()
         # glitches are found at the source rate, before decimation drops frames around them
         human, repairs = clean_source(human, self.config.source)
+        source_fps = human.fps
         human = decimate(human, self.config.max_ik_fps)
         start_s = human.source_range_s[0] if human.source_range_s else 0.0
         source_range_s = (start_s, start_s + (human.num_frames - 1) / human.fps)
@@ -170,6 +178,7 @@ class Retargeter:
             source_file=human.source_file,
             source_format=human.source_format,
             source_range_s=source_range_s,
+            source_fps=source_fps,
             quality=quality,
             # support above the floor and the scaled source skeleton, for the library (schema 2)
             flat_ground=targets.support.flat_ground.copy(),
@@ -177,7 +186,9 @@ class Retargeter:
             source_keypoints=targets.source_keypoints,
             source_keypoint_names=targets.source_keypoint_names,
         )
-        quality.update(self.fidelity(human, traj))
+        if fps is not None:
+            traj = resample_held(traj, fps, targets.anchor_state, self.robot, self.replant.fk)
+        traj.quality.update(self.fidelity(human, traj))
         times.update(targets=t1 - t0, ik=t2 - t1, cleanup=t3 - t2, quality=time.perf_counter() - t3)
         return traj, times
 

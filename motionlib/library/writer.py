@@ -310,7 +310,7 @@ class LibraryWriter:
             traj.name,
             str(traj.source_file),
             traj.source_format,
-            float(traj.fps),
+            float(traj.source_fps or traj.fps),
             0,
             n,
             {k: float(v) for k, v in traj.quality.items()},

@@ -5,6 +5,7 @@ from .collisions import CollisionScan, CollisionScanner
 from .fidelity import FidelityParams, GeometryScanner, fidelity_report, keypoints_for
 from .quality import quality_report
 from .replant import LegReplanter, ReplantParams
+from .resample import resample_held
 
 __all__ = [
     "CleanupParams",
@@ -18,4 +19,5 @@ __all__ = [
     "fidelity_report",
     "keypoints_for",
     "quality_report",
+    "resample_held",
 ]

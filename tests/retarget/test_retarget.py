@@ -415,7 +415,8 @@ def test_amass_files_go_through_the_same_pipeline(tmp_path):
         res = results[name]
         assert res.status == "ok", res.error
         q = res.traj.quality
-        assert res.traj.fps == 60.0  # decimated from 120 Hz before the IK
+        # solved at 60 Hz (decimated from 120 before the IK), returned at the library's rate
+        assert res.traj.fps == 50.0 and res.traj.source_fps == 120.0
         assert q["twist_flips"] == 0 and q["joint_limit_violations"] == 0
         assert q["source_repaired_frames"] == 0  # 120 Hz SMPL motion: nothing to repair
         assert q["floor_penetration_max_mm"] <= 5.0 and q["foot_slide_mean_cm_s"] <= 3.0

@@ -14,8 +14,9 @@ then translated by
     d_j = mean_f [ (1 - a) p_f(i0) + a p_f(i1) - p^_f(j) ]
 
 over the feet f that hold the same sole point at both i0 and i1 (`IKTargets.anchor_state`),
-with p_f the held point in the world at the IK frames and p^_f at the plain resampled pose: one held foot stays exactly on its spot (the chord of a point that does not
-move), two are corrected on average. Frames on an IK frame (a = 0) are unchanged.
+with p_f the held point in the world at the IK frames and p^_f at the plain resampled pose:
+one held foot stays exactly on its spot (the chord of a point that does not move), two are
+corrected on average. Frames on an IK frame (a = 0) are unchanged.
 """
 
 from __future__ import annotations

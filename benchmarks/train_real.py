@@ -63,7 +63,8 @@ SEGMENTS = [
 CURVES = [
     ("tracking/keypoint_error", "keypoint error e_kp (m)"),
     ("train/mean_episode_length", "episode length (steps)"),
-    ("termination/pt_per_1000_steps", "PT terminations / 1000 steps"),
+    # the active rule's terminations: PT draws, or hard ones in a run without PT
+    ("termination/pt_per_1000_steps", "terminations / 1000 steps (PT or hard)"),
     ("sampling/entropy", "AdpS entropy"),
     ("recovery/push_recovered_0.25", "probe: pushes recovered (0.25 m)"),
     ("recovery/fallen_got_up", "probe: fallen starts got up"),
